@@ -205,7 +205,7 @@ pub(super) fn load(path: &Path) -> Result<KnnIndex> {
             format!("entry {i} = {r} is outside 0..{}", meta.source_count),
         ));
     }
-    let groups = if st.names().iter().any(|s| *s == "groups") {
+    let groups = if st.tensor("groups").is_ok() {
         Some(read_i64("groups")?)
     } else {
         None

@@ -1,0 +1,6 @@
+//! One module per subcommand.
+
+pub mod auroc;
+pub mod bench;
+pub mod experiment;
+pub mod knn;

@@ -1,0 +1,198 @@
+//! `.npy` input and output for the low-level commands, with errors that
+//! name the file and what is wrong, and atomic writes.
+
+use std::io::BufReader;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use npyz::{DType, Order, TypeChar, WriterBuilder};
+
+/// An array read from a `.npy` file: data in C order and its shape.
+pub struct Array<T> {
+    pub data: Vec<T>,
+    pub shape: Vec<usize>,
+}
+
+fn open(path: &Path) -> Result<npyz::NpyFile<BufReader<std::fs::File>>> {
+    let f = std::fs::File::open(path).with_context(|| format!("{}: cannot open", path.display()))?;
+    let npy = npyz::NpyFile::new(BufReader::new(f)).with_context(|| format!("{}: not a valid .npy file", path.display()))?;
+    if npy.order() == Order::Fortran {
+        bail!(
+            "{}: the array is in Fortran order; save it with np.save(path, np.ascontiguousarray(a))",
+            path.display()
+        );
+    }
+    Ok(npy)
+}
+
+fn type_of(path: &Path, npy: &npyz::NpyFile<BufReader<std::fs::File>>) -> Result<(TypeChar, u64, String)> {
+    match npy.dtype() {
+        DType::Plain(ts) => Ok((ts.type_char(), ts.size_field(), ts.to_string())),
+        other => bail!("{}: dtype {other:?} is a structured dtype; a plain numeric array is needed", path.display()),
+    }
+}
+
+fn shape(npy: &npyz::NpyFile<BufReader<std::fs::File>>) -> Vec<usize> {
+    npy.shape().iter().map(|&s| s as usize).collect()
+}
+
+fn read_all<T: npyz::Deserialize>(path: &Path, npy: npyz::NpyFile<BufReader<std::fs::File>>) -> Result<Vec<T>> {
+    npy.into_vec::<T>()
+        .with_context(|| format!("{}: truncated or unreadable data", path.display()))
+}
+
+/// A 2-D float32 matrix, e.g. (N, d) embeddings. `what` names it in errors.
+pub fn read_f32_matrix(path: &Path, what: &str) -> Result<Array<f32>> {
+    let npy = open(path)?;
+    let (tc, size, descr) = type_of(path, &npy)?;
+    let shape = shape(&npy);
+    if tc != TypeChar::Float || size != 4 {
+        bail!("{} ({what}): dtype is {descr}, expected float32 (<f4); convert with a.astype(np.float32)", path.display());
+    }
+    if shape.len() != 2 {
+        bail!("{} ({what}): shape is {shape:?}, expected 2-D (rows, dim)", path.display());
+    }
+    if shape[0] == 0 || shape[1] == 0 {
+        bail!("{} ({what}): empty (shape {shape:?})", path.display());
+    }
+    let data = read_all::<f32>(path, npy)?;
+    if let Some(i) = data.iter().position(|v| !v.is_finite()) {
+        bail!(
+            "{} ({what}): non-finite value ({}) at row {}, column {}",
+            path.display(),
+            data[i],
+            i / shape[1],
+            i % shape[1]
+        );
+    }
+    Ok(Array { data, shape })
+}
+
+fn check_vector(path: &Path, what: &str, shape: &[usize]) -> Result<usize> {
+    let n = match shape {
+        [n] => *n,
+        [n, 1] => *n,
+        _ => bail!("{} ({what}): shape is {shape:?}, expected 1-D (n,)", path.display()),
+    };
+    if n == 0 {
+        bail!("{} ({what}): empty", path.display());
+    }
+    Ok(n)
+}
+
+/// A 1-D float32 or float64 vector, as f64.
+pub fn read_f64_vector(path: &Path, what: &str) -> Result<Vec<f64>> {
+    let npy = open(path)?;
+    let (tc, size, descr) = type_of(path, &npy)?;
+    let shape = shape(&npy);
+    check_vector(path, what, &shape)?;
+    let data: Vec<f64> = match (tc, size) {
+        (TypeChar::Float, 4) => read_all::<f32>(path, npy)?.into_iter().map(f64::from).collect(),
+        (TypeChar::Float, 8) => read_all::<f64>(path, npy)?,
+        _ => bail!("{} ({what}): dtype is {descr}, expected float32 or float64", path.display()),
+    };
+    if let Some(i) = data.iter().position(|v| !v.is_finite()) {
+        bail!("{} ({what}): non-finite value ({}) at position {i}", path.display(), data[i]);
+    }
+    Ok(data)
+}
+
+/// A 1-D integer (or bool) vector, as i64.
+pub fn read_i64_vector(path: &Path, what: &str) -> Result<Vec<i64>> {
+    let npy = open(path)?;
+    let (tc, size, descr) = type_of(path, &npy)?;
+    let shape = shape(&npy);
+    check_vector(path, what, &shape)?;
+    Ok(match (tc, size) {
+        (TypeChar::Bool, 1) => read_all::<bool>(path, npy)?.into_iter().map(i64::from).collect(),
+        (TypeChar::Int, 1) => read_all::<i8>(path, npy)?.into_iter().map(i64::from).collect(),
+        (TypeChar::Int, 2) => read_all::<i16>(path, npy)?.into_iter().map(i64::from).collect(),
+        (TypeChar::Int, 4) => read_all::<i32>(path, npy)?.into_iter().map(i64::from).collect(),
+        (TypeChar::Int, 8) => read_all::<i64>(path, npy)?,
+        (TypeChar::Uint, 1) => read_all::<u8>(path, npy)?.into_iter().map(i64::from).collect(),
+        (TypeChar::Uint, 2) => read_all::<u16>(path, npy)?.into_iter().map(i64::from).collect(),
+        (TypeChar::Uint, 4) => read_all::<u32>(path, npy)?.into_iter().map(i64::from).collect(),
+        _ => bail!("{} ({what}): dtype is {descr}, expected an integer or bool array", path.display()),
+    })
+}
+
+/// 0/1 labels (any integer or bool dtype); anything else is an error.
+pub fn read_binary_labels(path: &Path, what: &str) -> Result<Vec<bool>> {
+    let v = read_i64_vector(path, what)?;
+    v.iter()
+        .enumerate()
+        .map(|(i, &x)| match x {
+            0 => Ok(false),
+            1 => Ok(true),
+            _ => bail!("{} ({what}): values must be 0 or 1, found {x} at position {i}", path.display()),
+        })
+        .collect()
+}
+
+/// A file written next to its destination and renamed into place on
+/// [`commit`](Pending::commit); dropped uncommitted, it is removed.
+pub struct Pending {
+    tmp: PathBuf,
+    dest: PathBuf,
+    committed: bool,
+}
+
+impl Pending {
+    fn new(dest: &Path) -> Result<Self> {
+        let name = dest
+            .file_name()
+            .with_context(|| format!("{}: not a file path", dest.display()))?
+            .to_string_lossy()
+            .into_owned();
+        let dir = match dest.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+            _ => PathBuf::from("."),
+        };
+        if !dir.is_dir() {
+            bail!("{}: the directory {} does not exist", dest.display(), dir.display());
+        }
+        Ok(Self {
+            tmp: dir.join(format!(".{name}.{}.tmp", std::process::id())),
+            dest: dest.to_path_buf(),
+            committed: false,
+        })
+    }
+
+    /// Renames the temporary file into place.
+    pub fn commit(mut self) -> Result<()> {
+        std::fs::rename(&self.tmp, &self.dest).with_context(|| format!("{}: cannot write", self.dest.display()))?;
+        self.committed = true;
+        Ok(())
+    }
+}
+
+impl Drop for Pending {
+    fn drop(&mut self) {
+        if !self.committed {
+            let _ = std::fs::remove_file(&self.tmp);
+        }
+    }
+}
+
+/// Writes an array to a temporary file beside `dest`; call
+/// [`Pending::commit`] once every output of the command is written.
+pub fn write_pending<T: npyz::AutoSerialize>(dest: &Path, data: &[T], shape: &[usize]) -> Result<Pending> {
+    let pending = Pending::new(dest)?;
+    let file = std::fs::File::create(&pending.tmp).with_context(|| format!("{}: cannot create", pending.tmp.display()))?;
+    let shape: Vec<u64> = shape.iter().map(|&s| s as u64).collect();
+    let mut w = npyz::WriteOptions::new()
+        .default_dtype()
+        .shape(&shape)
+        .writer(std::io::BufWriter::new(file))
+        .begin_nd()
+        .with_context(|| format!("{}: cannot write", dest.display()))?;
+    w.extend(data.iter()).with_context(|| format!("{}: cannot write", dest.display()))?;
+    w.finish().with_context(|| format!("{}: cannot write", dest.display()))?;
+    Ok(pending)
+}
+
+/// Any-shape int64 array, flattened (for files distal itself asked for).
+pub fn read_i64_vector_2d(path: &Path) -> Result<Vec<i64>> {
+    let npy = open(path)?;
+    read_all::<i64>(path, npy)
+}
