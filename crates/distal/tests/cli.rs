@@ -1,0 +1,231 @@
+//! The command line end to end: `distal knn` and `distal auroc` against the
+//! numpy / scikit-learn fixtures of distal-core, and their errors.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use npyz::WriterBuilder;
+
+fn distal(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_distal"))
+        .args(args)
+        .output()
+        .expect("the distal binary runs")
+}
+
+fn core_fixture(rel: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../distal-core/tests/fixtures").join(rel)
+}
+
+fn p(path: &Path) -> &str {
+    path.to_str().unwrap()
+}
+
+fn read<T: npyz::Deserialize>(path: &Path) -> Vec<T> {
+    let bytes = std::fs::read(path).unwrap();
+    npyz::NpyFile::new(&bytes[..]).unwrap().into_vec().unwrap()
+}
+
+fn write<T: npyz::AutoSerialize>(path: &Path, data: &[T], shape: &[u64]) {
+    let f = std::fs::File::create(path).unwrap();
+    let mut w = npyz::WriteOptions::new()
+        .default_dtype()
+        .shape(shape)
+        .writer(f)
+        .begin_nd()
+        .unwrap();
+    w.extend(data.iter()).unwrap();
+    w.finish().unwrap();
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn json(o: &Output) -> serde_json::Value {
+    assert!(o.status.success(), "distal failed: {}", stderr(o));
+    serde_json::from_slice(&o.stdout).expect("JSON on stdout")
+}
+
+fn fixture_auroc(name: &str, key: &str) -> f64 {
+    let all: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(core_fixture("detectors/auroc.json")).unwrap()).unwrap();
+    all.as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["name"] == name)
+        .unwrap()[key]
+        .as_f64()
+        .unwrap()
+}
+
+#[test]
+fn auroc_equals_sklearn() {
+    let s = core_fixture("detectors/auroc_many_ties_int.scores.npy");
+    let l = core_fixture("detectors/auroc_many_ties_int.labels.npy");
+    let out = json(&distal(&["auroc", "--scores", p(&s), "--labels", p(&l)]));
+    let want = fixture_auroc("many_ties_int", "auroc");
+    assert!((out["auroc"].as_f64().unwrap() - want).abs() < 1e-12, "{out}");
+    let ci = out["ci95"].as_array().unwrap();
+    assert!(ci[0].as_f64().unwrap() <= want && want <= ci[1].as_f64().unwrap(), "{out}");
+    assert_eq!(out["n_pos"].as_u64().unwrap() + out["n_neg"].as_u64().unwrap(), 300);
+}
+
+#[test]
+fn auroc_per_trajectory_and_per_timestep() {
+    let f = |s: &str| core_fixture(&format!("detectors/auroc_episodes_continuous.{s}.npy"));
+    let (s, l, g) = (f("scores"), f("labels"), f("episode_ids"));
+    for (extra, key) in [
+        (vec!["--aggregate", "mean"], "per_trajectory_mean"),
+        (vec!["--aggregate", "max"], "per_trajectory_max"),
+        (vec!["--level", "timestep"], "per_timestep"),
+    ] {
+        let mut args = vec!["auroc", "--scores", p(&s), "--labels", p(&l), "--groups", p(&g)];
+        args.extend(extra);
+        let out = json(&distal(&args));
+        let want = fixture_auroc("episodes_continuous", key);
+        assert!((out["auroc"].as_f64().unwrap() - want).abs() < 1e-12, "{key}: {out}");
+    }
+}
+
+#[test]
+fn knn_matches_numpy_and_writes_both_outputs() {
+    let dir = tempfile::tempdir().unwrap();
+    let (d_out, i_out) = (dir.path().join("d.npy"), dir.path().join("i.npy"));
+    let x = core_fixture("knn/offset.x.npy");
+    let q = core_fixture("knn/offset.q.npy");
+    let o = distal(&[
+        "knn",
+        "--index-features",
+        p(&x),
+        "--query",
+        p(&q),
+        "--k",
+        "10",
+        "--out",
+        p(&d_out),
+        "--out-indices",
+        p(&i_out),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let d: Vec<f32> = read(&d_out);
+    let i: Vec<i64> = read(&i_out);
+    let want_d2: Vec<f64> = read(&core_fixture("knn/offset.exact_d2.npy"));
+    let want_i: Vec<i64> = read(&core_fixture("knn/offset.exact_i.npy"));
+    assert_eq!(i, want_i);
+    for (row, got) in d.iter().enumerate() {
+        let want = want_d2[row * 10..(row + 1) * 10].iter().map(|v| v.sqrt()).sum::<f64>() / 10.0;
+        let rel = (f64::from(*got) - want).abs() / want;
+        assert!(rel < 1e-6, "query {row}: {got} vs {want} (float32 output)");
+    }
+}
+
+#[test]
+fn knn_saved_index_gives_identical_scores() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b, idx) = (dir.path().join("a.npy"), dir.path().join("b.npy"), dir.path().join("t.index"));
+    let x = core_fixture("knn/gauss.x.npy");
+    let q = core_fixture("knn/gauss.q.npy");
+    let o = distal(&["knn", "--index-features", p(&x), "--query", p(&q), "--save-index", p(&idx), "--out", p(&a)]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = distal(&["knn", "--index", p(&idx), "--query", p(&q), "--out", p(&b)]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+}
+
+#[test]
+fn knn_bad_input_fails_cleanly_without_output() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = |n: &str| dir.path().join(n);
+    write(&path("t.npy"), &[0.0f32, 1.0, 2.0, 3.0, 4.0, 5.0], &[3, 2]);
+    write(&path("q.npy"), &[0.5f32, 0.5], &[1, 2]);
+    write(&path("q64.npy"), &[0.5f64, 0.5], &[1, 2]);
+    write(&path("q3.npy"), &[0.5f32, 0.5, 0.5], &[1, 3]);
+    write(&path("qnan.npy"), &[f32::NAN, 0.5], &[1, 2]);
+    write(&path("q1d.npy"), &[0.5f32, 0.5], &[2]);
+    write(&path("empty.npy"), &[] as &[f32], &[0, 2]);
+    std::fs::write(path("junk.npy"), b"not an npy file").unwrap();
+    let out = path("d.npy");
+    let cases: Vec<(Vec<&str>, &str)> = vec![
+        (vec!["--query", "q64.npy"], "dtype is <f8"),
+        (vec!["--query", "q3.npy"], "dimension mismatch"),
+        (vec!["--query", "qnan.npy"], "non-finite"),
+        (vec!["--query", "q1d.npy"], "expected 2-D"),
+        (vec!["--query", "empty.npy"], "empty"),
+        (vec!["--query", "junk.npy"], "not a valid .npy"),
+        (vec!["--query", "missing.npy"], "cannot open"),
+        (vec!["--query", "q.npy", "--k", "4"], "exceeds the 3 indexed rows"),
+    ];
+    for (extra, want) in cases {
+        let mut args = vec!["knn".to_string(), "--index-features".into(), p(&path("t.npy")).into()];
+        for (i, a) in extra.iter().enumerate() {
+            // File arguments live in the temporary directory.
+            if i == 1 && extra[0] == "--query" {
+                args.push(p(&path(a)).into());
+            } else {
+                args.push((*a).into());
+            }
+        }
+        args.extend(["--out".into(), p(&out).into()]);
+        let o = Command::new(env!("CARGO_BIN_EXE_distal")).args(&args).output().unwrap();
+        assert!(!o.status.success(), "{args:?} should fail");
+        assert!(stderr(&o).contains(want), "{args:?}: {}", stderr(&o));
+        assert!(!out.exists(), "{args:?} left an output file");
+    }
+    let leftovers: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().ends_with(".tmp"))
+        .collect();
+    assert!(leftovers.is_empty(), "temporary files left: {leftovers:?}");
+}
+
+#[test]
+fn auroc_bad_input_fails_cleanly() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = |n: &str| dir.path().join(n);
+    write(&path("s.npy"), &[0.1f64, 0.2, 0.3], &[3]);
+    write(&path("l.npy"), &[0i64, 1, 1], &[3]);
+    write(&path("l2.npy"), &[0i64, 1], &[2]);
+    write(&path("lbad.npy"), &[0i64, 2, 1], &[3]);
+    write(&path("lpos.npy"), &[1i64, 1, 1], &[3]);
+    write(&path("snan.npy"), &[0.1f64, f64::NAN, 0.3], &[3]);
+    let cases = [
+        ("s.npy", "l2.npy", "holds 2 labels"),
+        ("s.npy", "lbad.npy", "must be 0 or 1"),
+        ("s.npy", "lpos.npy", "no successes"),
+        ("snan.npy", "l.npy", "non-finite"),
+        ("s.npy", "missing.npy", "cannot open"),
+    ];
+    for (s, l, want) in cases {
+        let o = distal(&["auroc", "--scores", p(&path(s)), "--labels", p(&path(l))]);
+        assert!(!o.status.success(), "{s} {l} should fail");
+        assert!(stderr(&o).contains(want), "{s} {l}: {}", stderr(&o));
+    }
+}
+
+#[test]
+fn every_command_has_help_and_the_main_job_runs() {
+    for cmd in [vec!["--help"], vec!["knn", "--help"], vec!["auroc", "--help"], vec!["bench", "knn", "--help"], vec![
+        "experiment",
+        "--help",
+    ]] {
+        let o = distal(&cmd);
+        assert!(o.status.success(), "{cmd:?}: {}", stderr(&o));
+        assert!(String::from_utf8_lossy(&o.stdout).contains("Usage"), "{cmd:?}");
+    }
+    let o = distal(&["experiment"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+}
+
+#[test]
+fn bench_knn_small_run_is_exact() {
+    // Tiny sizes, no faiss: checks the harness and distal's exactness check.
+    let o = distal(&[
+        "bench", "knn", "--n", "3000", "--dim", "64", "--queries", "128", "--repeat", "1", "--no-faiss", "--verify",
+        "16",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let table = String::from_utf8_lossy(&o.stdout);
+    assert!(table.contains("| gaussian |") && table.contains("| embedding |"), "{table}");
+}
