@@ -26,7 +26,9 @@ impl EpisodeLayout {
         offsets.push(0);
         for (e, &len) in lengths.iter().enumerate() {
             if len == 0 {
-                return Err(invalid(format!("episode layout: episode {e} has no frames")));
+                return Err(invalid(format!(
+                    "episode layout: episode {e} has no frames"
+                )));
             }
             offsets.push(offsets[e] + len);
         }

@@ -14,8 +14,10 @@ pub struct Array<T> {
 }
 
 fn open(path: &Path) -> Result<npyz::NpyFile<BufReader<std::fs::File>>> {
-    let f = std::fs::File::open(path).with_context(|| format!("{}: cannot open", path.display()))?;
-    let npy = npyz::NpyFile::new(BufReader::new(f)).with_context(|| format!("{}: not a valid .npy file", path.display()))?;
+    let f =
+        std::fs::File::open(path).with_context(|| format!("{}: cannot open", path.display()))?;
+    let npy = npyz::NpyFile::new(BufReader::new(f))
+        .with_context(|| format!("{}: not a valid .npy file", path.display()))?;
     if npy.order() == Order::Fortran {
         bail!(
             "{}: the array is in Fortran order; save it with np.save(path, np.ascontiguousarray(a))",
@@ -25,10 +27,16 @@ fn open(path: &Path) -> Result<npyz::NpyFile<BufReader<std::fs::File>>> {
     Ok(npy)
 }
 
-fn type_of(path: &Path, npy: &npyz::NpyFile<BufReader<std::fs::File>>) -> Result<(TypeChar, u64, String)> {
+fn type_of(
+    path: &Path,
+    npy: &npyz::NpyFile<BufReader<std::fs::File>>,
+) -> Result<(TypeChar, u64, String)> {
     match npy.dtype() {
         DType::Plain(ts) => Ok((ts.type_char(), ts.size_field(), ts.to_string())),
-        other => bail!("{}: dtype {other:?} is a structured dtype; a plain numeric array is needed", path.display()),
+        other => bail!(
+            "{}: dtype {other:?} is a structured dtype; a plain numeric array is needed",
+            path.display()
+        ),
     }
 }
 
@@ -36,7 +44,10 @@ fn shape(npy: &npyz::NpyFile<BufReader<std::fs::File>>) -> Vec<usize> {
     npy.shape().iter().map(|&s| s as usize).collect()
 }
 
-fn read_all<T: npyz::Deserialize>(path: &Path, npy: npyz::NpyFile<BufReader<std::fs::File>>) -> Result<Vec<T>> {
+fn read_all<T: npyz::Deserialize>(
+    path: &Path,
+    npy: npyz::NpyFile<BufReader<std::fs::File>>,
+) -> Result<Vec<T>> {
     npy.into_vec::<T>()
         .with_context(|| format!("{}: truncated or unreadable data", path.display()))
 }
@@ -47,10 +58,16 @@ pub fn read_f32_matrix(path: &Path, what: &str) -> Result<Array<f32>> {
     let (tc, size, descr) = type_of(path, &npy)?;
     let shape = shape(&npy);
     if tc != TypeChar::Float || size != 4 {
-        bail!("{} ({what}): dtype is {descr}, expected float32 (<f4); convert with a.astype(np.float32)", path.display());
+        bail!(
+            "{} ({what}): dtype is {descr}, expected float32 (<f4); convert with a.astype(np.float32)",
+            path.display()
+        );
     }
     if shape.len() != 2 {
-        bail!("{} ({what}): shape is {shape:?}, expected 2-D (rows, dim)", path.display());
+        bail!(
+            "{} ({what}): shape is {shape:?}, expected 2-D (rows, dim)",
+            path.display()
+        );
     }
     if shape[0] == 0 || shape[1] == 0 {
         bail!("{} ({what}): empty (shape {shape:?})", path.display());
@@ -72,7 +89,10 @@ fn check_vector(path: &Path, what: &str, shape: &[usize]) -> Result<usize> {
     let n = match shape {
         [n] => *n,
         [n, 1] => *n,
-        _ => bail!("{} ({what}): shape is {shape:?}, expected 1-D (n,)", path.display()),
+        _ => bail!(
+            "{} ({what}): shape is {shape:?}, expected 1-D (n,)",
+            path.display()
+        ),
     };
     if n == 0 {
         bail!("{} ({what}): empty", path.display());
@@ -87,12 +107,22 @@ pub fn read_f64_vector(path: &Path, what: &str) -> Result<Vec<f64>> {
     let shape = shape(&npy);
     check_vector(path, what, &shape)?;
     let data: Vec<f64> = match (tc, size) {
-        (TypeChar::Float, 4) => read_all::<f32>(path, npy)?.into_iter().map(f64::from).collect(),
+        (TypeChar::Float, 4) => read_all::<f32>(path, npy)?
+            .into_iter()
+            .map(f64::from)
+            .collect(),
         (TypeChar::Float, 8) => read_all::<f64>(path, npy)?,
-        _ => bail!("{} ({what}): dtype is {descr}, expected float32 or float64", path.display()),
+        _ => bail!(
+            "{} ({what}): dtype is {descr}, expected float32 or float64",
+            path.display()
+        ),
     };
     if let Some(i) = data.iter().position(|v| !v.is_finite()) {
-        bail!("{} ({what}): non-finite value ({}) at position {i}", path.display(), data[i]);
+        bail!(
+            "{} ({what}): non-finite value ({}) at position {i}",
+            path.display(),
+            data[i]
+        );
     }
     Ok(data)
 }
@@ -104,15 +134,39 @@ pub fn read_i64_vector(path: &Path, what: &str) -> Result<Vec<i64>> {
     let shape = shape(&npy);
     check_vector(path, what, &shape)?;
     Ok(match (tc, size) {
-        (TypeChar::Bool, 1) => read_all::<bool>(path, npy)?.into_iter().map(i64::from).collect(),
-        (TypeChar::Int, 1) => read_all::<i8>(path, npy)?.into_iter().map(i64::from).collect(),
-        (TypeChar::Int, 2) => read_all::<i16>(path, npy)?.into_iter().map(i64::from).collect(),
-        (TypeChar::Int, 4) => read_all::<i32>(path, npy)?.into_iter().map(i64::from).collect(),
+        (TypeChar::Bool, 1) => read_all::<bool>(path, npy)?
+            .into_iter()
+            .map(i64::from)
+            .collect(),
+        (TypeChar::Int, 1) => read_all::<i8>(path, npy)?
+            .into_iter()
+            .map(i64::from)
+            .collect(),
+        (TypeChar::Int, 2) => read_all::<i16>(path, npy)?
+            .into_iter()
+            .map(i64::from)
+            .collect(),
+        (TypeChar::Int, 4) => read_all::<i32>(path, npy)?
+            .into_iter()
+            .map(i64::from)
+            .collect(),
         (TypeChar::Int, 8) => read_all::<i64>(path, npy)?,
-        (TypeChar::Uint, 1) => read_all::<u8>(path, npy)?.into_iter().map(i64::from).collect(),
-        (TypeChar::Uint, 2) => read_all::<u16>(path, npy)?.into_iter().map(i64::from).collect(),
-        (TypeChar::Uint, 4) => read_all::<u32>(path, npy)?.into_iter().map(i64::from).collect(),
-        _ => bail!("{} ({what}): dtype is {descr}, expected an integer or bool array", path.display()),
+        (TypeChar::Uint, 1) => read_all::<u8>(path, npy)?
+            .into_iter()
+            .map(i64::from)
+            .collect(),
+        (TypeChar::Uint, 2) => read_all::<u16>(path, npy)?
+            .into_iter()
+            .map(i64::from)
+            .collect(),
+        (TypeChar::Uint, 4) => read_all::<u32>(path, npy)?
+            .into_iter()
+            .map(i64::from)
+            .collect(),
+        _ => bail!(
+            "{} ({what}): dtype is {descr}, expected an integer or bool array",
+            path.display()
+        ),
     })
 }
 
@@ -124,7 +178,10 @@ pub fn read_binary_labels(path: &Path, what: &str) -> Result<Vec<bool>> {
         .map(|(i, &x)| match x {
             0 => Ok(false),
             1 => Ok(true),
-            _ => bail!("{} ({what}): values must be 0 or 1, found {x} at position {i}", path.display()),
+            _ => bail!(
+                "{} ({what}): values must be 0 or 1, found {x} at position {i}",
+                path.display()
+            ),
         })
         .collect()
 }
@@ -149,7 +206,11 @@ impl Pending {
             _ => PathBuf::from("."),
         };
         if !dir.is_dir() {
-            bail!("{}: the directory {} does not exist", dest.display(), dir.display());
+            bail!(
+                "{}: the directory {} does not exist",
+                dest.display(),
+                dir.display()
+            );
         }
         Ok(Self {
             tmp: dir.join(format!(".{name}.{}.tmp", std::process::id())),
@@ -160,7 +221,8 @@ impl Pending {
 
     /// Renames the temporary file into place.
     pub fn commit(mut self) -> Result<()> {
-        std::fs::rename(&self.tmp, &self.dest).with_context(|| format!("{}: cannot write", self.dest.display()))?;
+        std::fs::rename(&self.tmp, &self.dest)
+            .with_context(|| format!("{}: cannot write", self.dest.display()))?;
         self.committed = true;
         Ok(())
     }
@@ -176,9 +238,14 @@ impl Drop for Pending {
 
 /// Writes an array to a temporary file beside `dest`; call
 /// [`Pending::commit`] once every output of the command is written.
-pub fn write_pending<T: npyz::AutoSerialize>(dest: &Path, data: &[T], shape: &[usize]) -> Result<Pending> {
+pub fn write_pending<T: npyz::AutoSerialize>(
+    dest: &Path,
+    data: &[T],
+    shape: &[usize],
+) -> Result<Pending> {
     let pending = Pending::new(dest)?;
-    let file = std::fs::File::create(&pending.tmp).with_context(|| format!("{}: cannot create", pending.tmp.display()))?;
+    let file = std::fs::File::create(&pending.tmp)
+        .with_context(|| format!("{}: cannot create", pending.tmp.display()))?;
     let shape: Vec<u64> = shape.iter().map(|&s| s as u64).collect();
     let mut w = npyz::WriteOptions::new()
         .default_dtype()
@@ -186,8 +253,10 @@ pub fn write_pending<T: npyz::AutoSerialize>(dest: &Path, data: &[T], shape: &[u
         .writer(std::io::BufWriter::new(file))
         .begin_nd()
         .with_context(|| format!("{}: cannot write", dest.display()))?;
-    w.extend(data.iter()).with_context(|| format!("{}: cannot write", dest.display()))?;
-    w.finish().with_context(|| format!("{}: cannot write", dest.display()))?;
+    w.extend(data.iter())
+        .with_context(|| format!("{}: cannot write", dest.display()))?;
+    w.finish()
+        .with_context(|| format!("{}: cannot write", dest.display()))?;
     Ok(pending)
 }
 

@@ -14,7 +14,9 @@ fn distal(args: &[&str]) -> Output {
 }
 
 fn core_fixture(rel: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../distal-core/tests/fixtures").join(rel)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../distal-core/tests/fixtures")
+        .join(rel)
 }
 
 fn p(path: &Path) -> &str {
@@ -48,8 +50,10 @@ fn json(o: &Output) -> serde_json::Value {
 }
 
 fn fixture_auroc(name: &str, key: &str) -> f64 {
-    let all: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(core_fixture("detectors/auroc.json")).unwrap()).unwrap();
+    let all: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(core_fixture("detectors/auroc.json")).unwrap(),
+    )
+    .unwrap();
     all.as_array()
         .unwrap()
         .iter()
@@ -65,10 +69,19 @@ fn auroc_equals_sklearn() {
     let l = core_fixture("detectors/auroc_many_ties_int.labels.npy");
     let out = json(&distal(&["auroc", "--scores", p(&s), "--labels", p(&l)]));
     let want = fixture_auroc("many_ties_int", "auroc");
-    assert!((out["auroc"].as_f64().unwrap() - want).abs() < 1e-12, "{out}");
+    assert!(
+        (out["auroc"].as_f64().unwrap() - want).abs() < 1e-12,
+        "{out}"
+    );
     let ci = out["ci95"].as_array().unwrap();
-    assert!(ci[0].as_f64().unwrap() <= want && want <= ci[1].as_f64().unwrap(), "{out}");
-    assert_eq!(out["n_pos"].as_u64().unwrap() + out["n_neg"].as_u64().unwrap(), 300);
+    assert!(
+        ci[0].as_f64().unwrap() <= want && want <= ci[1].as_f64().unwrap(),
+        "{out}"
+    );
+    assert_eq!(
+        out["n_pos"].as_u64().unwrap() + out["n_neg"].as_u64().unwrap(),
+        300
+    );
 }
 
 #[test]
@@ -80,11 +93,22 @@ fn auroc_per_trajectory_and_per_timestep() {
         (vec!["--aggregate", "max"], "per_trajectory_max"),
         (vec!["--level", "timestep"], "per_timestep"),
     ] {
-        let mut args = vec!["auroc", "--scores", p(&s), "--labels", p(&l), "--groups", p(&g)];
+        let mut args = vec![
+            "auroc",
+            "--scores",
+            p(&s),
+            "--labels",
+            p(&l),
+            "--groups",
+            p(&g),
+        ];
         args.extend(extra);
         let out = json(&distal(&args));
         let want = fixture_auroc("episodes_continuous", key);
-        assert!((out["auroc"].as_f64().unwrap() - want).abs() < 1e-12, "{key}: {out}");
+        assert!(
+            (out["auroc"].as_f64().unwrap() - want).abs() < 1e-12,
+            "{key}: {out}"
+        );
     }
 }
 
@@ -114,7 +138,11 @@ fn knn_matches_numpy_and_writes_both_outputs() {
     let want_i: Vec<i64> = read(&core_fixture("knn/offset.exact_i.npy"));
     assert_eq!(i, want_i);
     for (row, got) in d.iter().enumerate() {
-        let want = want_d2[row * 10..(row + 1) * 10].iter().map(|v| v.sqrt()).sum::<f64>() / 10.0;
+        let want = want_d2[row * 10..(row + 1) * 10]
+            .iter()
+            .map(|v| v.sqrt())
+            .sum::<f64>()
+            / 10.0;
         let rel = (f64::from(*got) - want).abs() / want;
         assert!(rel < 1e-6, "query {row}: {got} vs {want} (float32 output)");
     }
@@ -123,10 +151,24 @@ fn knn_matches_numpy_and_writes_both_outputs() {
 #[test]
 fn knn_saved_index_gives_identical_scores() {
     let dir = tempfile::tempdir().unwrap();
-    let (a, b, idx) = (dir.path().join("a.npy"), dir.path().join("b.npy"), dir.path().join("t.index"));
+    let (a, b, idx) = (
+        dir.path().join("a.npy"),
+        dir.path().join("b.npy"),
+        dir.path().join("t.index"),
+    );
     let x = core_fixture("knn/gauss.x.npy");
     let q = core_fixture("knn/gauss.q.npy");
-    let o = distal(&["knn", "--index-features", p(&x), "--query", p(&q), "--save-index", p(&idx), "--out", p(&a)]);
+    let o = distal(&[
+        "knn",
+        "--index-features",
+        p(&x),
+        "--query",
+        p(&q),
+        "--save-index",
+        p(&idx),
+        "--out",
+        p(&a),
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let o = distal(&["knn", "--index", p(&idx), "--query", p(&q), "--out", p(&b)]);
     assert!(o.status.success(), "{}", stderr(&o));
@@ -154,10 +196,17 @@ fn knn_bad_input_fails_cleanly_without_output() {
         (vec!["--query", "empty.npy"], "empty"),
         (vec!["--query", "junk.npy"], "not a valid .npy"),
         (vec!["--query", "missing.npy"], "cannot open"),
-        (vec!["--query", "q.npy", "--k", "4"], "exceeds the 3 indexed rows"),
+        (
+            vec!["--query", "q.npy", "--k", "4"],
+            "exceeds the 3 indexed rows",
+        ),
     ];
     for (extra, want) in cases {
-        let mut args = vec!["knn".to_string(), "--index-features".into(), p(&path("t.npy")).into()];
+        let mut args = vec![
+            "knn".to_string(),
+            "--index-features".into(),
+            p(&path("t.npy")).into(),
+        ];
         for (i, a) in extra.iter().enumerate() {
             // File arguments live in the temporary directory.
             if i == 1 && extra[0] == "--query" {
@@ -167,7 +216,10 @@ fn knn_bad_input_fails_cleanly_without_output() {
             }
         }
         args.extend(["--out".into(), p(&out).into()]);
-        let o = Command::new(env!("CARGO_BIN_EXE_distal")).args(&args).output().unwrap();
+        let o = Command::new(env!("CARGO_BIN_EXE_distal"))
+            .args(&args)
+            .output()
+            .unwrap();
         assert!(!o.status.success(), "{args:?} should fail");
         assert!(stderr(&o).contains(want), "{args:?}: {}", stderr(&o));
         assert!(!out.exists(), "{args:?} left an output file");
@@ -206,13 +258,19 @@ fn auroc_bad_input_fails_cleanly() {
 
 #[test]
 fn every_command_has_help_and_the_main_job_runs() {
-    for cmd in [vec!["--help"], vec!["knn", "--help"], vec!["auroc", "--help"], vec!["bench", "knn", "--help"], vec![
-        "experiment",
-        "--help",
-    ]] {
+    for cmd in [
+        vec!["--help"],
+        vec!["knn", "--help"],
+        vec!["auroc", "--help"],
+        vec!["bench", "knn", "--help"],
+        vec!["experiment", "--help"],
+    ] {
         let o = distal(&cmd);
         assert!(o.status.success(), "{cmd:?}: {}", stderr(&o));
-        assert!(String::from_utf8_lossy(&o.stdout).contains("Usage"), "{cmd:?}");
+        assert!(
+            String::from_utf8_lossy(&o.stdout).contains("Usage"),
+            "{cmd:?}"
+        );
     }
     let o = distal(&["experiment"]);
     assert!(o.status.success(), "{}", stderr(&o));
@@ -222,10 +280,24 @@ fn every_command_has_help_and_the_main_job_runs() {
 fn bench_knn_small_run_is_exact() {
     // Tiny sizes, no faiss: checks the harness and distal's exactness check.
     let o = distal(&[
-        "bench", "knn", "--n", "3000", "--dim", "64", "--queries", "128", "--repeat", "1", "--no-faiss", "--verify",
+        "bench",
+        "knn",
+        "--n",
+        "3000",
+        "--dim",
+        "64",
+        "--queries",
+        "128",
+        "--repeat",
+        "1",
+        "--no-faiss",
+        "--verify",
         "16",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let table = String::from_utf8_lossy(&o.stdout);
-    assert!(table.contains("| gaussian |") && table.contains("| embedding |"), "{table}");
+    assert!(
+        table.contains("| gaussian |") && table.contains("| embedding |"),
+        "{table}"
+    );
 }

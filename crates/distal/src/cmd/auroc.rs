@@ -69,7 +69,12 @@ pub fn run(args: &AurocArgs) -> Result<()> {
         let Some(p) = path else { return Ok(None) };
         let v = npy::read_i64_vector(p, what)?;
         if v.len() != scores.len() {
-            bail!("{} holds {} {what} for {} scores", p.display(), v.len(), scores.len());
+            bail!(
+                "{} holds {} {what} for {} scores",
+                p.display(),
+                v.len(),
+                scores.len()
+            );
         }
         Ok(Some(v))
     };

@@ -141,7 +141,13 @@ fn knn(a: &BenchKnnArgs) -> Result<()> {
         let x = npy::read_f32_matrix(t, "the index embeddings")?;
         let qa = npy::read_f32_matrix(q, "the queries")?;
         if x.shape[1] != qa.shape[1] {
-            bail!("dimension mismatch: {} has {}, {} has {}", t.display(), x.shape[1], q.display(), qa.shape[1]);
+            bail!(
+                "dimension mismatch: {} has {}, {} has {}",
+                t.display(),
+                x.shape[1],
+                q.display(),
+                qa.shape[1]
+            );
         }
         runs.push(pool.install(|| knn_one(a, "file", &x.data, &qa.data, x.shape[1]))?);
     } else {
@@ -185,7 +191,10 @@ fn knn(a: &BenchKnnArgs) -> Result<()> {
     }
     for r in &runs {
         if !r.verified_exact {
-            bail!("distal's answer differs from the float64 brute force on {} data", r.data);
+            bail!(
+                "distal's answer differs from the float64 brute force on {} data",
+                r.data
+            );
         }
     }
     if let Some(p) = &a.json {
@@ -210,7 +219,9 @@ fn knn_one(a: &BenchKnnArgs, data: &str, x: &[f32], q: &[f32], d: usize) -> Resu
     let pb = progress::bar((a.repeat * m) as u64, &format!("distal {data}"));
     for rep in 0..a.repeat {
         let t0 = Instant::now();
-        let res = index.search_with_progress(q, m, k, None, &|done| pb.set_position((rep * m + done) as u64))?;
+        let res = index.search_with_progress(q, m, k, None, &|done| {
+            pb.set_position((rep * m + done) as u64)
+        })?;
         best = best.min(t0.elapsed().as_secs_f64());
         nn = Some(res);
     }
@@ -253,7 +264,16 @@ fn knn_one(a: &BenchKnnArgs, data: &str, x: &[f32], q: &[f32], d: usize) -> Resu
 }
 
 #[allow(clippy::too_many_arguments)]
-fn run_faiss(a: &BenchKnnArgs, x: &[f32], q: &[f32], n: usize, m: usize, d: usize, ours: &[i64], our_s: f64) -> Result<FaissRun> {
+fn run_faiss(
+    a: &BenchKnnArgs,
+    x: &[f32],
+    q: &[f32],
+    n: usize,
+    m: usize,
+    d: usize,
+    ours: &[i64],
+    our_s: f64,
+) -> Result<FaissRun> {
     let k = a.k;
     let dir = tempfile::tempdir().context("cannot create a temporary directory")?;
     npy::write_pending(&dir.path().join("x.npy"), x, &[n, d])?.commit()?;
@@ -264,10 +284,22 @@ fn run_faiss(a: &BenchKnnArgs, x: &[f32], q: &[f32], n: usize, m: usize, d: usiz
     let out = std::process::Command::new(&a.python)
         .arg(&script)
         .args(["--dir", &dir.path().to_string_lossy()])
-        .args(["--k", &k.to_string(), "--threads", &a.threads.to_string(), "--repeat", &a.repeat.to_string()])
+        .args([
+            "--k",
+            &k.to_string(),
+            "--threads",
+            &a.threads.to_string(),
+            "--repeat",
+            &a.repeat.to_string(),
+        ])
         .env("OMP_NUM_THREADS", a.threads.to_string())
         .output()
-        .with_context(|| format!("cannot run `{}` (set --python or DISTAL_PYTHON, or pass --no-faiss)", a.python))?;
+        .with_context(|| {
+            format!(
+                "cannot run `{}` (set --python or DISTAL_PYTHON, or pass --no-faiss)",
+                a.python
+            )
+        })?;
     sp.finish_and_clear();
     if !out.status.success() {
         bail!(
@@ -281,7 +313,8 @@ fn run_faiss(a: &BenchKnnArgs, x: &[f32], q: &[f32], n: usize, m: usize, d: usiz
         faiss_version: String,
         search_s: Vec<f64>,
     }
-    let rep: Report = serde_json::from_slice(&out.stdout).context("unreadable output of the faiss anchor")?;
+    let rep: Report =
+        serde_json::from_slice(&out.stdout).context("unreadable output of the faiss anchor")?;
     let fi = npy::read_i64_vector_2d(&dir.path().join("faiss_i.npy"))?;
     let best = rep.search_s.iter().copied().fold(f64::INFINITY, f64::min);
     let (mut lists, mut sets, mut differ_exact) = (0, 0, 0);
@@ -340,9 +373,9 @@ pub fn generate(kind: BenchData, n: usize, m: usize, d: usize, seed: u64) -> (Ve
                 .collect();
             let emit = |rng: &mut ChaCha8Rng, count: usize, drift: bool| -> Vec<f32> {
                 let mut out = Vec::with_capacity(count * d);
-                let mut z = vec![0f32; LATENT];
-                let mut v = vec![0f32; LATENT];
-                let mut dir = vec![0f32; LATENT];
+                let mut z = [0f32; LATENT];
+                let mut v = [0f32; LATENT];
+                let mut dir = [0f32; LATENT];
                 let mut ood = false;
                 for i in 0..count {
                     let t = i % EPISODE;

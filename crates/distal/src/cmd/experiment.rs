@@ -13,9 +13,18 @@ pub struct ExperimentArgs {}
 
 /// The stages and whether this build has them yet.
 const STAGES: &[(&str, bool)] = &[
-    ("kNN distance score (eq. 1), rewards, returns, bins, advantages, AUROC, Mahalanobis", true),
-    ("embedded tabletop benchmark and scripted demonstrations (issue #3)", false),
-    ("encoder, flow policy with advantage conditioning and CFG, value net, VAE (issue #4)", false),
+    (
+        "kNN distance score (eq. 1), rewards, returns, bins, advantages, AUROC, Mahalanobis",
+        true,
+    ),
+    (
+        "embedded tabletop benchmark and scripted demonstrations (issue #3)",
+        false,
+    ),
+    (
+        "encoder, flow policy with advantage conditioning and CFG, value net, VAE (issue #4)",
+        false,
+    ),
     ("end-to-end orchestration and report (issue #5)", false),
 ];
 

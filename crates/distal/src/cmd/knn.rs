@@ -24,7 +24,12 @@ use crate::{npy, progress};
     distal knn --index train.index --query deploy.npy --out dist.npy")]
 pub struct KnnArgs {
     /// (N, d) float32 .npy of the indexed (training) embeddings.
-    #[arg(long, value_name = "T.npy", required_unless_present = "index", conflicts_with = "index")]
+    #[arg(
+        long,
+        value_name = "T.npy",
+        required_unless_present = "index",
+        conflicts_with = "index"
+    )]
     pub index_features: Option<PathBuf>,
     /// A saved index (from --save-index) to use instead of --index-features.
     #[arg(long, value_name = "FILE")]
@@ -83,7 +88,12 @@ pub fn run(args: &KnnArgs) -> Result<()> {
         Some(p) => {
             let g = npy::read_i64_vector(p, "the query groups")?;
             if g.len() != m {
-                bail!("{}: {} query groups for {m} queries in {}", p.display(), g.len(), args.query.display());
+                bail!(
+                    "{}: {} query groups for {m} queries in {}",
+                    p.display(),
+                    g.len(),
+                    args.query.display()
+                );
             }
             Some(g)
         }
@@ -98,7 +108,11 @@ pub fn run(args: &KnnArgs) -> Result<()> {
                     "{}: the index was built with metric {:?}{}; rebuild it to use --metric {}{}",
                     path.display(),
                     index.meta().metric,
-                    if index.meta().normalized { " on normalised features" } else { "" },
+                    if index.meta().normalized {
+                        " on normalised features"
+                    } else {
+                        ""
+                    },
                     args.metric,
                     if args.normalize { " --normalize" } else { "" }
                 );
@@ -119,7 +133,12 @@ pub fn run(args: &KnnArgs) -> Result<()> {
                 Some(p) => {
                     let g = npy::read_i64_vector(p, "the index groups")?;
                     if g.len() != n {
-                        bail!("{}: {} index groups for {n} rows in {}", p.display(), g.len(), path.display());
+                        bail!(
+                            "{}: {} index groups for {n} rows in {}",
+                            p.display(),
+                            g.len(),
+                            path.display()
+                        );
                     }
                     Some(g)
                 }
@@ -135,7 +154,11 @@ pub fn run(args: &KnnArgs) -> Result<()> {
                 normalize: args.normalize,
                 max_frames: args.max_frames,
                 seed: args.seed,
-                pruning: if args.no_pruning { Pruning::Off } else { Pruning::Auto },
+                pruning: if args.no_pruning {
+                    Pruning::Off
+                } else {
+                    Pruning::Auto
+                },
             };
             let sp = progress::spinner("building index");
             let index = KnnIndex::build(&t.data, n, d, groups.as_deref(), &opts)
@@ -146,7 +169,11 @@ pub fn run(args: &KnnArgs) -> Result<()> {
         (None, None) => bail!("give --index-features T.npy or --index FILE"),
     };
     if index.dim() != qd {
-        bail!("dimension mismatch: the index has dimension {}, {} has {qd}", index.dim(), args.query.display());
+        bail!(
+            "dimension mismatch: the index has dimension {}, {} has {qd}",
+            index.dim(),
+            args.query.display()
+        );
     }
     if args.k > index.len() {
         bail!("--k {} exceeds the {} indexed rows", args.k, index.len());
@@ -154,7 +181,9 @@ pub fn run(args: &KnnArgs) -> Result<()> {
 
     let pb = progress::bar(m as u64, "kNN queries");
     let nn = index
-        .search_with_progress(&query.data, m, args.k, query_groups.as_deref(), &|done| pb.set_position(done as u64))
+        .search_with_progress(&query.data, m, args.k, query_groups.as_deref(), &|done| {
+            pb.set_position(done as u64)
+        })
         .with_context(|| format!("scoring {}", args.query.display()))?;
     pb.finish_and_clear();
 
