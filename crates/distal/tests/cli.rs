@@ -297,7 +297,7 @@ fn bench_knn_small_run_is_exact() {
     assert!(o.status.success(), "{}", stderr(&o));
     let table = String::from_utf8_lossy(&o.stdout);
     assert!(
-        table.contains("| gaussian |") && table.contains("| embedding |"),
+        table.contains("| gaussian |") && table.contains("| embedding σ=0.3 |"),
         "{table}"
     );
 }

@@ -100,7 +100,7 @@ impl std::str::FromStr for Reduce {
 #[serde(rename_all = "lowercase")]
 pub enum Pruning {
     /// Build it for large, high-dimensional indexes (d ≥ 256, N ≥ 8192), with
-    /// 64 directions.
+    /// 64 directions, and keep it if they capture ≥ 30% of the variance.
     #[default]
     Auto,
     /// Never: every query runs the full-dimensional GEMM path.
@@ -347,17 +347,24 @@ impl KnnIndex {
         };
         let groups = groups.map(|g| keep.iter().map(|&i| g[i]).collect());
         let source_rows = keep.iter().map(|&i| i as i64).collect();
-        Self::assemble(meta, Rows::Owned(rows), source_rows, groups, None)
+        let basis = BasisSource::Fit {
+            min_explained: if opts.pruning == Pruning::Auto {
+                AUTO_MIN_EXPLAINED
+            } else {
+                0.0
+            },
+        };
+        Self::assemble(meta, Rows::Owned(rows), source_rows, groups, basis)
     }
 
     /// Finishes an index from its stored parts: centring, norms, and the PCA
-    /// projection (fitted unless `stored_basis` is given).
+    /// projection.
     fn assemble(
         mut meta: IndexMeta,
         rows: Rows,
         source_rows: Vec<i64>,
         groups: Option<Vec<i64>>,
-        stored_basis: Option<Vec<f64>>,
+        basis: BasisSource,
     ) -> Result<Self> {
         let (n, d) = (meta.count, meta.dim);
         let x = rows.as_slice();
@@ -366,16 +373,23 @@ impl KnnIndex {
         let mut c_norm2 = vec![0f32; n];
         let mut c_scale = vec![0f32; n];
         center_rows(x, &mean, d, &mut centered, &mut c_norm2, &mut c_scale);
-        let pca = if meta.pca_dim > 0 {
-            let r = meta.pca_dim;
-            let basis = match stored_basis {
-                Some(b) => b,
-                None => {
-                    let (b, explained) = pca::fit_basis(&centered, n, d, r, meta.seed)?;
-                    meta.pca_explained = Some(explained);
-                    b
+        let basis = match (meta.pca_dim, basis) {
+            (0, _) => None,
+            (_, BasisSource::Stored(b)) => Some(b),
+            (r, BasisSource::Fit { min_explained }) => {
+                let (b, explained) = pca::fit_basis(&centered, n, d, r, meta.seed)?;
+                meta.pca_explained = Some(explained);
+                if explained < min_explained {
+                    // Unstructured data: the bound would prune nothing.
+                    meta.pca_dim = 0;
+                    None
+                } else {
+                    Some(b)
                 }
-            };
+            }
+        };
+        let pca = if let Some(basis) = basis {
+            let r = meta.pca_dim;
             let (proj, proj_norm2, resid) = pca::project(x, &mean, n, d, &basis, r);
             Some(Pca {
                 r,
@@ -680,6 +694,19 @@ impl KnnIndex {
         store::load(path)
     }
 }
+
+/// Where [`KnnIndex::assemble`] gets its pruning basis.
+enum BasisSource {
+    /// Read from an index file.
+    Stored(Vec<f64>),
+    /// Fitted now; dropped if it captures less than this variance share.
+    Fit { min_explained: f64 },
+}
+
+/// [`Pruning::Auto`] keeps the PCA bound only if its directions capture at
+/// least this share of the variance. Isotropic data (where 64 of 1152
+/// directions capture ~6%) is pruned by nothing and skips the cost.
+const AUTO_MIN_EXPLAINED: f64 = 0.3;
 
 /// Decides whether the PCA bound is paying off, across the blocks of one
 /// search. Results are exact either way; this only avoids wasted work on

@@ -232,6 +232,10 @@ pub(super) fn load(path: &Path) -> Result<KnnIndex> {
             len: n * d,
         }),
     };
+    let basis = match basis {
+        Some(b) => super::BasisSource::Stored(b),
+        None => super::BasisSource::Fit { min_explained: 0.0 },
+    };
     KnnIndex::assemble(meta, rows, source_rows, groups, basis)
 }
 

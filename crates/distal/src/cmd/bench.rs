@@ -74,6 +74,10 @@ pub struct BenchKnnArgs {
     /// Seed of the generated data.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Per-dimension noise of the embedding-like data (its top-64 PCA
+    /// variance share is reported; compare it with your embeddings').
+    #[arg(long, default_value_t = 0.3)]
+    pub noise: f32,
     /// Timed searches per side; the fastest counts.
     #[arg(long, default_value_t = 3)]
     pub repeat: usize,
@@ -102,6 +106,8 @@ struct KnnRun {
     distal_build_s: f64,
     distal_search_s: f64,
     distal_qps: f64,
+    pca_dim: usize,
+    pca_explained: Option<f64>,
     pruned_queries: usize,
     full_queries: usize,
     rescored_per_query: f64,
@@ -153,19 +159,19 @@ fn knn(a: &BenchKnnArgs) -> Result<()> {
     } else {
         for &kind in &a.data {
             let sp = progress::spinner("generating data");
-            let (x, q) = generate(kind, a.n, a.queries, a.dim, a.seed);
+            let (x, q) = generate(kind, a.n, a.queries, a.dim, a.noise, a.seed);
             sp.finish_and_clear();
             let name = match kind {
-                BenchData::Gaussian => "gaussian",
-                BenchData::Embedding => "embedding",
+                BenchData::Gaussian => "gaussian".to_string(),
+                BenchData::Embedding => format!("embedding σ={}", a.noise),
             };
-            runs.push(pool.install(|| knn_one(a, name, &x, &q, a.dim))?);
+            runs.push(pool.install(|| knn_one(a, &name, &x, &q, a.dim))?);
         }
     }
     println!(
-        "| data | N | d | M | k | threads | distal q/s | faiss q/s | ratio | identical top-k | pruned | build s |"
+        "| data | N | d | M | k | threads | distal q/s | faiss q/s | ratio | identical top-k | PCA-64 var. | pruned | build s |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     for r in &runs {
         let (fq, ratio, same) = match &r.faiss {
             Some(f) => (
@@ -176,7 +182,7 @@ fn knn(a: &BenchKnnArgs) -> Result<()> {
             None => ("-".into(), "-".into(), "-".into()),
         };
         println!(
-            "| {} | {} | {} | {} | {} | {} | {:.0} | {fq} | {ratio} | {same} | {}/{} | {:.2} |",
+            "| {} | {} | {} | {} | {} | {} | {:.0} | {fq} | {ratio} | {same} | {} | {}/{} | {:.2} |",
             r.data,
             r.n,
             r.dim,
@@ -184,6 +190,8 @@ fn knn(a: &BenchKnnArgs) -> Result<()> {
             r.k,
             r.threads,
             r.distal_qps,
+            r.pca_explained
+                .map_or("-".to_string(), |e| format!("{:.0}%", 100.0 * e)),
             r.pruned_queries,
             r.queries,
             r.distal_build_s
@@ -254,6 +262,8 @@ fn knn_one(a: &BenchKnnArgs, data: &str, x: &[f32], q: &[f32], d: usize) -> Resu
         distal_build_s: build_s,
         distal_search_s: best,
         distal_qps: m as f64 / best,
+        pca_dim: index.meta().pca_dim,
+        pca_explained: index.meta().pca_explained,
         pruned_queries: nn.stats.pruned_queries,
         full_queries: nn.stats.full_queries,
         rescored_per_query: nn.stats.rescored as f64 / m as f64,
@@ -350,7 +360,14 @@ fn run_faiss(
 }
 
 /// Deterministic benchmark data: `(x (n, d), q (m, d))`.
-pub fn generate(kind: BenchData, n: usize, m: usize, d: usize, seed: u64) -> (Vec<f32>, Vec<f32>) {
+pub fn generate(
+    kind: BenchData,
+    n: usize,
+    m: usize,
+    d: usize,
+    noise: f32,
+    seed: u64,
+) -> (Vec<f32>, Vec<f32>) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     match kind {
         BenchData::Gaussian => {
@@ -395,7 +412,7 @@ pub fn generate(kind: BenchData, n: usize, m: usize, d: usize, seed: u64) -> (Ve
                     for c in 0..d {
                         let row = &a[c * LATENT..(c + 1) * LATENT];
                         let s: f32 = row.iter().zip(&z).map(|(p, q)| p * q).sum();
-                        out.push(offset[c] + s + 0.1 * normal(rng));
+                        out.push(offset[c] + s + noise * normal(rng));
                     }
                 }
                 out
