@@ -610,7 +610,10 @@ impl KnnIndex {
                 kernel::pca_bound_coeff(p.r),
                 Some((&q_resid, &p.resid)),
             );
-            let limit = (n / 32).max(4 * k);
+            // Rescoring a survivor gathers a whole row (~0.5 µs at d = 1152) where
+            // the full GEMM spends ~2d/37 GFLOP/s ≈ 60 ns per row: past ~N/8
+            // survivors the full path is cheaper.
+            let limit = (n / 10).max(4 * k);
             hard.clear();
             for i in 0..mb {
                 match kernel::refine(

@@ -204,6 +204,7 @@ pub fn run(args: &KnnArgs) -> Result<()> {
         indexed = index.len(),
         pruned = nn.stats.pruned_queries,
         full = nn.stats.full_queries,
+        pca_explained = ?index.meta().pca_explained,
         "kNN scores written to {}",
         args.out.display()
     );
