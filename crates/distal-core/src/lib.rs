@@ -16,6 +16,7 @@
 //! | [`mahalanobis`] | the Mahalanobis detector: per-task means, tied Ledoit-Wolf covariance |
 
 pub mod advantage;
+pub mod atomic;
 pub mod auroc;
 pub mod bins;
 pub mod episodes;

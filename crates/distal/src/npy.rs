@@ -2,7 +2,9 @@
 //! name the file and what is wrong, and atomic writes.
 
 use std::io::BufReader;
-use std::path::{Path, PathBuf};
+use std::path::Path;
+
+use distal_core::atomic::PendingFile;
 
 use anyhow::{Context, Result, bail};
 use npyz::{DType, Order, TypeChar, WriterBuilder};
@@ -186,66 +188,16 @@ pub fn read_binary_labels(path: &Path, what: &str) -> Result<Vec<bool>> {
         .collect()
 }
 
-/// A file written next to its destination and renamed into place on
-/// [`commit`](Pending::commit); dropped uncommitted, it is removed.
-pub struct Pending {
-    tmp: PathBuf,
-    dest: PathBuf,
-    committed: bool,
-}
-
-impl Pending {
-    fn new(dest: &Path) -> Result<Self> {
-        let name = dest
-            .file_name()
-            .with_context(|| format!("{}: not a file path", dest.display()))?
-            .to_string_lossy()
-            .into_owned();
-        let dir = match dest.parent() {
-            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-            _ => PathBuf::from("."),
-        };
-        if !dir.is_dir() {
-            bail!(
-                "{}: the directory {} does not exist",
-                dest.display(),
-                dir.display()
-            );
-        }
-        Ok(Self {
-            tmp: dir.join(format!(".{name}.{}.tmp", std::process::id())),
-            dest: dest.to_path_buf(),
-            committed: false,
-        })
-    }
-
-    /// Renames the temporary file into place.
-    pub fn commit(mut self) -> Result<()> {
-        std::fs::rename(&self.tmp, &self.dest)
-            .with_context(|| format!("{}: cannot write", self.dest.display()))?;
-        self.committed = true;
-        Ok(())
-    }
-}
-
-impl Drop for Pending {
-    fn drop(&mut self) {
-        if !self.committed {
-            let _ = std::fs::remove_file(&self.tmp);
-        }
-    }
-}
-
 /// Writes an array to a temporary file beside `dest`; call
-/// [`Pending::commit`] once every output of the command is written.
+/// [`PendingFile::commit`] once every output of the command is written.
 pub fn write_pending<T: npyz::AutoSerialize>(
     dest: &Path,
     data: &[T],
     shape: &[usize],
-) -> Result<Pending> {
-    let pending = Pending::new(dest)?;
-    let file = std::fs::File::create(&pending.tmp)
-        .with_context(|| format!("{}: cannot create", pending.tmp.display()))?;
+) -> Result<PendingFile> {
+    let pending = PendingFile::new(dest)?;
+    let file = std::fs::File::create(pending.path())
+        .with_context(|| format!("{}: cannot create", pending.path().display()))?;
     let shape: Vec<u64> = shape.iter().map(|&s| s as u64).collect();
     let mut w = npyz::WriteOptions::new()
         .default_dtype()

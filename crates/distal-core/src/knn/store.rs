@@ -88,26 +88,10 @@ pub(super) fn save(index: &KnnIndex, path: &Path) -> Result<()> {
         serde_json::to_string(&index.meta).map_err(|e| fmt_err(path, META_KEY, e.to_string()))?;
     let info = HashMap::from([(META_KEY.to_string(), meta_json)]);
 
-    let dir = match path.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-        _ => std::path::PathBuf::from("."),
-    };
-    let file_name = path
-        .file_name()
-        .ok_or_else(|| fmt_err(path, "path", "is not a file path"))?
-        .to_string_lossy()
-        .into_owned();
-    let tmp = dir.join(format!(".{file_name}.{}.tmp", std::process::id()));
-    let written = safetensors::serialize_to_file(tensors, Some(info), &tmp)
-        .map_err(|e| fmt_err(&tmp, "file", e.to_string()));
-    if let Err(e) = written {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(e);
-    }
-    std::fs::rename(&tmp, path).map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        io_err(path, e)
-    })
+    let pending = crate::atomic::PendingFile::new(path)?;
+    safetensors::serialize_to_file(tensors, Some(info), pending.path())
+        .map_err(|e| fmt_err(pending.path(), "file", e.to_string()))?;
+    pending.commit()
 }
 
 pub(super) fn load(path: &Path) -> Result<KnnIndex> {

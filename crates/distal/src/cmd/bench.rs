@@ -206,10 +206,7 @@ fn knn(a: &BenchKnnArgs) -> Result<()> {
         }
     }
     if let Some(p) = &a.json {
-        let json = serde_json::to_vec_pretty(&runs)?;
-        let tmp = p.with_extension("json.tmp");
-        std::fs::write(&tmp, json).with_context(|| format!("{}: cannot write", tmp.display()))?;
-        std::fs::rename(&tmp, p).with_context(|| format!("{}: cannot write", p.display()))?;
+        distal_core::atomic::write(p, &serde_json::to_vec_pretty(&runs)?)?;
     }
     Ok(())
 }
