@@ -27,6 +27,44 @@ impl Image {
         [self.rgb[i], self.rgb[i + 1], self.rgb[i + 2]]
     }
 
+    /// Encodes the image as PNG.
+    pub fn to_png(&self) -> Vec<u8> {
+        let mut rgba = Vec::with_capacity(self.rgb.len() / 3 * 4);
+        for px in self.rgb.chunks_exact(3) {
+            rgba.extend_from_slice(&[px[0], px[1], px[2], 255]);
+        }
+        let size = tiny_skia::IntSize::from_wh(self.width, self.height).expect("non-empty image");
+        Pixmap::from_vec(rgba, size)
+            .expect("buffer matches size")
+            .encode_png()
+            .expect("PNG encoding of an in-memory pixmap")
+    }
+
+    /// Tiles images (all of the same size) into rows of `cols`, with a
+    /// `gap`-pixel dark border.
+    pub fn grid(images: &[Image], cols: usize, gap: u32) -> Image {
+        let (w, h) = images.first().map_or((1, 1), |i| (i.width, i.height));
+        let cols = cols.clamp(1, images.len().max(1));
+        let rows = images.len().div_ceil(cols).max(1);
+        let (gw, gh) = (cols as u32 * (w + gap) + gap, rows as u32 * (h + gap) + gap);
+        let mut rgb = vec![30u8; (gw * gh * 3) as usize];
+        for (k, img) in images.iter().enumerate() {
+            let (r, c) = ((k / cols) as u32, (k % cols) as u32);
+            let (x0, y0) = (gap + c * (w + gap), gap + r * (h + gap));
+            for y in 0..img.height.min(h) {
+                let src = (y * img.width * 3) as usize;
+                let dst = (((y0 + y) * gw + x0) * 3) as usize;
+                let n = (img.width.min(w) * 3) as usize;
+                rgb[dst..dst + n].copy_from_slice(&img.rgb[src..src + n]);
+            }
+        }
+        Image {
+            width: gw,
+            height: gh,
+            rgb,
+        }
+    }
+
     /// Mean absolute difference per channel to another image of the same size.
     pub fn mean_abs_diff(&self, other: &Image) -> f64 {
         let s: u64 = self
@@ -379,19 +417,25 @@ impl Renderer {
                 }
             }
         }
-        // Photometric perturbations and sensor noise, per pixel.
+        // Photometric perturbations and sensor noise, per pixel. The table is
+        // opaque, so every pixel has alpha 255 and needs no demultiplying.
         let gain = look.tint.map(|c| c * look.brightness);
         let noise = (look.noise > 0.0).then(|| Normal::new(0.0f32, look.noise).expect("σ > 0"));
-        let mut rgb = Vec::with_capacity((size * size * 3) as usize);
-        for px in self.pixmap.pixels() {
-            // The table is opaque, so every pixel has alpha 255.
+        let mut rgb = vec![0u8; (size * size * 3) as usize];
+        let plain = gain == [1.0, 1.0, 1.0] && noise.is_none();
+        for (px, out) in self.pixmap.pixels().iter().zip(rgb.chunks_exact_mut(3)) {
             let c = [px.red(), px.green(), px.blue()];
+            if plain {
+                out.copy_from_slice(&c);
+                continue;
+            }
             for ch in 0..3 {
                 let mut v = f32::from(c[ch]) * gain[ch];
                 if let Some(n) = &noise {
                     v += n.sample(rng);
                 }
-                rgb.push(v.round().clamp(0.0, 255.0) as u8);
+                // Float-to-int casts saturate: negative values become 0.
+                out[ch] = (v + 0.5) as u8;
             }
         }
         Image {

@@ -33,6 +33,9 @@ enum Command {
     Knn(cmd::knn::KnnArgs),
     /// AUROC of per-frame scores as failure predictors (JSON out).
     Auroc(cmd::auroc::AurocArgs),
+    /// The embedded tabletop benchmark: list, render, bench.
+    #[command(subcommand)]
+    Sim(cmd::sim::SimCommand),
     /// Benchmarks against the reference implementations.
     #[command(subcommand)]
     Bench(cmd::bench::BenchCommand),
@@ -58,6 +61,7 @@ fn main() -> std::process::ExitCode {
         Command::Experiment(a) => cmd::experiment::run(a),
         Command::Knn(a) => cmd::knn::run(a),
         Command::Auroc(a) => cmd::auroc::run(a),
+        Command::Sim(c) => cmd::sim::run(c),
         Command::Bench(c) => cmd::bench::run(c),
     };
     match result {

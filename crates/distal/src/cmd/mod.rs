@@ -4,3 +4,4 @@ pub mod auroc;
 pub mod bench;
 pub mod experiment;
 pub mod knn;
+pub mod sim;
