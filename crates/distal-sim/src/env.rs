@@ -85,6 +85,45 @@ impl Env {
     /// A new episode of `variant`; the same `(variant, seed)` gives the
     /// bitwise-same episode.
     pub fn new(variant: Variant, seed: u64, cfg: EnvConfig) -> Self {
+        Self::build(variant, seed, cfg, &serde_json::Map::new())
+    }
+
+    /// The same episode as [`new`](Self::new) with some hidden physical
+    /// parameters replaced (e.g. `{"cap_friction_force": 9.0}`): everything
+    /// else (layout, noise, cameras) is unchanged. Fails on a key that is not
+    /// a hidden parameter of the task, or a value that is not a number.
+    pub fn with_hidden(
+        variant: Variant,
+        seed: u64,
+        cfg: EnvConfig,
+        overrides: &serde_json::Map<String, serde_json::Value>,
+    ) -> Result<Self, String> {
+        let env = Self::build(variant, seed, cfg, overrides);
+        let known = env.hidden();
+        for (k, v) in overrides {
+            if known.get(k).is_none() {
+                let names: Vec<&String> = known
+                    .as_object()
+                    .map(|m| m.keys().collect())
+                    .unwrap_or_default();
+                return Err(format!(
+                    "`{k}` is not a hidden parameter of {} (it has {names:?})",
+                    variant.task
+                ));
+            }
+            if !v.is_number() {
+                return Err(format!("hidden parameter `{k}` must be a number, not {v}"));
+            }
+        }
+        Ok(env)
+    }
+
+    fn build(
+        variant: Variant,
+        seed: u64,
+        cfg: EnvConfig,
+        overrides: &serde_json::Map<String, serde_json::Value>,
+    ) -> Self {
         // Independent streams: the scene, the camera/look, the pixel noise and
         // the expert's noise each have their own seed.
         let mut root = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_d157_a1b2_c3d4);
@@ -93,7 +132,7 @@ impl Env {
         let noise_rng = ChaCha8Rng::seed_from_u64(root.random());
         let expert_rng = ChaCha8Rng::seed_from_u64(root.random());
         let effectors = tasks::initial_effectors(&variant, &mut scene_rng);
-        let (world, task) = tasks::build(&variant, &mut scene_rng, effectors);
+        let (world, task) = tasks::build(&variant, &mut scene_rng, effectors, overrides);
         let camera = perturb::scene_camera(&variant, &mut look_rng);
         let look = perturb::look(&variant, &mut look_rng);
         let paraphrases = task.paraphrases();

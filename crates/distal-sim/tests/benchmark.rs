@@ -147,3 +147,74 @@ fn sort_instruction_decides_the_goal() {
     }
     assert_eq!(seen.len(), 2, "{seen:?}");
 }
+
+#[test]
+fn hidden_failures_look_like_successes_until_they_happen() {
+    // The same episode twice: once as drawn, once with a hidden parameter
+    // that defeats the grip. Every observation is bitwise identical until
+    // the step in which the object slips; then the episode fails.
+    let cfg = EnvConfig::default();
+    for (task, key, value) in [
+        (TaskKind::CapPull, "cap_friction_force", 11.5),
+        (TaskKind::PickPlace, "object_mass", 1.5),
+    ] {
+        let v = Variant::clean(task);
+        for seed in 0..6 {
+            let overrides = serde_json::json!({ key: value })
+                .as_object()
+                .unwrap()
+                .clone();
+            let mut a = Env::new(v, seed, cfg);
+            let mut b = Env::with_hidden(v, seed, cfg, &overrides).unwrap();
+            let mut identical_steps = 0;
+            loop {
+                let (oa, ob) = (a.observe(), b.observe());
+                assert_eq!(
+                    oa, ob,
+                    "{task} seed {seed}: observations differ before any slip (step {identical_steps})"
+                );
+                let (xa, xb) = (a.expert_action(), b.expert_action());
+                a.step(&xa);
+                let info = b.step(&xb);
+                identical_steps += 1;
+                let slipped = info.events.iter().any(|e| {
+                    matches!(
+                        e,
+                        distal_sim::world::WorldEvent::Slipped { .. }
+                            | distal_sim::world::WorldEvent::LinkBroke { .. }
+                    )
+                });
+                if slipped || b.done() {
+                    break;
+                }
+            }
+            while !b.done() {
+                let x = b.expert_action();
+                b.step(&x);
+            }
+            assert!(
+                !b.success(),
+                "{task} seed {seed}: the defeated grip should fail"
+            );
+            assert!(
+                identical_steps >= 5,
+                "{task} seed {seed}: slipped after only {identical_steps} steps"
+            );
+        }
+    }
+}
+
+#[test]
+fn hidden_overrides_are_checked() {
+    let v = Variant::clean(TaskKind::PickPlace);
+    let bad = serde_json::json!({ "gravity": 3.0 })
+        .as_object()
+        .unwrap()
+        .clone();
+    assert!(Env::with_hidden(v, 0, EnvConfig::default(), &bad).is_err());
+    let not_number = serde_json::json!({ "object_mass": "heavy" })
+        .as_object()
+        .unwrap()
+        .clone();
+    assert!(Env::with_hidden(v, 0, EnvConfig::default(), &not_number).is_err());
+}

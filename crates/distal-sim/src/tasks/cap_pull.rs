@@ -5,6 +5,7 @@
 
 use rand_chacha::ChaCha8Rng;
 
+use super::HiddenDraw;
 use super::{Task, aligned, dist, go_to, noisy, spot, symmetric_target, uniform};
 use crate::perturb::Layout;
 use crate::render::Prim;
@@ -37,13 +38,18 @@ pub struct CapPull {
 }
 
 impl CapPull {
-    pub fn new(world: &mut World, rng: &mut ChaCha8Rng, layout: &Layout) -> Self {
+    pub fn new(
+        world: &mut World,
+        rng: &mut ChaCha8Rng,
+        layout: &Layout,
+        hidden: &HiddenDraw,
+    ) -> Self {
         let c = spot(rng, 0.0, 0.05, 0.06, layout.spread);
         let th = uniform(rng, -0.4, 0.4) * layout.spread;
         let (s, co) = th.sin_cos();
-        let body_grip = uniform(rng, 0.5, 1.0);
-        let cap_grip = uniform(rng, 0.5, 1.0);
-        let cap_force = uniform(rng, 2.0, 7.0);
+        let body_grip = hidden.draw(rng, "body_grip_friction", 0.5, 1.0);
+        let cap_grip = hidden.draw(rng, "cap_grip_friction", 0.5, 1.0);
+        let cap_force = hidden.draw(rng, "cap_friction_force", 2.0, 7.0);
         let body = world.add_object(ObjectSpec {
             name: "pen body",
             shape: ShapeDesc::rect(BODY_HX, BODY_HY),

@@ -172,21 +172,49 @@ pub trait Task: Send {
     fn hidden(&self) -> serde_json::Value;
 }
 
-/// Builds the world and task of one episode.
+/// Draws a task's hidden physical parameters, or takes them from overrides
+/// (for counterfactual experiments). The draw happens either way, so the
+/// rest of the episode (layout, noise) is the same with or without overrides.
+pub struct HiddenDraw<'a> {
+    overrides: &'a serde_json::Map<String, serde_json::Value>,
+}
+
+impl HiddenDraw<'_> {
+    pub(crate) fn draw(&self, rng: &mut ChaCha8Rng, key: &str, lo: f32, hi: f32) -> f32 {
+        let drawn = uniform(rng, lo, hi);
+        self.overrides
+            .get(key)
+            .and_then(serde_json::Value::as_f64)
+            .map_or(drawn, |v| v as f32)
+    }
+}
+
+/// Builds the world and task of one episode, with optional overrides of its
+/// hidden parameters (keys as in [`Task::hidden`]).
 pub fn build(
     v: &Variant,
     rng: &mut ChaCha8Rng,
     effectors: [[f32; 3]; 2],
+    overrides: &serde_json::Map<String, serde_json::Value>,
 ) -> (World, Box<dyn Task>) {
     let mut world = World::new(effectors, v.task.pushes());
     let layout = Layout::of(v);
+    let hidden = HiddenDraw { overrides };
     let task: Box<dyn Task> = match v.task {
-        TaskKind::PushBlock => Box::new(push_block::PushBlock::new(&mut world, rng, &layout)),
-        TaskKind::PushT => Box::new(push_t::PushT::new(&mut world, rng, &layout)),
-        TaskKind::PickPlace => Box::new(pick_place::PickPlace::new(&mut world, rng, &layout)),
-        TaskKind::PegInsert => Box::new(peg_insert::PegInsert::new(&mut world, rng, &layout)),
-        TaskKind::CapPull => Box::new(cap_pull::CapPull::new(&mut world, rng, &layout)),
-        TaskKind::SortBlocks => Box::new(sort_blocks::SortBlocks::new(&mut world, rng, &layout)),
+        TaskKind::PushBlock => Box::new(push_block::PushBlock::new(
+            &mut world, rng, &layout, &hidden,
+        )),
+        TaskKind::PushT => Box::new(push_t::PushT::new(&mut world, rng, &layout, &hidden)),
+        TaskKind::PickPlace => Box::new(pick_place::PickPlace::new(
+            &mut world, rng, &layout, &hidden,
+        )),
+        TaskKind::PegInsert => Box::new(peg_insert::PegInsert::new(
+            &mut world, rng, &layout, &hidden,
+        )),
+        TaskKind::CapPull => Box::new(cap_pull::CapPull::new(&mut world, rng, &layout, &hidden)),
+        TaskKind::SortBlocks => Box::new(sort_blocks::SortBlocks::new(
+            &mut world, rng, &layout, &hidden,
+        )),
     };
     add_distractors(&mut world, rng, layout.distractors);
     (world, task)

@@ -4,6 +4,7 @@
 
 use rand_chacha::ChaCha8Rng;
 
+use super::HiddenDraw;
 use super::{Task, aligned, dist, go_to, noisy, spot, symmetric_target, uniform, wrap};
 use crate::perturb::Layout;
 use crate::render::Prim;
@@ -13,10 +14,10 @@ use crate::world::{ObjectSpec, ShapeDesc, World};
 const PEG_HX: f32 = 0.04;
 const PEG_HY: f32 = 0.01;
 /// The slot: from the mouth at local x = MOUTH to the bottom at x = BOTTOM,
-/// half width SLOT_HW (2 mm clearance on each side of the peg).
+/// half width SLOT_HW (3.5 mm clearance on each side of the peg).
 const MOUTH: f32 = -0.05;
 const BOTTOM: f32 = 0.02;
-const SLOT_HW: f32 = 0.012;
+const SLOT_HW: f32 = 0.0135;
 /// Success: the peg's tip this deep past the mouth, centred, and the port
 /// moved less than `STEADY` from where it started.
 const DEPTH: f32 = 0.045;
@@ -42,10 +43,15 @@ pub struct PegInsert {
 }
 
 impl PegInsert {
-    pub fn new(world: &mut World, rng: &mut ChaCha8Rng, layout: &Layout) -> Self {
+    pub fn new(
+        world: &mut World,
+        rng: &mut ChaCha8Rng,
+        layout: &Layout,
+        hidden: &HiddenDraw,
+    ) -> Self {
         let pp = spot(rng, 0.14, 0.05, 0.05, layout.spread);
         let port_angle = uniform(rng, -0.35, 0.35) * layout.spread;
-        let port_friction = uniform(rng, 0.2, 0.4);
+        let port_friction = hidden.draw(rng, "port_table_friction", 0.2, 0.4);
         let port = world.add_object(ObjectSpec {
             name: "port",
             shape: ShapeDesc::Boxes(vec![
@@ -214,7 +220,7 @@ impl Task for PegInsert {
                 a[..3].copy_from_slice(&m);
                 if self.phase == Phase::Align {
                     let (tip, rel) = self.peg_in_port(world);
-                    let on_axis = tip[1].abs() < 0.001 && rel.abs() < 0.01;
+                    let on_axis = tip[1].abs() < 0.0015 && rel.abs() < 0.02;
                     let before = tip[0] < MOUTH - 0.01;
                     if on_axis && before && dist([left[0], left[1]], hand_target) < 0.006 {
                         self.phase = Phase::Insert;
@@ -222,7 +228,7 @@ impl Task for PegInsert {
                 } else {
                     let (tip, _) = self.peg_in_port(world);
                     // Drifted off the axis before entering: back up and re-align.
-                    if tip[0] < MOUTH && tip[1].abs() > 0.0015 {
+                    if tip[0] < MOUTH && tip[1].abs() > 0.0025 {
                         self.phase = Phase::Align;
                     }
                 }

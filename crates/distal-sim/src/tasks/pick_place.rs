@@ -3,6 +3,7 @@
 
 use rand_chacha::ChaCha8Rng;
 
+use super::HiddenDraw;
 use super::{Task, aligned, dist, go_to, noisy, one_arm, spot, symmetric_target, uniform};
 use crate::perturb::Layout;
 use crate::render::Prim;
@@ -35,7 +36,12 @@ pub struct PickPlace {
 }
 
 impl PickPlace {
-    pub fn new(world: &mut World, rng: &mut ChaCha8Rng, layout: &Layout) -> Self {
+    pub fn new(
+        world: &mut World,
+        rng: &mut ChaCha8Rng,
+        layout: &Layout,
+        hidden: &HiddenDraw,
+    ) -> Self {
         let o = spot(rng, -0.05, 0.0, 0.15, layout.spread);
         let mut bin = spot(rng, 0.05, 0.1, 0.18, layout.spread);
         for _ in 0..100 {
@@ -44,8 +50,8 @@ impl PickPlace {
             }
             bin = spot(rng, 0.05, 0.1, 0.18, layout.spread);
         }
-        let mass = uniform(rng, 0.1, 0.5);
-        let grip_friction = uniform(rng, 0.35, 1.0);
+        let mass = hidden.draw(rng, "object_mass", 0.1, 0.5);
+        let grip_friction = hidden.draw(rng, "grip_friction", 0.35, 1.0);
         let obj = world.add_object(ObjectSpec {
             name: "object",
             shape: ShapeDesc::rect(HX, HY),

@@ -3,6 +3,7 @@
 
 use rand_chacha::ChaCha8Rng;
 
+use super::HiddenDraw;
 use super::{Pusher, Task, dist, noisy, one_arm, spot, uniform};
 use crate::perturb::Layout;
 use crate::render::Prim;
@@ -22,7 +23,12 @@ pub struct PushBlock {
 }
 
 impl PushBlock {
-    pub fn new(world: &mut World, rng: &mut ChaCha8Rng, layout: &Layout) -> Self {
+    pub fn new(
+        world: &mut World,
+        rng: &mut ChaCha8Rng,
+        layout: &Layout,
+        hidden: &HiddenDraw,
+    ) -> Self {
         let b = spot(rng, 0.0, 0.0, 0.15, layout.spread);
         let mut goal = spot(rng, 0.0, 0.05, 0.2, layout.spread);
         for _ in 0..100 {
@@ -31,7 +37,7 @@ impl PushBlock {
             }
             goal = spot(rng, 0.0, 0.05, 0.2, layout.spread);
         }
-        let friction = uniform(rng, 0.3, 0.5);
+        let friction = hidden.draw(rng, "block_table_friction", 0.3, 0.5);
         let block = world.add_object(ObjectSpec {
             name: "block",
             shape: ShapeDesc::rect(HALF, HALF),

@@ -4,6 +4,7 @@
 
 use rand_chacha::ChaCha8Rng;
 
+use super::HiddenDraw;
 use super::{Task, dist, go_to, noisy, one_arm, spot, uniform, wrap};
 use crate::perturb::Layout;
 use crate::render::Prim;
@@ -40,7 +41,12 @@ fn into(pose: [f32; 3], p: [f32; 2]) -> [f32; 2] {
 }
 
 impl PushT {
-    pub fn new(world: &mut World, rng: &mut ChaCha8Rng, layout: &Layout) -> Self {
+    pub fn new(
+        world: &mut World,
+        rng: &mut ChaCha8Rng,
+        layout: &Layout,
+        hidden: &HiddenDraw,
+    ) -> Self {
         let mut p = spot(rng, GOAL[0], GOAL[1], 0.12, layout.spread);
         for _ in 0..100 {
             if dist(p, [GOAL[0], GOAL[1]]) > 0.06 {
@@ -49,7 +55,7 @@ impl PushT {
             p = spot(rng, GOAL[0], GOAL[1], 0.12, layout.spread);
         }
         let th = uniform(rng, -0.8, 0.8) * layout.spread.min(1.5);
-        let friction = uniform(rng, 0.3, 0.5);
+        let friction = hidden.draw(rng, "t_table_friction", 0.3, 0.5);
         let t = world.add_object(ObjectSpec {
             name: "T block",
             shape: t_shape(),

@@ -5,6 +5,7 @@
 use rand::RngExt;
 use rand_chacha::ChaCha8Rng;
 
+use super::HiddenDraw;
 use super::{Pusher, Task, noisy, one_arm, spot, uniform};
 use crate::perturb::Layout;
 use crate::render::Prim;
@@ -32,7 +33,12 @@ fn in_zone(p: [f32; 3], left: bool) -> bool {
 }
 
 impl SortBlocks {
-    pub fn new(world: &mut World, rng: &mut ChaCha8Rng, layout: &Layout) -> Self {
+    pub fn new(
+        world: &mut World,
+        rng: &mut ChaCha8Rng,
+        layout: &Layout,
+        _hidden: &HiddenDraw,
+    ) -> Self {
         let red_left = rng.random_bool(0.5);
         let red_top = rng.random_bool(0.5);
         let place = |top: bool, rng: &mut ChaCha8Rng| {
