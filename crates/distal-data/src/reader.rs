@@ -1,0 +1,1231 @@
+//! [`Dataset`]: open a LeRobot v3.0 dataset and read its frames.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+
+use arrow_array::cast::AsArray;
+use arrow_array::types::{Float32Type, Float64Type, Int64Type};
+use arrow_array::{Array, ArrowPrimitiveType, RecordBatch};
+use arrow_schema::{DataType, SchemaRef};
+use parquet::arrow::ProjectionMask;
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use serde_json::Value as Json;
+
+use crate::arrowutil::{flatten_row, float_at, int_at, str_at, str_list_at};
+use crate::error::{Error, Result};
+use crate::feature::{DEFAULT_FEATURES, Dtype, FeatureSpec};
+use crate::imagecodec::decode_png;
+use crate::info::{EPISODES_DIR, INFO_PATH, Info, STATS_PATH, TASKS_PATH};
+use crate::sidecar::{SIDECAR_PATH, parse_sidecar};
+use crate::stats::{FeatureStats, parse_stats_json};
+use crate::value::{Column, RgbImage};
+
+/// Where an episode's frames of one video feature are (v3.0: many
+/// episodes per mp4). Read from the episode metadata; decoding is #6.
+#[derive(Clone, Debug, PartialEq)]
+pub struct VideoSpan {
+    /// `videos/{key}/chunk_index`.
+    pub chunk_index: usize,
+    /// `videos/{key}/file_index`.
+    pub file_index: usize,
+    /// `videos/{key}/from_timestamp`, seconds into the file.
+    pub from_timestamp: f64,
+    /// `videos/{key}/to_timestamp`.
+    pub to_timestamp: f64,
+}
+
+/// One episode's metadata (a row of `meta/episodes/…parquet`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Episode {
+    /// `episode_index` (equal to its position).
+    pub episode_index: usize,
+    /// The distinct tasks of its frames.
+    pub tasks: Vec<String>,
+    /// Number of frames.
+    pub length: usize,
+    /// `data/chunk_index`.
+    pub data_chunk_index: usize,
+    /// `data/file_index`.
+    pub data_file_index: usize,
+    /// Global index of its first frame.
+    pub dataset_from_index: usize,
+    /// One past the global index of its last frame.
+    pub dataset_to_index: usize,
+    /// Video locations by feature name (empty for image datasets).
+    pub videos: BTreeMap<String, VideoSpan>,
+    /// Its `stats/<feature>/<stat>` columns, by feature.
+    pub stats: BTreeMap<String, FeatureStats>,
+}
+
+impl Episode {
+    /// Its global frame range.
+    pub fn frames(&self) -> Range<usize> {
+        self.dataset_from_index..self.dataset_to_index
+    }
+}
+
+/// A run of frames: the default columns, plus the requested features.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Frames {
+    /// Global frame index.
+    pub index: Vec<i64>,
+    /// Episode of each frame.
+    pub episode_index: Vec<i64>,
+    /// Position in its episode.
+    pub frame_index: Vec<i64>,
+    /// Seconds since its episode's start.
+    pub timestamp: Vec<f32>,
+    /// Task of each frame (see [`Dataset::task`]).
+    pub task_index: Vec<i64>,
+    /// Requested features by name.
+    pub columns: BTreeMap<String, Column>,
+}
+
+impl Frames {
+    /// Number of frames.
+    pub fn len(&self) -> usize {
+        self.index.len()
+    }
+
+    /// Whether it has no frames.
+    pub fn is_empty(&self) -> bool {
+        self.index.is_empty()
+    }
+
+    /// A feature's column.
+    pub fn column(&self, name: &str) -> Option<&Column> {
+        self.columns.get(name)
+    }
+
+    fn append(&mut self, other: Frames) {
+        self.index.extend(other.index);
+        self.episode_index.extend(other.episode_index);
+        self.frame_index.extend(other.frame_index);
+        self.timestamp.extend(other.timestamp);
+        self.task_index.extend(other.task_index);
+        for (k, c) in other.columns {
+            match self.columns.get_mut(&k) {
+                None => {
+                    self.columns.insert(k, c);
+                }
+                Some(mine) => append_column(mine, c),
+            }
+        }
+    }
+}
+
+fn append_column(a: &mut Column, b: Column) {
+    match (a, b) {
+        (Column::Float32 { data, .. }, Column::Float32 { data: d, .. }) => data.extend(d),
+        (Column::Float64 { data, .. }, Column::Float64 { data: d, .. }) => data.extend(d),
+        (Column::Int64 { data, .. }, Column::Int64 { data: d, .. }) => data.extend(d),
+        (Column::Bool { data, .. }, Column::Bool { data: d, .. }) => data.extend(d),
+        (Column::String(v), Column::String(d)) => v.extend(d),
+        (Column::Image(v), Column::Image(d)) => v.extend(d),
+        _ => unreachable!("a feature's columns have one type"),
+    }
+}
+
+#[derive(Clone, Debug)]
+struct DataFile {
+    /// Relative to the root.
+    rel: String,
+    /// Global index of its first row.
+    first: usize,
+    rows: usize,
+}
+
+/// An opened LeRobot v3.0 dataset: metadata in memory, frames read on
+/// demand (only the data file, row groups and columns asked for).
+///
+/// `open` checks the metadata against itself and against the data files'
+/// footers (row counts, column types and shapes), so a dataset that opens
+/// reads without surprises except in the values themselves (PNG decoding,
+/// plain-list lengths), which are checked as they are read.
+#[derive(Clone, Debug)]
+pub struct Dataset {
+    root: PathBuf,
+    info: Info,
+    tasks: Vec<String>,
+    episodes: Vec<Episode>,
+    stats: Option<BTreeMap<String, FeatureStats>>,
+    extras: Option<Vec<Json>>,
+    files: Vec<DataFile>,
+    /// Episode → index into `files`.
+    episode_file: Vec<usize>,
+}
+
+impl Dataset {
+    /// Open and validate the dataset at `root`.
+    pub fn open(root: impl AsRef<Path>) -> Result<Dataset> {
+        let root = root.as_ref().to_path_buf();
+        if !root.is_dir() {
+            return Err(Error::Missing {
+                path: root,
+                what: "dataset root directory",
+            });
+        }
+        let info_path = root.join(INFO_PATH);
+        let text = read_text(&info_path, "dataset info (meta/info.json)")?;
+        let info = Info::parse(&text, &info_path)?;
+
+        let tasks = read_tasks(&root.join(TASKS_PATH))?;
+        if tasks.len() != info.total_tasks {
+            return Err(Error::format(
+                &info_path,
+                "total_tasks",
+                format!(
+                    "is {}, but meta/tasks.parquet has {} tasks",
+                    info.total_tasks,
+                    tasks.len()
+                ),
+            ));
+        }
+
+        let episodes = read_episodes(&root, &info, &tasks)?;
+        if episodes.len() != info.total_episodes {
+            return Err(Error::format(
+                &info_path,
+                "total_episodes",
+                format!(
+                    "is {}, but meta/episodes has {} episodes",
+                    info.total_episodes,
+                    episodes.len()
+                ),
+            ));
+        }
+        let frames = episodes.last().map(|e| e.dataset_to_index).unwrap_or(0);
+        if frames != info.total_frames {
+            return Err(Error::format(
+                &info_path,
+                "total_frames",
+                format!(
+                    "is {}, but the episodes hold {frames} frames",
+                    info.total_frames
+                ),
+            ));
+        }
+
+        let (files, episode_file) = check_data_files(&root, &info, &episodes)?;
+
+        let stats_path = root.join(STATS_PATH);
+        let stats = match std::fs::read_to_string(&stats_path) {
+            Ok(t) => {
+                let v: Json = serde_json::from_str(&t).map_err(|e| Error::Json {
+                    path: stats_path.clone(),
+                    line: None,
+                    source: e,
+                })?;
+                Some(parse_stats_json(&v).map_err(|(f, m)| Error::format(&stats_path, f, m))?)
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+            Err(e) => return Err(Error::io(&stats_path, e)),
+        };
+
+        let side_path = root.join(SIDECAR_PATH);
+        let extras = match std::fs::read_to_string(&side_path) {
+            Ok(t) => Some(parse_sidecar(&t, &side_path, episodes.len())?),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+            Err(e) if e.kind() == std::io::ErrorKind::InvalidData => {
+                return Err(Error::format(&side_path, "", "is not valid UTF-8"));
+            }
+            Err(e) => return Err(Error::io(&side_path, e)),
+        };
+
+        tracing::debug!(
+            root = %root.display(),
+            episodes = episodes.len(),
+            frames,
+            files = files.len(),
+            "opened LeRobot v3.0 dataset"
+        );
+        Ok(Dataset {
+            root,
+            info,
+            tasks,
+            episodes,
+            stats,
+            extras,
+            files,
+            episode_file,
+        })
+    }
+
+    /// The dataset root.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// `meta/info.json`.
+    pub fn info(&self) -> &Info {
+        &self.info
+    }
+
+    /// All features, in `info.json` order.
+    pub fn features(&self) -> &[FeatureSpec] {
+        &self.info.features
+    }
+
+    /// The feature called `name`.
+    pub fn feature(&self, name: &str) -> Option<&FeatureSpec> {
+        self.info.feature(name)
+    }
+
+    /// Frames per second.
+    pub fn fps(&self) -> u32 {
+        self.info.fps
+    }
+
+    /// Number of frames.
+    pub fn num_frames(&self) -> usize {
+        self.info.total_frames
+    }
+
+    /// Number of episodes.
+    pub fn num_episodes(&self) -> usize {
+        self.episodes.len()
+    }
+
+    /// Task strings by `task_index`.
+    pub fn tasks(&self) -> &[String] {
+        &self.tasks
+    }
+
+    /// The task string of a `task_index`.
+    pub fn task(&self, task_index: i64) -> Option<&str> {
+        usize::try_from(task_index)
+            .ok()
+            .and_then(|i| self.tasks.get(i))
+            .map(String::as_str)
+    }
+
+    /// All episodes' metadata.
+    pub fn episodes(&self) -> &[Episode] {
+        &self.episodes
+    }
+
+    /// One episode's metadata.
+    pub fn episode(&self, episode_index: usize) -> Result<&Episode> {
+        self.episodes.get(episode_index).ok_or_else(|| {
+            Error::Usage(format!(
+                "episode {episode_index} out of range (the dataset has {})",
+                self.episodes.len()
+            ))
+        })
+    }
+
+    /// The episode holding the frame with global index `frame`.
+    pub fn episode_of(&self, frame: usize) -> Option<usize> {
+        let i = self
+            .episodes
+            .partition_point(|e| e.dataset_to_index <= frame);
+        (i < self.episodes.len()).then_some(i)
+    }
+
+    /// `meta/stats.json`, if the dataset has it.
+    pub fn stats(&self) -> Option<&BTreeMap<String, FeatureStats>> {
+        self.stats.as_ref()
+    }
+
+    /// distal's sidecar entry for an episode (see [`crate::sidecar`]);
+    /// `None` when the dataset has no sidecar.
+    pub fn episode_extra(&self, episode_index: usize) -> Option<&Json> {
+        self.extras.as_ref()?.get(episode_index)
+    }
+
+    /// Read one episode's frames. `columns`: feature names to read, or
+    /// `None` for every feature stored in the data files (the default
+    /// columns always come).
+    pub fn read_episode(&self, episode_index: usize, columns: Option<&[&str]>) -> Result<Frames> {
+        let ep = self.episode(episode_index)?;
+        self.read_frames(ep.frames(), columns)
+    }
+
+    /// Read the frames with global indices in `range` (across episodes and
+    /// files).
+    pub fn read_frames(&self, range: Range<usize>, columns: Option<&[&str]>) -> Result<Frames> {
+        if range.start > range.end || range.end > self.num_frames() {
+            return Err(Error::Usage(format!(
+                "frames {range:?} out of range (the dataset has {})",
+                self.num_frames()
+            )));
+        }
+        let feats = self.select(columns)?;
+        let mut out = Frames::default();
+        for f in &feats {
+            out.columns.insert(f.name.clone(), empty_column(f));
+        }
+        if range.is_empty() {
+            return Ok(out);
+        }
+        // Files are sorted by their first frame and cover disjoint ranges.
+        let start = self
+            .files
+            .partition_point(|f| f.first + f.rows <= range.start);
+        for file in &self.files[start..] {
+            if file.first >= range.end {
+                break;
+            }
+            let lo = range.start.max(file.first);
+            let hi = range.end.min(file.first + file.rows);
+            let part = self.read_file_rows(file, lo - file.first, hi - lo, &feats)?;
+            out.append(part);
+        }
+        Ok(out)
+    }
+
+    /// The data file (relative path) holding an episode.
+    pub fn episode_data_file(&self, episode_index: usize) -> Result<&str> {
+        self.episode(episode_index)?;
+        Ok(&self.files[self.episode_file[episode_index]].rel)
+    }
+
+    fn select(&self, columns: Option<&[&str]>) -> Result<Vec<FeatureSpec>> {
+        let info_path = self.root.join(INFO_PATH);
+        match columns {
+            None => Ok(self
+                .info
+                .features
+                .iter()
+                .filter(|f| !f.is_default() && readable(f))
+                .cloned()
+                .collect()),
+            Some(names) => names
+                .iter()
+                .filter(|n| !DEFAULT_FEATURES.contains(n))
+                .map(|n| {
+                    let f = self.feature(n).ok_or_else(|| {
+                        Error::format(&info_path, format!("features.{n}"), "no such feature")
+                    })?;
+                    if !readable(f) {
+                        return Err(Error::unsupported(
+                            &self.root,
+                            *n,
+                            format!(
+                                "reading {} features of shape {:?} (videos are issue #6)",
+                                f.dtype, f.shape
+                            ),
+                        ));
+                    }
+                    Ok(f.clone())
+                })
+                .collect(),
+        }
+    }
+
+    fn read_file_rows(
+        &self,
+        file: &DataFile,
+        offset: usize,
+        len: usize,
+        feats: &[FeatureSpec],
+    ) -> Result<Frames> {
+        let path = self.root.join(&file.rel);
+        let f = File::open(&path).map_err(|e| Error::io(&path, e))?;
+        let builder =
+            ParquetRecordBatchReaderBuilder::try_new(f).map_err(|e| Error::parquet(&path, e))?;
+        let schema = builder.schema().clone();
+        let mut names: Vec<&str> = DEFAULT_FEATURES.to_vec();
+        names.extend(feats.iter().map(|f| f.name.as_str()));
+        let mut roots = Vec::with_capacity(names.len());
+        for n in &names {
+            let (i, _) = schema
+                .column_with_name(n)
+                .ok_or_else(|| Error::format(&path, *n, "column missing from the data file"))?;
+            roots.push(i);
+        }
+        // Row groups overlapping [offset, offset + len).
+        let md = builder.metadata().clone();
+        let mut groups = Vec::new();
+        let mut skip = 0usize;
+        let mut at = 0usize;
+        for (g, rg) in md.row_groups().iter().enumerate() {
+            let n = rg.num_rows().max(0) as usize;
+            if at + n > offset && at < offset + len {
+                if groups.is_empty() {
+                    skip = offset - at;
+                }
+                groups.push(g);
+            }
+            at += n;
+        }
+        let mask = ProjectionMask::roots(builder.parquet_schema(), roots);
+        let reader = builder
+            .with_projection(mask)
+            .with_row_groups(groups)
+            .with_offset(skip)
+            .with_limit(len)
+            .with_batch_size(len.clamp(1, 8192))
+            .build()
+            .map_err(|e| Error::parquet(&path, e))?;
+        let mut out = Frames::default();
+        for f in feats {
+            out.columns.insert(f.name.clone(), empty_column(f));
+        }
+        let mut row0 = offset;
+        for batch in reader {
+            let batch = batch.map_err(|e| Error::parquet(&path, e.into()))?;
+            decode_batch(&batch, feats, &path, row0, &mut out)?;
+            row0 += batch.num_rows();
+        }
+        // The file's rows must be the frames the metadata says.
+        let expect = file.first + offset;
+        if out.len() != len
+            || out
+                .index
+                .iter()
+                .enumerate()
+                .any(|(i, &x)| x != (expect + i) as i64)
+        {
+            let bad = out
+                .index
+                .iter()
+                .enumerate()
+                .find(|(i, x)| **x != (expect + i) as i64)
+                .map(|(i, x)| format!("row {} has index {x}, expected {}", offset + i, expect + i))
+                .unwrap_or_else(|| format!("read {} rows, expected {len}", out.len()));
+            return Err(Error::format(
+                &path,
+                "index",
+                format!("does not match the episode metadata (meta/episodes): {bad}"),
+            ));
+        }
+        Ok(out)
+    }
+}
+
+/// Whether this crate can read the feature's column: images and 1-D
+/// numeric/string features. Videos (issue #6), other dtypes and 2-D+
+/// numeric arrays (HF `Array2D`…) open fine but are not read yet.
+fn readable(f: &FeatureSpec) -> bool {
+    match f.dtype {
+        Dtype::Image => true,
+        Dtype::Float32 | Dtype::Float64 | Dtype::Int64 | Dtype::Bool | Dtype::String => {
+            f.shape.len() == 1
+        }
+        Dtype::Video | Dtype::Other(_) => false,
+    }
+}
+
+fn empty_column(f: &FeatureSpec) -> Column {
+    let width = f.num_values();
+    match f.dtype {
+        Dtype::Float32 => Column::Float32 {
+            width,
+            data: Vec::new(),
+        },
+        Dtype::Float64 => Column::Float64 {
+            width,
+            data: Vec::new(),
+        },
+        Dtype::Int64 => Column::Int64 {
+            width,
+            data: Vec::new(),
+        },
+        Dtype::Bool => Column::Bool {
+            width,
+            data: Vec::new(),
+        },
+        Dtype::String => Column::String(Vec::new()),
+        _ => Column::Image(Vec::new()),
+    }
+}
+
+fn decode_batch(
+    batch: &RecordBatch,
+    feats: &[FeatureSpec],
+    path: &Path,
+    row0: usize,
+    out: &mut Frames,
+) -> Result<()> {
+    let col = |name: &str| {
+        batch
+            .column_by_name(name)
+            .ok_or_else(|| Error::format(path, name, "column missing from the data file"))
+    };
+    let fmt = |name: &str, m: String| Error::format(path, name, m);
+    let n = batch.num_rows();
+    for (name, dst) in [
+        ("index", &mut out.index),
+        ("episode_index", &mut out.episode_index),
+        ("frame_index", &mut out.frame_index),
+        ("task_index", &mut out.task_index),
+    ] {
+        let spec = FeatureSpec::new(name, Dtype::Int64, vec![1]);
+        prim::<Int64Type>(col(name)?.as_ref(), &spec, path, row0, dst)?;
+    }
+    let spec = FeatureSpec::new("timestamp", Dtype::Float32, vec![1]);
+    prim::<Float32Type>(
+        col("timestamp")?.as_ref(),
+        &spec,
+        path,
+        row0,
+        &mut out.timestamp,
+    )?;
+
+    for f in feats {
+        let arr = col(&f.name)?;
+        let dst = out.columns.get_mut(&f.name).expect("created per feature");
+        match dst {
+            Column::Float32 { data, .. } => prim::<Float32Type>(arr.as_ref(), f, path, row0, data)?,
+            Column::Float64 { data, .. } => prim::<Float64Type>(arr.as_ref(), f, path, row0, data)?,
+            Column::Int64 { data, .. } => prim::<Int64Type>(arr.as_ref(), f, path, row0, data)?,
+            Column::Bool { data, .. } => bools(arr.as_ref(), f, path, row0, data)?,
+            Column::String(v) => {
+                for i in 0..n {
+                    v.push(
+                        str_at(arr.as_ref(), i)
+                            .map_err(|e| fmt(&f.name, format!("row {}: {e}", row0 + i)))?,
+                    );
+                }
+            }
+            Column::Image(v) => images(arr.as_ref(), f, path, row0, v)?,
+        }
+    }
+    Ok(())
+}
+
+/// The values of a numeric column: a scalar column (shape `[1]`), a
+/// fixed-size list or a plain list (each row must have the feature's
+/// length).
+fn prim<T: ArrowPrimitiveType>(
+    arr: &dyn Array,
+    f: &FeatureSpec,
+    path: &Path,
+    row0: usize,
+    out: &mut Vec<T::Native>,
+) -> Result<()> {
+    let d = f.num_values();
+    let bad = |m: String| Error::format(path, &f.name, m);
+    let leaf = |a: &dyn Array| -> Result<Vec<T::Native>> {
+        if a.data_type() != &T::DATA_TYPE {
+            return Err(bad(format!(
+                "holds {}, info.json says {}",
+                a.data_type(),
+                f.dtype
+            )));
+        }
+        if a.null_count() > 0 {
+            return Err(bad("has null values".into()));
+        }
+        Ok(a.as_primitive::<T>().values().to_vec())
+    };
+    if arr.null_count() > 0 {
+        let i = (0..arr.len()).find(|&i| arr.is_null(i)).unwrap_or(0);
+        return Err(bad(format!("row {} is null", row0 + i)));
+    }
+    match arr.data_type() {
+        DataType::FixedSizeList(_, n) => {
+            if *n as usize != d {
+                return Err(bad(format!(
+                    "rows have {n} values, info.json's shape {:?} needs {d}",
+                    f.shape
+                )));
+            }
+            out.extend(leaf(arr.as_fixed_size_list().values().as_ref())?);
+        }
+        DataType::List(_) | DataType::LargeList(_) => {
+            let (offsets, values): (Vec<usize>, _) = match arr.data_type() {
+                DataType::List(_) => {
+                    let l = arr.as_list::<i32>();
+                    (
+                        l.value_offsets().iter().map(|&o| o as usize).collect(),
+                        l.values().clone(),
+                    )
+                }
+                _ => {
+                    let l = arr.as_list::<i64>();
+                    (
+                        l.value_offsets().iter().map(|&o| o as usize).collect(),
+                        l.values().clone(),
+                    )
+                }
+            };
+            for (i, w) in offsets.windows(2).enumerate() {
+                if w[1] - w[0] != d {
+                    return Err(bad(format!(
+                        "row {} has {} values, info.json's shape {:?} needs {d}",
+                        row0 + i,
+                        w[1] - w[0],
+                        f.shape
+                    )));
+                }
+            }
+            let (a, b) = (offsets[0], offsets[offsets.len() - 1]);
+            out.extend(leaf(values.slice(a, b - a).as_ref())?);
+        }
+        _ => {
+            if d != 1 {
+                return Err(bad(format!(
+                    "is a scalar column ({}), info.json's shape is {:?}",
+                    arr.data_type(),
+                    f.shape
+                )));
+            }
+            out.extend(leaf(arr)?);
+        }
+    }
+    Ok(())
+}
+
+fn bools(
+    arr: &dyn Array,
+    f: &FeatureSpec,
+    path: &Path,
+    row0: usize,
+    out: &mut Vec<bool>,
+) -> Result<()> {
+    let d = f.num_values();
+    let bad = |m: String| Error::format(path, &f.name, m);
+    let leaf = |a: &dyn Array, out: &mut Vec<bool>| -> Result<()> {
+        if a.data_type() != &DataType::Boolean {
+            return Err(bad(format!("holds {}, info.json says bool", a.data_type())));
+        }
+        if a.null_count() > 0 {
+            return Err(bad("has null values".into()));
+        }
+        out.extend(a.as_boolean().iter().map(|x| x.unwrap_or(false)));
+        Ok(())
+    };
+    match arr.data_type() {
+        DataType::Boolean if d == 1 => leaf(arr, out),
+        DataType::FixedSizeList(_, n) if *n as usize == d => {
+            leaf(arr.as_fixed_size_list().values().as_ref(), out)
+        }
+        DataType::List(_) | DataType::LargeList(_) | DataType::FixedSizeList(_, _) => {
+            for i in 0..arr.len() {
+                let (v, _) =
+                    flatten_row(arr, i).map_err(|e| bad(format!("row {}: {e}", row0 + i)))?;
+                if v.len() != d {
+                    return Err(bad(format!(
+                        "row {} has {} values, info.json's shape {:?} needs {d}",
+                        row0 + i,
+                        v.len(),
+                        f.shape
+                    )));
+                }
+                out.extend(v.iter().map(|&x| x != 0.0));
+            }
+            Ok(())
+        }
+        other => Err(bad(format!(
+            "holds {other}, info.json says bool {:?}",
+            f.shape
+        ))),
+    }
+}
+
+fn images(
+    arr: &dyn Array,
+    f: &FeatureSpec,
+    path: &Path,
+    row0: usize,
+    out: &mut Vec<RgbImage>,
+) -> Result<()> {
+    let bad = |m: String| Error::format(path, &f.name, m);
+    let DataType::Struct(_) = arr.data_type() else {
+        return Err(bad(format!(
+            "holds {}, an image column is struct<bytes, path>",
+            arr.data_type()
+        )));
+    };
+    let s = arr.as_struct();
+    let bytes = s
+        .column_by_name("bytes")
+        .ok_or_else(|| bad("image struct has no `bytes` field".into()))?;
+    let (h, w) = f.image_hw().unwrap_or((0, 0));
+    for i in 0..s.len() {
+        let row = row0 + i;
+        if s.is_null(i) || bytes.is_null(i) {
+            return Err(Error::unsupported(
+                path,
+                &f.name,
+                format!(
+                    "row {row}: image not embedded (null bytes; external image files are not supported)"
+                ),
+            ));
+        }
+        let b: &[u8] = match bytes.data_type() {
+            DataType::Binary => bytes.as_binary::<i32>().value(i),
+            DataType::LargeBinary => bytes.as_binary::<i64>().value(i),
+            DataType::BinaryView => bytes.as_binary_view().value(i),
+            other => return Err(bad(format!("image `bytes` is {other}, expected binary"))),
+        };
+        let img = decode_png(b).map_err(|e| bad(format!("row {row}: {e}")))?;
+        if (img.height() as usize, img.width() as usize) != (h, w) {
+            return Err(bad(format!(
+                "row {row}: image is {}x{} (HxW), info.json's shape is {:?}",
+                img.height(),
+                img.width(),
+                f.shape
+            )));
+        }
+        out.push(img);
+    }
+    Ok(())
+}
+
+fn read_text(path: &Path, what: &'static str) -> Result<String> {
+    match std::fs::read_to_string(path) {
+        Ok(t) => Ok(t),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Err(Error::Missing {
+            path: path.to_path_buf(),
+            what,
+        }),
+        Err(e) => Err(Error::io(path, e)),
+    }
+}
+
+/// Every row of a (small, metadata) parquet file.
+fn read_all(path: &Path, what: &'static str) -> Result<(SchemaRef, Vec<RecordBatch>)> {
+    let f = match File::open(path) {
+        Ok(f) => f,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            return Err(Error::Missing {
+                path: path.to_path_buf(),
+                what,
+            });
+        }
+        Err(e) => return Err(Error::io(path, e)),
+    };
+    let b = ParquetRecordBatchReaderBuilder::try_new(f).map_err(|e| Error::parquet(path, e))?;
+    let schema = b.schema().clone();
+    let reader = b.build().map_err(|e| Error::parquet(path, e))?;
+    let batches = reader
+        .collect::<std::result::Result<Vec<_>, _>>()
+        .map_err(|e| Error::parquet(path, e.into()))?;
+    Ok((schema, batches))
+}
+
+/// `meta/tasks.parquet`: task strings by `task_index`.
+fn read_tasks(path: &Path) -> Result<Vec<String>> {
+    let (schema, batches) = match read_all(path, "task table (meta/tasks.parquet)") {
+        // A string column that is not UTF-8 fails inside the decoder.
+        Err(Error::Parquet { source, .. }) if source.to_string().to_lowercase().contains("utf") => {
+            return Err(Error::format(
+                path,
+                "task",
+                format!("is not valid UTF-8 ({source})"),
+            ));
+        }
+        r => r?,
+    };
+    // pandas stores the index (the task strings) as a column named in its
+    // metadata: `__index_level_0__` for LeRobot's unnamed index.
+    let from_pandas = schema.metadata().get("pandas").and_then(|m| {
+        let v: Json = serde_json::from_str(m).ok()?;
+        v.get("index_columns")?.get(0)?.as_str().map(str::to_string)
+    });
+    let name = from_pandas
+        .filter(|n| schema.column_with_name(n).is_some())
+        .or_else(|| {
+            ["task", "__index_level_0__"]
+                .into_iter()
+                .find(|n| schema.column_with_name(n).is_some())
+                .map(str::to_string)
+        })
+        .ok_or_else(|| {
+            Error::format(
+                path,
+                "task",
+                "no task column (pandas index, `task` or `__index_level_0__`)",
+            )
+        })?;
+    if schema.column_with_name("task_index").is_none() {
+        return Err(Error::format(path, "task_index", "column missing"));
+    }
+    let mut tasks = Vec::new();
+    for b in &batches {
+        let t = b.column_by_name(&name).expect("in schema");
+        let ti = b.column_by_name("task_index").expect("in schema");
+        for i in 0..b.num_rows() {
+            let row = tasks.len();
+            let s = str_at(t.as_ref(), i)
+                .map_err(|e| Error::format(path, "task", format!("row {row}: {e}")))?;
+            let idx = int_at(ti.as_ref(), i).map_err(|e| Error::format(path, "task_index", e))?;
+            if idx != row as i64 {
+                return Err(Error::format(
+                    path,
+                    "task_index",
+                    format!(
+                        "row {row} has task_index {idx}; LeRobot looks tasks up by row, so they must be 0, 1, 2, …"
+                    ),
+                ));
+            }
+            tasks.push(s);
+        }
+    }
+    Ok(tasks)
+}
+
+/// All `meta/episodes/chunk-*/file-*.parquet`, sorted by path (as LeRobot
+/// globs them).
+fn episode_files(root: &Path) -> Result<Vec<PathBuf>> {
+    let dir = root.join(EPISODES_DIR);
+    let mut out = Vec::new();
+    let rd = match std::fs::read_dir(&dir) {
+        Ok(r) => r,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            return Err(Error::Missing {
+                path: dir,
+                what: "episode metadata (meta/episodes/chunk-*/file-*.parquet)",
+            });
+        }
+        Err(e) => return Err(Error::io(&dir, e)),
+    };
+    for chunk in rd {
+        let chunk = chunk.map_err(|e| Error::io(&dir, e))?.path();
+        if !chunk.is_dir() {
+            continue;
+        }
+        for f in std::fs::read_dir(&chunk).map_err(|e| Error::io(&chunk, e))? {
+            let f = f.map_err(|e| Error::io(&chunk, e))?.path();
+            if f.extension().is_some_and(|x| x == "parquet") {
+                out.push(f);
+            }
+        }
+    }
+    out.sort();
+    if out.is_empty() {
+        return Err(Error::Missing {
+            path: dir,
+            what: "episode metadata (meta/episodes/chunk-*/file-*.parquet)",
+        });
+    }
+    Ok(out)
+}
+
+fn read_episodes(root: &Path, info: &Info, tasks: &[String]) -> Result<Vec<Episode>> {
+    let mut episodes: Vec<Episode> = Vec::new();
+    for path in episode_files(root)? {
+        let (schema, batches) = read_all(&path, "episode metadata")?;
+        for c in [
+            "episode_index",
+            "tasks",
+            "length",
+            "data/chunk_index",
+            "data/file_index",
+            "dataset_from_index",
+            "dataset_to_index",
+        ] {
+            if schema.column_with_name(c).is_none() {
+                return Err(Error::format(&path, c, "column missing"));
+            }
+        }
+        // stats/<feature>/<stat> and videos/<feature>/<key> columns.
+        let mut stat_cols: BTreeMap<String, Vec<(String, usize)>> = BTreeMap::new();
+        let mut video_keys: Vec<String> = Vec::new();
+        for (i, fld) in schema.fields().iter().enumerate() {
+            if let Some(rest) = fld.name().strip_prefix("stats/")
+                && let Some((feat, stat)) = rest.rsplit_once('/')
+            {
+                stat_cols
+                    .entry(feat.to_string())
+                    .or_default()
+                    .push((stat.to_string(), i));
+            }
+            if let Some(rest) = fld.name().strip_prefix("videos/")
+                && let Some(key) = rest.strip_suffix("/chunk_index")
+            {
+                video_keys.push(key.to_string());
+            }
+        }
+        for b in &batches {
+            let col = |c: &str| b.column_by_name(c).expect("checked in schema");
+            for i in 0..b.num_rows() {
+                let row = episodes.len();
+                let fmt = |c: &str, m: String| Error::format(&path, c, m);
+                let get = |c: &str| -> Result<usize> {
+                    let v = int_at(col(c).as_ref(), i).map_err(|e| fmt(c, e))?;
+                    usize::try_from(v).map_err(|_| fmt(c, format!("row {i}: negative ({v})")))
+                };
+                let ep = Episode {
+                    episode_index: get("episode_index")?,
+                    tasks: str_list_at(col("tasks").as_ref(), i).map_err(|e| fmt("tasks", e))?,
+                    length: get("length")?,
+                    data_chunk_index: get("data/chunk_index")?,
+                    data_file_index: get("data/file_index")?,
+                    dataset_from_index: get("dataset_from_index")?,
+                    dataset_to_index: get("dataset_to_index")?,
+                    videos: {
+                        let mut m = BTreeMap::new();
+                        for k in &video_keys {
+                            let c = |s: &str| format!("videos/{k}/{s}");
+                            let span = (|| -> Result<VideoSpan, (String, String)> {
+                                let g = |s: &str| {
+                                    let name = c(s);
+                                    b.column_by_name(&name)
+                                        .ok_or_else(|| (name.clone(), "column missing".to_string()))
+                                        .map(|a| (name, a))
+                                };
+                                let (n1, a) = g("chunk_index")?;
+                                let (n2, f) = g("file_index")?;
+                                let (n3, t0) = g("from_timestamp")?;
+                                let (n4, t1) = g("to_timestamp")?;
+                                Ok(VideoSpan {
+                                    chunk_index: int_at(a.as_ref(), i).map_err(|e| (n1, e))?.max(0)
+                                        as usize,
+                                    file_index: int_at(f.as_ref(), i).map_err(|e| (n2, e))?.max(0)
+                                        as usize,
+                                    from_timestamp: float_at(t0.as_ref(), i)
+                                        .map_err(|e| (n3, e))?,
+                                    to_timestamp: float_at(t1.as_ref(), i).map_err(|e| (n4, e))?,
+                                })
+                            })()
+                            .map_err(|(n, e)| fmt(&n, e))?;
+                            m.insert(k.clone(), span);
+                        }
+                        m
+                    },
+                    stats: {
+                        let mut m = BTreeMap::new();
+                        for (feat, cols) in &stat_cols {
+                            m.insert(
+                                feat.clone(),
+                                episode_stats(b, cols, i)
+                                    .map_err(|(c, e)| fmt(&format!("stats/{feat}/{c}"), e))?,
+                            );
+                        }
+                        m
+                    },
+                };
+                // Consistency, in LeRobot's terms.
+                if ep.episode_index != row {
+                    return Err(fmt(
+                        "episode_index",
+                        format!(
+                            "row {i} has episode_index {}, expected {row} (episodes are stored in order)",
+                            ep.episode_index
+                        ),
+                    ));
+                }
+                let prev_to = episodes.last().map(|e| e.dataset_to_index).unwrap_or(0);
+                if ep.dataset_from_index != prev_to {
+                    return Err(fmt(
+                        "dataset_from_index",
+                        format!(
+                            "episode {row} starts at {}, the previous episode ends at {prev_to}",
+                            ep.dataset_from_index
+                        ),
+                    ));
+                }
+                if ep.dataset_to_index < ep.dataset_from_index
+                    || ep.dataset_to_index - ep.dataset_from_index != ep.length
+                {
+                    return Err(fmt(
+                        "length",
+                        format!(
+                            "episode {row} has length {} but spans {}..{}",
+                            ep.length, ep.dataset_from_index, ep.dataset_to_index
+                        ),
+                    ));
+                }
+                if let Some(t) = ep.tasks.iter().find(|t| !tasks.contains(t)) {
+                    return Err(fmt(
+                        "tasks",
+                        format!("episode {row} has task {t:?}, which meta/tasks.parquet lacks"),
+                    ));
+                }
+                for k in ep.videos.keys() {
+                    if !info.feature(k).is_some_and(|f| f.dtype == Dtype::Video) {
+                        return Err(fmt(
+                            &format!("videos/{k}/chunk_index"),
+                            "not a video feature in info.json".into(),
+                        ));
+                    }
+                }
+                episodes.push(ep);
+            }
+        }
+    }
+    Ok(episodes)
+}
+
+fn episode_stats(
+    b: &RecordBatch,
+    cols: &[(String, usize)],
+    row: usize,
+) -> Result<FeatureStats, (String, String)> {
+    let mut st = FeatureStats {
+        shape: Vec::new(),
+        min: Vec::new(),
+        max: Vec::new(),
+        mean: Vec::new(),
+        std: Vec::new(),
+        count: 0,
+        quantiles: Vec::new(),
+    };
+    for (stat, idx) in cols {
+        let (v, shape) = flatten_row(b.column(*idx).as_ref(), row)
+            .map_err(|e| (stat.clone(), format!("row {row}: {e}")))?;
+        match stat.as_str() {
+            "min" => {
+                st.shape = shape;
+                st.min = v;
+            }
+            "max" => st.max = v,
+            "mean" => st.mean = v,
+            "std" => st.std = v,
+            "count" => st.count = v.first().copied().unwrap_or(0.0) as u64,
+            q if q.len() > 1
+                && q.starts_with('q')
+                && q[1..].bytes().all(|c| c.is_ascii_digit()) =>
+            {
+                st.quantiles.push((q.to_string(), v));
+            }
+            _ => {}
+        }
+    }
+    st.quantiles.sort_by(|a, b| a.0.cmp(&b.0));
+    Ok(st)
+}
+
+/// Group episodes by data file and check each file's footer against them.
+fn check_data_files(
+    root: &Path,
+    info: &Info,
+    episodes: &[Episode],
+) -> Result<(Vec<DataFile>, Vec<usize>)> {
+    let mut by_file: BTreeMap<(usize, usize), Vec<usize>> = BTreeMap::new();
+    for (i, e) in episodes.iter().enumerate() {
+        by_file
+            .entry((e.data_chunk_index, e.data_file_index))
+            .or_default()
+            .push(i);
+    }
+    let mut files = Vec::new();
+    for ((c, f), eps) in &by_file {
+        let rel = info.data_file(*c, *f);
+        let path = root.join(&rel);
+        // Episodes of a file are consecutive: one frame range.
+        let first = episodes[eps[0]].dataset_from_index;
+        let mut to = first;
+        for &i in eps {
+            if episodes[i].dataset_from_index != to {
+                return Err(Error::format(
+                    root.join(EPISODES_DIR),
+                    "data/file_index",
+                    format!(
+                        "the episodes in {rel} are not consecutive (episode {i} starts at {}, expected {to})",
+                        episodes[i].dataset_from_index
+                    ),
+                ));
+            }
+            to = episodes[i].dataset_to_index;
+        }
+        let file = match File::open(&path) {
+            Ok(f) => f,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                return Err(Error::Missing {
+                    path,
+                    what: "data file named by the episode metadata",
+                });
+            }
+            Err(e) => return Err(Error::io(&path, e)),
+        };
+        let b =
+            ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| Error::parquet(&path, e))?;
+        let rows = b.metadata().file_metadata().num_rows().max(0) as usize;
+        if rows != to - first {
+            return Err(Error::format(
+                &path,
+                "dataset_from_index/dataset_to_index",
+                format!(
+                    "the file has {rows} rows, the episode metadata puts {} frames in it (episodes {}..={}, frames {first}..{to})",
+                    to - first,
+                    eps[0],
+                    eps[eps.len() - 1]
+                ),
+            ));
+        }
+        let schema = b.schema();
+        for feat in &info.features {
+            check_column(&path, feat, schema)?;
+        }
+        files.push(DataFile { rel, first, rows });
+    }
+    files.sort_by_key(|f| f.first);
+    let episode_file = episodes
+        .iter()
+        .map(|e| {
+            let rel = info.data_file(e.data_chunk_index, e.data_file_index);
+            files.iter().position(|f| f.rel == rel).unwrap_or(0)
+        })
+        .collect();
+    Ok((files, episode_file))
+}
+
+/// A data file's column for `feat` has the type and shape `info.json` says.
+fn check_column(path: &Path, feat: &FeatureSpec, schema: &SchemaRef) -> Result<()> {
+    if !readable(feat) {
+        return Ok(());
+    }
+    let Some((_, fld)) = schema.column_with_name(&feat.name) else {
+        return Err(Error::format(
+            path,
+            &feat.name,
+            "column missing from the data file",
+        ));
+    };
+    let dt = fld.data_type();
+    let bad = |m: String| Err(Error::format(path, &feat.name, m));
+    let leaf_ok = |t: &DataType| match feat.dtype {
+        Dtype::Float32 => t == &DataType::Float32,
+        Dtype::Float64 => t == &DataType::Float64,
+        Dtype::Int64 => t == &DataType::Int64,
+        Dtype::Bool => t == &DataType::Boolean,
+        Dtype::String => matches!(t, DataType::Utf8 | DataType::LargeUtf8 | DataType::Utf8View),
+        _ => false,
+    };
+    let d = feat.num_values();
+    match (&feat.dtype, dt) {
+        (Dtype::Image, DataType::Struct(fields)) => {
+            match fields
+                .iter()
+                .find(|f| f.name() == "bytes")
+                .map(|f| f.data_type())
+            {
+                Some(DataType::Binary | DataType::LargeBinary | DataType::BinaryView) => Ok(()),
+                _ => bad(format!(
+                    "holds {dt}, an image column is struct<bytes: binary, path: string>"
+                )),
+            }
+        }
+        (Dtype::Image, _) => bad(format!(
+            "holds {dt}, an image column is struct<bytes: binary, path: string>"
+        )),
+        (_, DataType::FixedSizeList(child, n)) => {
+            if !leaf_ok(child.data_type()) {
+                bad(format!("holds {dt}, info.json says {}", feat.dtype))
+            } else if *n as usize != d {
+                bad(format!(
+                    "rows have {n} values, info.json's shape {:?} needs {d}",
+                    feat.shape
+                ))
+            } else {
+                Ok(())
+            }
+        }
+        (_, DataType::List(child) | DataType::LargeList(child)) => {
+            if leaf_ok(child.data_type()) {
+                Ok(())
+            } else {
+                bad(format!("holds {dt}, info.json says {}", feat.dtype))
+            }
+        }
+        (_, t) => {
+            if !leaf_ok(t) {
+                bad(format!("holds {dt}, info.json says {}", feat.dtype))
+            } else if d != 1 {
+                bad(format!(
+                    "is a scalar column, info.json's shape is {:?}",
+                    feat.shape
+                ))
+            } else {
+                Ok(())
+            }
+        }
+    }
+}
