@@ -167,6 +167,11 @@ impl Env {
         self.variant
     }
 
+    /// The rendering settings.
+    pub fn config(&self) -> EnvConfig {
+        self.cfg
+    }
+
     /// The seed.
     pub fn seed(&self) -> u64 {
         self.seed

@@ -21,6 +21,7 @@
 
 pub mod env;
 pub mod perturb;
+pub mod record;
 pub mod render;
 pub mod tasks;
 pub mod world;

@@ -301,3 +301,81 @@ fn bench_knn_small_run_is_exact() {
         "{table}"
     );
 }
+
+#[test]
+fn sim_commands_work_and_reject_bad_variants() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = distal(&["sim", "list"]);
+    assert!(o.status.success());
+    let list = String::from_utf8_lossy(&o.stdout);
+    for name in [
+        "push_block",
+        "push_t",
+        "pick_place",
+        "peg_insert",
+        "cap_pull",
+        "sort_blocks",
+        "robot_init",
+        "texture",
+    ] {
+        assert!(list.contains(name), "{name} missing from `sim list`");
+    }
+    let png = dir.path().join("r.png");
+    let o = distal(&[
+        "sim",
+        "render",
+        "--variant",
+        "cap_pull/light/2",
+        "--seed",
+        "1",
+        "--size",
+        "32",
+        "--out",
+        p(&png),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(&std::fs::read(&png).unwrap()[1..4], b"PNG");
+    let demos = dir.path().join("demos");
+    let o = distal(&[
+        "sim",
+        "demos",
+        "--task",
+        "push_block",
+        "--task",
+        "sort_blocks/language/3",
+        "--episodes",
+        "2",
+        "--image-size",
+        "16",
+        "--wrist-size",
+        "16",
+        "--out",
+        p(&demos),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(demos.join("meta/info.json")).unwrap())
+            .unwrap();
+    assert_eq!(info["total_episodes"], 4);
+    for bad in ["push_blok", "push_block/camera/7", "push_block/wind/1"] {
+        let o = distal(&["sim", "render", "--variant", bad, "--out", p(&png)]);
+        assert!(
+            !o.status.success() && stderr(&o).contains("--variant"),
+            "{bad}: {}",
+            stderr(&o)
+        );
+    }
+    // A second recording into the same directory is refused, and leaves it intact.
+    let o = distal(&[
+        "sim",
+        "demos",
+        "--task",
+        "push_block",
+        "--episodes",
+        "1",
+        "--out",
+        p(&demos),
+    ]);
+    assert!(!o.status.success());
+    assert!(demos.join("meta/info.json").exists());
+}

@@ -5,16 +5,57 @@ use std::time::Instant;
 
 use anyhow::{Result, bail};
 use clap::{Args, Subcommand};
-use distal_sim::{Env, EnvConfig, Image, PerturbKind, TaskKind, Variant};
+use distal_data::{DatasetWriter, PngCompression, WriterOptions};
+use distal_sim::{Env, EnvConfig, Image, PerturbKind, TaskKind, Variant, record};
+
+use crate::progress;
 
 #[derive(Subcommand, Debug)]
 pub enum SimCommand {
     /// List the tasks and the perturbation axes.
     List,
+    /// Record scripted-expert demonstrations as a LeRobot v3.0 dataset.
+    Demos(DemosArgs),
     /// Render a variant's cameras over an expert rollout into one PNG.
     Render(RenderArgs),
     /// Measure environment steps per second with rendering, on one thread.
     Bench(SimBenchArgs),
+}
+
+/// Record demonstrations of the scripted experts as a LeRobot v3.0 dataset.
+///
+/// For each task (or variant), runs the expert on consecutive seeds and keeps
+/// the successful episodes until `--episodes` are recorded (or, with
+/// `--keep-failures`, records every attempt). Images are stored as PNG in the
+/// parquet files; success, variant and hidden parameters go to the episode
+/// sidecar meta/distal_episodes.jsonl.
+#[derive(Args, Debug)]
+#[command(after_help = "Examples:\n  \
+    distal sim demos --task push_block --episodes 50 --out demos/push_block\n  \
+    distal sim demos --task all --episodes 20 --out demos/all\n  \
+    distal sim demos --task pick_place --task cap_pull/light/2 --episodes 10 --keep-failures --out demos/mix")]
+pub struct DemosArgs {
+    /// Task or variant to record (repeat for several; `all` for every task).
+    #[arg(long, required = true)]
+    pub task: Vec<String>,
+    /// Episodes to record per task (successful ones, unless --keep-failures).
+    #[arg(long, default_value_t = 20)]
+    pub episodes: usize,
+    /// Output dataset directory (must not exist, or be empty).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// First episode seed; seeds count up from here per task.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Record failed attempts too (by default they are filtered out).
+    #[arg(long)]
+    pub keep_failures: bool,
+    /// Scene camera side, pixels.
+    #[arg(long, default_value_t = 64)]
+    pub image_size: u32,
+    /// Wrist camera side, pixels.
+    #[arg(long, default_value_t = 64)]
+    pub wrist_size: u32,
 }
 
 /// Render the scene camera and the wrist cameras of one episode.
@@ -57,6 +98,7 @@ pub fn run(cmd: &SimCommand) -> Result<()> {
             list();
             Ok(())
         }
+        SimCommand::Demos(a) => demos(a),
         SimCommand::Render(a) => render(a),
         SimCommand::Bench(a) => bench(a),
     }
@@ -93,6 +135,86 @@ fn list() {
     for k in PerturbKind::ALL {
         println!("  {:<11} {}", k.name(), k.describe());
     }
+}
+
+fn demos(a: &DemosArgs) -> Result<()> {
+    if a.episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    for (flag, v) in [
+        ("--image-size", a.image_size),
+        ("--wrist-size", a.wrist_size),
+    ] {
+        if !(8..=512).contains(&v) {
+            bail!("{flag} must be between 8 and 512 pixels");
+        }
+    }
+    let mut variants = Vec::new();
+    for t in &a.task {
+        if t == "all" {
+            variants.extend(TaskKind::ALL.iter().map(|&k| Variant::clean(k)));
+        } else {
+            variants.push(
+                t.parse::<Variant>()
+                    .map_err(|e| anyhow::anyhow!("--task: {e}"))?,
+            );
+        }
+    }
+    let cfg = record::recording_config(a.image_size, a.wrist_size);
+    let mut writer = DatasetWriter::create_with(
+        &a.out,
+        record::FPS,
+        Some("distal_sim"),
+        record::features(&cfg),
+        WriterOptions {
+            png_compression: PngCompression::Fast,
+            ..WriterOptions::default()
+        },
+    )?;
+    let pb = progress::bar((variants.len() * a.episodes) as u64, "demos");
+    let mut rows = Vec::new();
+    for v in &variants {
+        let (mut kept, mut attempts) = (0usize, 0usize);
+        let max_attempts = 3 * a.episodes + 10;
+        while kept < a.episodes {
+            if attempts >= max_attempts {
+                bail!(
+                    "{v}: only {kept} successful expert episodes in {attempts} attempts; \
+                     pass --keep-failures to record failures too"
+                );
+            }
+            let mut env = Env::new(*v, a.seed + attempts as u64, cfg);
+            attempts += 1;
+            let keep_failures = a.keep_failures;
+            let (_, saved) = record::record_episode(
+                &mut writer,
+                &mut env,
+                |_, env| env.expert_action(),
+                |s| s.success || keep_failures,
+            )?;
+            if saved {
+                kept += 1;
+                pb.inc(1);
+            }
+        }
+        rows.push((v.to_string(), kept, attempts));
+    }
+    pb.finish_and_clear();
+    let (episodes, frames) = (writer.num_episodes(), writer.num_frames());
+    let root = writer.finish()?;
+    println!("| variant | episodes | attempts | expert success |");
+    println!("|---|---|---|---|");
+    for (v, kept, attempts) in rows {
+        println!(
+            "| {v} | {kept} | {attempts} | {:.0}% |",
+            100.0 * kept as f64 / attempts as f64
+        );
+    }
+    println!(
+        "\nwrote {episodes} episodes, {frames} frames to {}",
+        root.display()
+    );
+    Ok(())
 }
 
 fn render(a: &RenderArgs) -> Result<()> {
