@@ -34,8 +34,9 @@ pub fn run(_args: &ExperimentArgs) -> Result<()> {
         println!("  [{}] {stage}", if *ready { "ready" } else { "to come" });
     }
     println!(
-        "\nThe scoring core is usable today through `distal knn` and `distal auroc` on your own\n\
-         embeddings (see README.md). Nothing was run and no files were written."
+        "\nUsable today: `distal knn` and `distal auroc` on your own embeddings, and\n\
+         `distal sim list | render | demos | bench` for the benchmark (see README.md).\n\
+         Nothing was run and no files were written."
     );
     Ok(())
 }
