@@ -1,0 +1,5 @@
+//! # distal-nn
+//!
+//! Models and training on candle (work in progress).
+
+pub mod train;
