@@ -1,0 +1,597 @@
+//! The benchmark tier's flow-matching policy: pi0.5's architecture at small
+//! size ("mini pi0.5").
+//!
+//! * **Prefix:** a SigLIP-style tower embeds each camera into patch tokens,
+//!   a linear projector maps them to the prefix width; the prompt's word
+//!   tokens (scaled by √width, as pi0.5) and one state token follow. The
+//!   prefix attends to itself bidirectionally through pre-norm blocks.
+//! * **Action expert:** `action_horizon` action tokens (`action_in_proj`).
+//!   In every layer each stream applies its own norms, projections and MLP,
+//!   and one attention runs over the concatenated tokens: prefix queries see
+//!   the prefix only, action queries see the prefix and every action token
+//!   (the prefix never sees the actions). The flow time conditions every
+//!   expert norm through adaRMS (scale, shift, gate).
+//! * **Flow matching:** `t ~ Beta(1.5, 1)·0.999 + 0.001`,
+//!   `x_t = t·noise + (1 − t)·a`, target `noise − a`, MSE. Sampling integrates
+//!   10 Euler steps from t = 1 to 0, reusing the prefix keys and values.
+//! * **Advantage conditioning and CFG:** the prompt ends with "Advantage:
+//!   positive/negative" or nothing (see [`crate::tokenizer::prompt`]); at
+//!   inference `v = v_u + w·(v_c − v_u)` at every Euler step, both branches
+//!   at the same `x` and batched together.
+//!
+//! The state enters as a token through a linear layer (openpi's `pi05_libero`
+//! drops the state; LeRobot writes it into the prompt as discretised text);
+//! that is the one deliberate difference from pi0.5, made because the
+//! benchmark's word tokenizer has no number tokens.
+
+use candle_core::{D, DType, Device, Module, Result, Tensor};
+use candle_nn::{Embedding, Init, VarBuilder, VarMap};
+use rand::{Rng, RngExt};
+use rand_distr::{Beta, Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+
+use crate::nn::{
+    AdaRmsNorm, AttnProj, LayerNorm, Linear, Mlp, attention, key_mask, sincos_embedding,
+};
+use crate::vit::{Vit, VitConfig};
+
+/// Sizes of the policy.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct PolicyConfig {
+    /// The vision tower (shared by all cameras).
+    pub vision: VitConfig,
+    /// Cameras per observation.
+    pub cameras: usize,
+    /// Prefix width.
+    pub width: usize,
+    /// Action-expert width.
+    pub expert_width: usize,
+    /// Layers (the prefix and the expert have the same number).
+    pub layers: usize,
+    /// Attention heads (shared by both streams).
+    pub heads: usize,
+    /// Width of one head (shared by both streams).
+    pub head_dim: usize,
+    /// Prefix MLP width.
+    pub mlp: usize,
+    /// Expert MLP width.
+    pub expert_mlp: usize,
+    /// Word vocabulary size.
+    pub vocab_size: usize,
+    /// Prompt length in tokens.
+    pub max_prompt_len: usize,
+    /// Proprioceptive state dimension.
+    pub state_dim: usize,
+    /// Action dimension.
+    pub action_dim: usize,
+    /// Actions per chunk.
+    pub action_horizon: usize,
+    /// Norm epsilon.
+    pub eps: f64,
+    /// Weight of the backbone's auxiliary action loss (see [`MiniPi05::loss`]).
+    pub aux_weight: f64,
+}
+
+impl Default for PolicyConfig {
+    /// The benchmark tier: three 64×64 cameras, width 64, 2 layers, H = 8.
+    fn default() -> Self {
+        Self {
+            vision: VitConfig::default(),
+            cameras: 3,
+            width: 64,
+            expert_width: 64,
+            layers: 2,
+            heads: 4,
+            head_dim: 16,
+            mlp: 128,
+            expert_mlp: 128,
+            vocab_size: 64,
+            max_prompt_len: 16,
+            state_dim: 8,
+            action_dim: 8,
+            action_horizon: 8,
+            eps: 1e-6,
+            aux_weight: 0.5,
+        }
+    }
+}
+
+impl PolicyConfig {
+    /// Prefix tokens: image patches, prompt, state.
+    pub fn prefix_len(&self) -> usize {
+        self.cameras * self.vision.num_patches() + self.max_prompt_len + 1
+    }
+}
+
+/// Parameter name prefixes of the backbone (vision tower, projector and
+/// prefix stream), frozen when fine-tuning the action expert only.
+pub const BACKBONE_PREFIXES: [&str; 3] = ["vision.", "projector.", "prefix."];
+
+/// One batch of observations.
+#[derive(Debug, Clone)]
+pub struct ObsBatch {
+    /// Images `(B, cameras, 3, H, W)` in [-1, 1], or `None` when
+    /// `image_tokens` are given (cached features of a frozen tower).
+    pub images: Option<Tensor>,
+    /// Vision-tower patch tokens `(B, cameras·patches, vision width)`.
+    pub image_tokens: Option<Tensor>,
+    /// State `(B, state_dim)`.
+    pub state: Tensor,
+    /// Prompt token ids `(B, max_prompt_len)` (u32).
+    pub tokens: Tensor,
+    /// Prompt validity `(B, max_prompt_len)` (1 = token, 0 = padding).
+    pub token_mask: Tensor,
+}
+
+/// Per-layer keys and values of the prefix, computed once per observation
+/// and reused by every Euler step.
+#[derive(Debug, Clone)]
+pub struct PrefixCache {
+    kv: Vec<(Tensor, Tensor)>,
+    mask: Tensor,
+    /// Final prefix hidden states `(B, T, width)` after the final norm.
+    pub hidden: Tensor,
+    valid: Tensor,
+}
+
+impl PrefixCache {
+    /// The same cache cut from the autograd graph: training the action
+    /// expert with a frozen backbone sends no gradient into the prefix.
+    pub fn detach(&self) -> Self {
+        Self {
+            kv: self
+                .kv
+                .iter()
+                .map(|(k, v)| (k.detach(), v.detach()))
+                .collect(),
+            mask: self.mask.clone(),
+            hidden: self.hidden.detach(),
+            valid: self.valid.clone(),
+        }
+    }
+}
+
+struct PrefixLayer {
+    input_layernorm: LayerNorm,
+    self_attn: AttnProj,
+    post_attention_layernorm: LayerNorm,
+    mlp: Mlp,
+}
+
+struct ExpertLayer {
+    input_layernorm: AdaRmsNorm,
+    self_attn: AttnProj,
+    post_attention_layernorm: AdaRmsNorm,
+    mlp: Mlp,
+}
+
+/// The policy.
+pub struct MiniPi05 {
+    cfg: PolicyConfig,
+    vision: Vit,
+    projector: Linear,
+    embed_tokens: Embedding,
+    state_proj: Linear,
+    prefix_pos: Tensor,
+    prefix_layers: Vec<PrefixLayer>,
+    prefix_norm: LayerNorm,
+    expert_pos: Tensor,
+    expert_layers: Vec<ExpertLayer>,
+    expert_norm: AdaRmsNorm,
+    action_in_proj: Linear,
+    action_out_proj: Linear,
+    time_mlp_in: Linear,
+    time_mlp_out: Linear,
+    aux_head: Linear,
+}
+
+impl MiniPi05 {
+    /// A policy with fresh parameters in `varmap`.
+    pub fn new(varmap: &VarMap, cfg: &PolicyConfig, device: &Device) -> Result<Self> {
+        let vb = VarBuilder::from_varmap(varmap, DType::F32, device);
+        Self::from_vb(&vb, cfg)
+    }
+
+    /// A policy reading (or creating) its parameters through `vb`.
+    pub fn from_vb(vb: &VarBuilder, cfg: &PolicyConfig) -> Result<Self> {
+        let inner = cfg.heads * cfg.head_dim;
+        if inner == 0 || cfg.layers == 0 {
+            candle_core::bail!("policy config: heads, head_dim and layers must be positive");
+        }
+        let vision = Vit::new(&vb.pp("vision"), &cfg.vision)?;
+        let projector = Linear::new(&vb.pp("projector"), cfg.vision.hidden_size, cfg.width, true)?;
+        let pre = vb.pp("prefix");
+        let embed = pre.pp("embed_tokens").get_with_hints(
+            (cfg.vocab_size, cfg.width),
+            "weight",
+            Init::Randn {
+                mean: 0.0,
+                stdev: 1.0 / (cfg.width as f64).sqrt(),
+            },
+        )?;
+        let embed_tokens = Embedding::new(embed, cfg.width);
+        let state_proj = Linear::new(&pre.pp("state_proj"), cfg.state_dim, cfg.width, true)?;
+        let prefix_pos = pre.pp("position_embedding").get_with_hints(
+            (cfg.prefix_len(), cfg.width),
+            "weight",
+            Init::Randn {
+                mean: 0.0,
+                stdev: 0.02,
+            },
+        )?;
+        let mut prefix_layers = Vec::new();
+        let mut expert_layers = Vec::new();
+        let ex = vb.pp("expert");
+        // The expert is conditioned on the time embedding of its own width.
+        let cond = cfg.expert_width;
+        for i in 0..cfg.layers {
+            let p = pre.pp("layers").pp(i.to_string());
+            prefix_layers.push(PrefixLayer {
+                input_layernorm: LayerNorm::new(&p.pp("input_layernorm"), cfg.width, cfg.eps)?,
+                self_attn: AttnProj::new(
+                    &p.pp("self_attn"),
+                    cfg.width,
+                    cfg.heads,
+                    cfg.head_dim,
+                    false,
+                    "o_proj",
+                )?,
+                post_attention_layernorm: LayerNorm::new(
+                    &p.pp("post_attention_layernorm"),
+                    cfg.width,
+                    cfg.eps,
+                )?,
+                mlp: Mlp::new(&p.pp("mlp"), cfg.width, cfg.mlp)?,
+            });
+            let e = ex.pp("layers").pp(i.to_string());
+            expert_layers.push(ExpertLayer {
+                input_layernorm: AdaRmsNorm::new(
+                    &e.pp("input_layernorm"),
+                    cfg.expert_width,
+                    cond,
+                    cfg.eps,
+                )?,
+                self_attn: AttnProj::new(
+                    &e.pp("self_attn"),
+                    cfg.expert_width,
+                    cfg.heads,
+                    cfg.head_dim,
+                    false,
+                    "o_proj",
+                )?,
+                post_attention_layernorm: AdaRmsNorm::new(
+                    &e.pp("post_attention_layernorm"),
+                    cfg.expert_width,
+                    cond,
+                    cfg.eps,
+                )?,
+                mlp: Mlp::new(&e.pp("mlp"), cfg.expert_width, cfg.expert_mlp)?,
+            });
+        }
+        let prefix_norm = LayerNorm::new(&pre.pp("norm"), cfg.width, cfg.eps)?;
+        let expert_pos = ex.pp("position_embedding").get_with_hints(
+            (cfg.action_horizon, cfg.expert_width),
+            "weight",
+            Init::Randn {
+                mean: 0.0,
+                stdev: 0.02,
+            },
+        )?;
+        let expert_norm = AdaRmsNorm::new(&ex.pp("norm"), cfg.expert_width, cond, cfg.eps)?;
+        Ok(Self {
+            cfg: cfg.clone(),
+            vision,
+            projector,
+            embed_tokens,
+            state_proj,
+            prefix_pos,
+            prefix_layers,
+            prefix_norm,
+            expert_pos,
+            expert_layers,
+            expert_norm,
+            action_in_proj: Linear::new(
+                &vb.pp("action_in_proj"),
+                cfg.action_dim,
+                cfg.expert_width,
+                true,
+            )?,
+            action_out_proj: Linear::new(
+                &vb.pp("action_out_proj"),
+                cfg.expert_width,
+                cfg.action_dim,
+                true,
+            )?,
+            time_mlp_in: Linear::new(
+                &vb.pp("time_mlp_in"),
+                cfg.expert_width,
+                cfg.expert_width,
+                true,
+            )?,
+            time_mlp_out: Linear::new(
+                &vb.pp("time_mlp_out"),
+                cfg.expert_width,
+                cfg.expert_width,
+                true,
+            )?,
+            aux_head: Linear::new(
+                &pre.pp("action_head"),
+                cfg.width,
+                cfg.action_horizon * cfg.action_dim,
+                true,
+            )?,
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &PolicyConfig {
+        &self.cfg
+    }
+
+    /// Vision-tower patch tokens of every camera: images
+    /// `(B, cameras, 3, H, W)` → `(B, cameras·patches, vision width)`.
+    pub fn image_tokens(&self, images: &Tensor) -> Result<Tensor> {
+        let (b, c, ch, h, w) = images.dims5()?;
+        if c != self.cfg.cameras {
+            candle_core::bail!("policy expects {} cameras, got {c}", self.cfg.cameras);
+        }
+        let tokens = self.vision.forward(&images.reshape((b * c, ch, h, w))?)?;
+        let (_, p, d) = tokens.dims3()?;
+        tokens.reshape((b, c * p, d))
+    }
+
+    /// The paper's "SigLIP features (pre-LM)": vision-tower tokens
+    /// mean-pooled over all patches of all cameras, `(B, vision width)`.
+    pub fn encoder_features(&self, images: &Tensor) -> Result<Tensor> {
+        self.image_tokens(images)?.mean(1)
+    }
+
+    /// The "post-LM" features: prefix outputs mean-pooled over the valid
+    /// prefix tokens, `(B, width)`.
+    pub fn post_lm_features(&self, obs: &ObsBatch) -> Result<Tensor> {
+        let cache = self.prefix(obs)?;
+        let v = cache.valid.unsqueeze(D::Minus1)?;
+        let sum = cache.hidden.broadcast_mul(&v)?.sum(1)?;
+        sum.broadcast_div(&v.sum(1)?)
+    }
+
+    /// Runs the prefix stream once: its per-layer keys and values and its
+    /// final hidden states.
+    pub fn prefix(&self, obs: &ObsBatch) -> Result<PrefixCache> {
+        let img = match (&obs.image_tokens, &obs.images) {
+            (Some(t), _) => t.clone(),
+            (None, Some(images)) => self.image_tokens(images)?,
+            (None, None) => candle_core::bail!("an observation batch needs images or image tokens"),
+        };
+        let b = img.dim(0)?;
+        let dev = img.device().clone();
+        let img = self.projector.forward(&img)?;
+        let lang = (self.embed_tokens.forward(&obs.tokens)? * (self.cfg.width as f64).sqrt())?;
+        let state = self.state_proj.forward(&obs.state)?.unsqueeze(1)?;
+        let x = Tensor::cat(&[&img, &lang, &state], 1)?;
+        let t = x.dim(1)?;
+        if t != self.cfg.prefix_len() {
+            candle_core::bail!(
+                "prefix has {t} tokens, the policy was built for {}",
+                self.cfg.prefix_len()
+            );
+        }
+        let mut x = x.broadcast_add(&self.prefix_pos.unsqueeze(0)?)?;
+        let n_img = img.dim(1)?;
+        let valid = Tensor::cat(
+            &[
+                Tensor::ones((b, n_img), DType::F32, &dev)?,
+                obs.token_mask.to_dtype(DType::F32)?,
+                Tensor::ones((b, 1), DType::F32, &dev)?,
+            ],
+            1,
+        )?;
+        let mask = key_mask(&valid)?;
+        let mut kv = Vec::with_capacity(self.prefix_layers.len());
+        for layer in &self.prefix_layers {
+            let (q, k, v) = layer.self_attn.qkv(&layer.input_layernorm.forward(&x)?)?;
+            let a = attention(&q, &k, &v, Some(&mask))?;
+            x = (x + layer.self_attn.out(&a)?)?;
+            x = (&x
+                + layer
+                    .mlp
+                    .forward(&layer.post_attention_layernorm.forward(&x)?)?)?;
+            kv.push((k, v));
+        }
+        let hidden = self.prefix_norm.forward(&x)?;
+        Ok(PrefixCache {
+            kv,
+            mask,
+            hidden,
+            valid,
+        })
+    }
+
+    /// Time conditioning vector `(B, expert width)` for flow times `t` (B,).
+    fn time_cond(&self, t: &Tensor) -> Result<Tensor> {
+        let e = sincos_embedding(t, self.cfg.expert_width, 4e-3, 4.0)?;
+        let e = candle_nn::ops::silu(&self.time_mlp_in.forward(&e)?)?;
+        candle_nn::ops::silu(&self.time_mlp_out.forward(&e)?)
+    }
+
+    /// The velocity field `v(x_t, t | prefix)`: `x_t` (B, H, A), `t` (B,).
+    pub fn velocity(&self, cache: &PrefixCache, x_t: &Tensor, t: &Tensor) -> Result<Tensor> {
+        let (b, h, _) = x_t.dims3()?;
+        let cond = self.time_cond(t)?;
+        let mut x = self
+            .action_in_proj
+            .forward(x_t)?
+            .broadcast_add(&self.expert_pos.unsqueeze(0)?)?;
+        // Action queries see every prefix key (masked by validity) and every
+        // action key.
+        let dev = x_t.device();
+        let expert_valid = Tensor::ones((b, h), DType::F32, dev)?;
+        let (pb, pt) = cache.valid.dims2()?;
+        if pb != b {
+            candle_core::bail!("prefix batch {pb} differs from the action batch {b}");
+        }
+        let mask = key_mask(&Tensor::cat(&[&cache.valid, &expert_valid], 1)?)?;
+        let _ = pt;
+        for (layer, (pk, pv)) in self.expert_layers.iter().zip(&cache.kv) {
+            let (xn, gate) = layer.input_layernorm.forward(&x, &cond)?;
+            let (q, k, v) = layer.self_attn.qkv(&xn)?;
+            let k = Tensor::cat(&[pk, &k], 2)?;
+            let v = Tensor::cat(&[pv, &v], 2)?;
+            let a = layer.self_attn.out(&attention(&q, &k, &v, Some(&mask))?)?;
+            x = (x + a.broadcast_mul(&gate)?)?;
+            let (xn, gate) = layer.post_attention_layernorm.forward(&x, &cond)?;
+            x = (&x + layer.mlp.forward(&xn)?.broadcast_mul(&gate)?)?;
+        }
+        let (xn, _) = self.expert_norm.forward(&x, &cond)?;
+        self.action_out_proj.forward(&xn)
+    }
+
+    /// The training loss for actions `(B, H, A)` with given noise and times
+    /// (draw them with [`flow_inputs`]): the flow-matching MSE plus
+    /// `aux_weight` times an auxiliary MSE of a linear head on the pooled
+    /// prefix output that regresses the chunk.
+    ///
+    /// Why the auxiliary term: as in pi0, the action expert reads the prefix's
+    /// per-layer keys and values, so the last prefix layer's output (its
+    /// attention output, MLP and the final norm) never reaches the flow loss
+    /// and would stay at its random initialisation. pi0.5 trains the backbone
+    /// with an action-token objective of its own; this head is the benchmark
+    /// tier's stand-in, and it makes the "post-LM" features trained ones.
+    pub fn loss(
+        &self,
+        obs: &ObsBatch,
+        actions: &Tensor,
+        noise: &Tensor,
+        t: &Tensor,
+    ) -> Result<Tensor> {
+        let cache = self.prefix(obs)?;
+        let flow = self.loss_with_cache(&cache, actions, noise, t)?;
+        if self.cfg.aux_weight == 0.0 {
+            return Ok(flow);
+        }
+        let v = cache.valid.unsqueeze(D::Minus1)?;
+        let pooled = cache
+            .hidden
+            .broadcast_mul(&v)?
+            .sum(1)?
+            .broadcast_div(&v.sum(1)?)?;
+        let pred = self.aux_head.forward(&pooled)?.reshape(actions.shape())?;
+        let aux = (pred - actions)?.sqr()?.mean_all()?;
+        flow + (aux * self.cfg.aux_weight)?
+    }
+
+    /// The flow-matching loss alone, from a prefix already computed (e.g.
+    /// detached, when the backbone is frozen and only the expert trains).
+    pub fn loss_with_cache(
+        &self,
+        cache: &PrefixCache,
+        actions: &Tensor,
+        noise: &Tensor,
+        t: &Tensor,
+    ) -> Result<Tensor> {
+        let tb = t.unsqueeze(1)?.unsqueeze(2)?;
+        let x_t = (noise.broadcast_mul(&tb)? + actions.broadcast_mul(&(1.0 - &tb)?)?)?;
+        let target = (noise - actions)?;
+        let v = self.velocity(cache, &x_t, t)?;
+        (v - target)?.sqr()?.mean_all()
+    }
+
+    /// Samples action chunks by `steps` Euler steps from t = 1 to 0, starting
+    /// from `noise` (B, H, A). With `uncond` (the same observations with the
+    /// unconditional prompt) and guidance `w`, every step uses
+    /// `v_u + w·(v_c − v_u)`; `w = 1` is the conditional velocity alone and
+    /// `w = 0` the unconditional one, exactly.
+    pub fn sample(
+        &self,
+        cond: &ObsBatch,
+        uncond: Option<&ObsBatch>,
+        w: f64,
+        noise: &Tensor,
+        steps: usize,
+    ) -> Result<Tensor> {
+        let steps = steps.max(1);
+        let b = noise.dim(0)?;
+        let guided = uncond.is_some() && w != 1.0;
+        let cache = match (guided, uncond) {
+            (true, Some(u)) => self.prefix(&cat_obs(cond, u)?)?,
+            _ => self.prefix(cond)?,
+        };
+        let dt = -1.0 / steps as f64;
+        let mut x = noise.clone();
+        for s in 0..steps {
+            let t = 1.0 + s as f64 * dt;
+            let v = if guided {
+                let xx = Tensor::cat(&[&x, &x], 0)?;
+                let tt = Tensor::full(t as f32, 2 * b, x.device())?;
+                let vv = self.velocity(&cache, &xx, &tt)?;
+                let (vc, vu) = (vv.narrow(0, 0, b)?, vv.narrow(0, b, b)?);
+                guide(&vc, &vu, w)?
+            } else {
+                let tt = Tensor::full(t as f32, b, x.device())?;
+                self.velocity(&cache, &x, &tt)?
+            };
+            x = (x + (v * dt)?)?;
+        }
+        Ok(x)
+    }
+}
+
+/// `v_u + w·(v_c − v_u)`, exactly `v_c` for w = 1 and `v_u` for w = 0.
+pub fn guide(vc: &Tensor, vu: &Tensor, w: f64) -> Result<Tensor> {
+    if w == 1.0 {
+        Ok(vc.clone())
+    } else if w == 0.0 {
+        Ok(vu.clone())
+    } else {
+        vu + ((vc - vu)? * w)?
+    }
+}
+
+/// Concatenates two observation batches along the batch dimension.
+pub fn cat_obs(a: &ObsBatch, b: &ObsBatch) -> Result<ObsBatch> {
+    let opt = |x: &Option<Tensor>, y: &Option<Tensor>| -> Result<Option<Tensor>> {
+        match (x, y) {
+            (Some(x), Some(y)) => Ok(Some(Tensor::cat(&[x, y], 0)?)),
+            (None, None) => Ok(None),
+            _ => candle_core::bail!("observation batches differ in what they carry"),
+        }
+    };
+    Ok(ObsBatch {
+        images: opt(&a.images, &b.images)?,
+        image_tokens: opt(&a.image_tokens, &b.image_tokens)?,
+        state: Tensor::cat(&[&a.state, &b.state], 0)?,
+        tokens: Tensor::cat(&[&a.tokens, &b.tokens], 0)?,
+        token_mask: Tensor::cat(&[&a.token_mask, &b.token_mask], 0)?,
+    })
+}
+
+/// Noise `(B, H, A)` and flow times `(B,)` with
+/// `t ~ Beta(1.5, 1)·0.999 + 0.001`, drawn from `rng`.
+pub fn flow_inputs<R: Rng>(
+    rng: &mut R,
+    b: usize,
+    h: usize,
+    a: usize,
+    device: &Device,
+) -> Result<(Tensor, Tensor)> {
+    let noise: Vec<f32> = (0..b * h * a).map(|_| rng.sample(StandardNormal)).collect();
+    let beta = Beta::new(1.5f32, 1.0).expect("valid Beta parameters");
+    let t: Vec<f32> = (0..b).map(|_| beta.sample(rng) * 0.999 + 0.001).collect();
+    Ok((
+        Tensor::from_vec(noise, (b, h, a), device)?,
+        Tensor::from_vec(t, b, device)?,
+    ))
+}
+
+/// Standard normal noise `(B, H, A)` for sampling.
+pub fn sample_noise<R: Rng>(
+    rng: &mut R,
+    b: usize,
+    h: usize,
+    a: usize,
+    device: &Device,
+) -> Result<Tensor> {
+    let noise: Vec<f32> = (0..b * h * a).map(|_| rng.sample(StandardNormal)).collect();
+    Tensor::from_vec(noise, (b, h, a), device)
+}

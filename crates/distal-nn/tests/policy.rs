@@ -1,0 +1,382 @@
+//! The flow policy: gradients reach every trainable parameter (and none
+//! reaches a frozen one), it can memorise a handful of chunks, CFG has the
+//! right limits, and save → load gives identical outputs.
+
+use candle_core::{DType, Device, Result, Tensor, Var};
+use candle_nn::{Optimizer, VarMap};
+use distal_nn::policy::{
+    BACKBONE_PREFIXES, MiniPi05, ObsBatch, PolicyConfig, flow_inputs, sample_noise,
+};
+use distal_nn::tokenizer::{AdvantageLabel, WordTokenizer, prompt};
+use distal_nn::vit::VitConfig;
+use rand::SeedableRng;
+
+fn tiny() -> PolicyConfig {
+    PolicyConfig {
+        vision: VitConfig {
+            image_size: 16,
+            patch_size: 8,
+            hidden_size: 32,
+            num_hidden_layers: 1,
+            num_attention_heads: 2,
+            intermediate_size: 64,
+            ..VitConfig::default()
+        },
+        cameras: 2,
+        width: 32,
+        expert_width: 24,
+        layers: 2,
+        heads: 2,
+        head_dim: 8,
+        mlp: 64,
+        expert_mlp: 48,
+        vocab_size: 32,
+        max_prompt_len: 6,
+        state_dim: 2,
+        action_dim: 3,
+        action_horizon: 4,
+        eps: 1e-6,
+        aux_weight: 0.5,
+    }
+}
+
+fn batch(
+    cfg: &PolicyConfig,
+    tok: &WordTokenizer,
+    prompts: &[String],
+    seed: u64,
+) -> Result<ObsBatch> {
+    let dev = Device::Cpu;
+    let b = prompts.len();
+    let s = cfg.vision.image_size;
+    let images = Tensor::rand(-1f32, 1.0, (b, cfg.cameras, 3, s, s), &dev)?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let state = sample_noise(&mut rng, b, 1, cfg.state_dim, &dev)?.reshape((b, cfg.state_dim))?;
+    let (mut ids, mut mask) = (Vec::new(), Vec::new());
+    for p in prompts {
+        let (i, m) = tok.encode(p);
+        ids.extend(i);
+        mask.extend(m);
+    }
+    Ok(ObsBatch {
+        images: Some(images),
+        image_tokens: None,
+        state,
+        tokens: Tensor::from_vec(ids, (b, cfg.max_prompt_len), &dev)?,
+        token_mask: Tensor::from_vec(mask, (b, cfg.max_prompt_len), &dev)?,
+    })
+}
+
+fn tokenizer() -> WordTokenizer {
+    WordTokenizer::build(["push the red block", "pick the cube"], 6)
+}
+
+fn grads_by_name(vm: &VarMap, loss: &Tensor) -> Result<Vec<(String, Option<f32>)>> {
+    let g = loss.backward()?;
+    let data = vm.data().lock().unwrap();
+    let mut out: Vec<(String, Option<f32>)> = data
+        .iter()
+        .map(|(name, var): (&String, &Var)| {
+            let n = g.get(var.as_tensor()).map(|t| {
+                t.abs()
+                    .unwrap()
+                    .max_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+            });
+            (name.clone(), n)
+        })
+        .collect();
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    Ok(out)
+}
+
+#[test]
+fn every_parameter_gets_a_gradient() -> Result<()> {
+    let cfg = tiny();
+    let vm = VarMap::new();
+    let policy = MiniPi05::new(&vm, &cfg, &Device::Cpu)?;
+    let tok = tokenizer();
+    let obs = batch(
+        &cfg,
+        &tok,
+        &[
+            "push the red block".into(),
+            prompt("pick the cube", Some(AdvantageLabel::Positive)),
+        ],
+        1,
+    )?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+    let actions = sample_noise(
+        &mut rng,
+        2,
+        cfg.action_horizon,
+        cfg.action_dim,
+        &Device::Cpu,
+    )?;
+    let (noise, t) = flow_inputs(
+        &mut rng,
+        2,
+        cfg.action_horizon,
+        cfg.action_dim,
+        &Device::Cpu,
+    )?;
+    // The adaRMS modulations start at zero, so their own gradient is
+    // non-zero but everything behind a zero gate gets none on step 0: take
+    // one optimizer step first, as training does.
+    let mut opt = candle_nn::AdamW::new_lr(vm.all_vars(), 1e-2)?;
+    opt.backward_step(&policy.loss(&obs, &actions, &noise, &t)?)?;
+    let report = grads_by_name(&vm, &policy.loss(&obs, &actions, &noise, &t)?)?;
+    let dead: Vec<_> = report
+        .iter()
+        .filter(|(_, g)| g.is_none_or(|g| g == 0.0))
+        .map(|(n, _)| n.clone())
+        .collect();
+    // Embedding rows of words the batch does not use get no gradient; the
+    // table as a whole must.
+    assert!(dead.is_empty(), "parameters without gradient: {dead:?}");
+    assert!(report.len() > 40, "{} parameters", report.len());
+    Ok(())
+}
+
+#[test]
+fn frozen_backbone_gets_no_gradient() -> Result<()> {
+    let cfg = tiny();
+    let vm = VarMap::new();
+    let policy = MiniPi05::new(&vm, &cfg, &Device::Cpu)?;
+    let tok = tokenizer();
+    let obs = batch(
+        &cfg,
+        &tok,
+        &["push the red block".into(), "pick the cube".into()],
+        3,
+    )?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+    let actions = sample_noise(
+        &mut rng,
+        2,
+        cfg.action_horizon,
+        cfg.action_dim,
+        &Device::Cpu,
+    )?;
+    let (noise, t) = flow_inputs(
+        &mut rng,
+        2,
+        cfg.action_horizon,
+        cfg.action_dim,
+        &Device::Cpu,
+    )?;
+    let mut opt = candle_nn::AdamW::new_lr(vm.all_vars(), 1e-2)?;
+    opt.backward_step(&policy.loss(&obs, &actions, &noise, &t)?)?;
+    let cache = policy.prefix(&obs)?.detach();
+    let report = grads_by_name(&vm, &policy.loss_with_cache(&cache, &actions, &noise, &t)?)?;
+    for (name, g) in report {
+        let frozen = BACKBONE_PREFIXES.iter().any(|p| name.starts_with(p));
+        if frozen {
+            assert!(g.is_none(), "frozen {name} got a gradient");
+        } else {
+            assert!(
+                g.is_some_and(|g| g > 0.0),
+                "trainable {name} got no gradient"
+            );
+        }
+    }
+    Ok(())
+}
+
+#[test]
+fn memorises_a_handful_of_chunks() -> Result<()> {
+    let cfg = tiny();
+    let vm = VarMap::new();
+    let policy = MiniPi05::new(&vm, &cfg, &Device::Cpu)?;
+    let tok = tokenizer();
+    let prompts: Vec<String> = vec![
+        "push the red block".into(),
+        "pick the cube".into(),
+        "push the cube".into(),
+        "pick the red block".into(),
+    ];
+    let obs = batch(&cfg, &tok, &prompts, 5)?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(6);
+    let actions = sample_noise(
+        &mut rng,
+        4,
+        cfg.action_horizon,
+        cfg.action_dim,
+        &Device::Cpu,
+    )?;
+    let mut opt = candle_nn::AdamW::new(
+        vm.all_vars(),
+        candle_nn::ParamsAdamW {
+            lr: 3e-3,
+            weight_decay: 0.0,
+            ..Default::default()
+        },
+    )?;
+    for _ in 0..600 {
+        // Repeat the 4 chunks 8 times with different noise and times.
+        let reps = 8;
+        let obs_r = repeat(&obs, reps)?;
+        let act_r = Tensor::cat(&vec![&actions; reps], 0)?;
+        let (noise, t) = flow_inputs(
+            &mut rng,
+            4 * reps,
+            cfg.action_horizon,
+            cfg.action_dim,
+            &Device::Cpu,
+        )?;
+        opt.backward_step(&policy.loss(&obs_r, &act_r, &noise, &t)?)?;
+    }
+    let noise = sample_noise(
+        &mut rng,
+        4,
+        cfg.action_horizon,
+        cfg.action_dim,
+        &Device::Cpu,
+    )?;
+    let sampled = policy.sample(&obs, None, 1.0, &noise, 10)?;
+    let mse = (sampled - &actions)?
+        .sqr()?
+        .mean_all()?
+        .to_scalar::<f32>()?;
+    let var = actions.sqr()?.mean_all()?.to_scalar::<f32>()?;
+    assert!(
+        mse < 0.05 * var,
+        "sampled chunks MSE {mse} vs action variance {var}"
+    );
+    Ok(())
+}
+
+fn repeat(o: &ObsBatch, n: usize) -> Result<ObsBatch> {
+    let r = |t: &Tensor| Tensor::cat(&vec![t; n], 0);
+    Ok(ObsBatch {
+        images: o.images.as_ref().map(r).transpose()?,
+        image_tokens: o.image_tokens.as_ref().map(r).transpose()?,
+        state: r(&o.state)?,
+        tokens: r(&o.tokens)?,
+        token_mask: r(&o.token_mask)?,
+    })
+}
+
+#[test]
+fn cfg_limits_are_exact() -> Result<()> {
+    let cfg = tiny();
+    let vm = VarMap::new();
+    let policy = MiniPi05::new(&vm, &cfg, &Device::Cpu)?;
+    // Train one step so that the zero-initialised modulations are live.
+    let tok = tokenizer();
+    let task = "push the red block";
+    let cond = batch(
+        &cfg,
+        &tok,
+        &[prompt(task, Some(AdvantageLabel::Positive))],
+        7,
+    )?;
+    let mut uncond = cond.clone();
+    let (ids, mask) = tok.encode(&prompt(task, None));
+    uncond.tokens = Tensor::from_vec(ids, (1, cfg.max_prompt_len), &Device::Cpu)?;
+    uncond.token_mask = Tensor::from_vec(mask, (1, cfg.max_prompt_len), &Device::Cpu)?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
+    let a = sample_noise(
+        &mut rng,
+        1,
+        cfg.action_horizon,
+        cfg.action_dim,
+        &Device::Cpu,
+    )?;
+    let (n, t) = flow_inputs(
+        &mut rng,
+        1,
+        cfg.action_horizon,
+        cfg.action_dim,
+        &Device::Cpu,
+    )?;
+    let mut opt = candle_nn::AdamW::new_lr(vm.all_vars(), 1e-2)?;
+    opt.backward_step(&policy.loss(&cond, &a, &n, &t)?)?;
+
+    let noise = sample_noise(
+        &mut rng,
+        1,
+        cfg.action_horizon,
+        cfg.action_dim,
+        &Device::Cpu,
+    )?;
+    let c = policy
+        .sample(&cond, None, 1.0, &noise, 10)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    let u = policy
+        .sample(&uncond, None, 1.0, &noise, 10)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    let w1 = policy
+        .sample(&cond, Some(&uncond), 1.0, &noise, 10)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    let w0 = policy
+        .sample(&cond, Some(&uncond), 0.0, &noise, 10)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    let w2 = policy
+        .sample(&cond, Some(&uncond), 2.0, &noise, 10)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    assert_eq!(w1, c, "w = 1 is the conditional sample");
+    // w = 0 runs the batched two-branch pass: equal up to batching round-off.
+    let close = |x: &[f32], y: &[f32]| {
+        x.iter()
+            .zip(y)
+            .all(|(a, b)| (a - b).abs() <= 1e-5 * (1.0 + b.abs()))
+    };
+    assert!(
+        close(&w0, &u),
+        "w = 0 is the unconditional sample: {w0:?} vs {u:?}"
+    );
+    assert!(
+        c != u && !close(&w2, &c),
+        "the label changes the sample and guidance changes it further"
+    );
+    Ok(())
+}
+
+#[test]
+fn save_load_gives_identical_outputs() -> Result<()> {
+    let cfg = tiny();
+    let vm = VarMap::new();
+    let policy = MiniPi05::new(&vm, &cfg, &Device::Cpu)?;
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("policy.safetensors");
+    vm.save(&path)?;
+    let mut vm2 = VarMap::new();
+    let policy2 = MiniPi05::new(&vm2, &cfg, &Device::Cpu)?;
+    vm2.load(&path)?;
+    let tok = tokenizer();
+    let obs = batch(&cfg, &tok, &["pick the cube".into()], 9)?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(10);
+    let noise = sample_noise(
+        &mut rng,
+        1,
+        cfg.action_horizon,
+        cfg.action_dim,
+        &Device::Cpu,
+    )?;
+    let a = policy
+        .sample(&obs, None, 1.0, &noise, 10)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    let b = policy2
+        .sample(&obs, None, 1.0, &noise, 10)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    assert_eq!(a, b);
+    assert_eq!(
+        policy
+            .encoder_features(obs.images.as_ref().unwrap())?
+            .dims(),
+        &[1, 32]
+    );
+    assert_eq!(policy.post_lm_features(&obs)?.dims(), &[1, 32]);
+    let _ = DType::F32;
+    Ok(())
+}
