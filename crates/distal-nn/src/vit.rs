@@ -89,7 +89,11 @@ pub struct Vit {
 impl Vit {
     /// A tower under `vb` (e.g. `vision_model`).
     pub fn new(vb: &VarBuilder, cfg: &VitConfig) -> Result<Self> {
-        if cfg.image_size % cfg.patch_size != 0 || cfg.hidden_size % cfg.num_attention_heads != 0 {
+        if cfg.patch_size == 0
+            || cfg.num_attention_heads == 0
+            || !cfg.image_size.is_multiple_of(cfg.patch_size)
+            || !cfg.hidden_size.is_multiple_of(cfg.num_attention_heads)
+        {
             candle_core::bail!(
                 "vision config: image_size {} must be a multiple of patch_size {}, and hidden_size {} of the heads {}",
                 cfg.image_size,

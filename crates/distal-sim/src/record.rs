@@ -22,7 +22,7 @@
 use distal_data::{DatasetWriter, FeatureSpec, Frame, RgbImage};
 use serde::{Deserialize, Serialize};
 
-use crate::env::{ACTION_DIM, Env, EnvConfig, Observation, STATE_DIM};
+use crate::env::{ACTION_DIM, Env, EnvConfig, Observation, STATE_DIM, StepInfo};
 use crate::render::Image;
 use crate::tasks::FailureVisibility;
 
@@ -111,6 +111,40 @@ fn rgb(img: Image) -> distal_data::Result<RgbImage> {
     RgbImage::new(img.width, img.height, img.rgb)
 }
 
+/// One recorded frame: the observation before `action`, the action, and the
+/// outcome of the step.
+pub fn frame(obs: Observation, action: &[f32; ACTION_DIM], info: &StepInfo) -> distal_data::Result<Frame> {
+    let mut wrists = obs.wrists.into_iter();
+    let (Some(wl), Some(wr)) = (wrists.next(), wrists.next()) else {
+        return Err(distal_data::Error::Usage(
+            "recording needs both wrist cameras (EnvConfig::wrist_cameras = 2)".into(),
+        ));
+    };
+    Ok(Frame::new()
+        .with(SCENE_KEY, rgb(obs.scene)?)
+        .with(WRIST_KEYS[0], rgb(wl)?)
+        .with(WRIST_KEYS[1], rgb(wr)?)
+        .with("observation.state", obs.state.to_vec())
+        .with("action", action.to_vec())
+        .with("next.done", info.done)
+        .with("next.success", info.success))
+}
+
+/// The sidecar entry of a finished episode.
+pub fn summary(env: &Env) -> EpisodeSummary {
+    EpisodeSummary {
+        success: env.success(),
+        variant: env.variant().to_string(),
+        task_kind: env.variant().task.name().to_string(),
+        visibility: env.variant().task.visibility(),
+        seed: env.seed(),
+        steps: env.steps(),
+        instruction: env.instruction().to_string(),
+        canonical_instruction: env.canonical_instruction(),
+        hidden: env.hidden(),
+    }
+}
+
 /// Runs `env` to the end with `policy` choosing each action from the current
 /// observation, recording every frame into `writer` as one episode. With
 /// `keep = |summary| false` the episode is discarded instead (e.g. to keep
@@ -132,33 +166,9 @@ pub fn record_episode(
         let obs = env.observe();
         let action = policy(&obs, env);
         let info = env.step(&action);
-        let mut wrists = obs.wrists.into_iter();
-        let (Some(wl), Some(wr)) = (wrists.next(), wrists.next()) else {
-            return Err(distal_data::Error::Usage(
-                "the environment rendered fewer than two wrist cameras".into(),
-            ));
-        };
-        let frame = Frame::new()
-            .with(SCENE_KEY, rgb(obs.scene)?)
-            .with(WRIST_KEYS[0], rgb(wl)?)
-            .with(WRIST_KEYS[1], rgb(wr)?)
-            .with("observation.state", obs.state.to_vec())
-            .with("action", action.to_vec())
-            .with("next.done", info.done)
-            .with("next.success", info.success);
-        writer.add_frame(frame)?;
+        writer.add_frame(frame(obs, &action, &info)?)?;
     }
-    let summary = EpisodeSummary {
-        success: env.success(),
-        variant: env.variant().to_string(),
-        task_kind: env.variant().task.name().to_string(),
-        visibility: env.variant().task.visibility(),
-        seed: env.seed(),
-        steps: env.steps(),
-        instruction: env.instruction().to_string(),
-        canonical_instruction: env.canonical_instruction(),
-        hidden: env.hidden(),
-    };
+    let summary = summary(env);
     if keep(&summary) {
         let extra = serde_json::to_value(&summary).expect("summary serialises");
         writer.save_episode_with_extra(env.instruction(), extra)?;

@@ -1,0 +1,5 @@
+//! The distal pipeline as library functions: every stage of `distal
+//! experiment` (and of the CLI commands) is one of these, callable from Rust
+//! on your own data and models.
+
+pub mod pipeline;

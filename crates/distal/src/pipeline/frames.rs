@@ -1,0 +1,161 @@
+//! A recorded dataset held in memory for training and scoring: camera images,
+//! states and actions per frame, and the episodes' tasks and outcomes.
+
+use anyhow::{Context, Result, bail};
+use candle_core::{Device, Tensor};
+use distal_core::EpisodeLayout;
+use distal_data::Dataset;
+use distal_sim::record::{EpisodeSummary, SCENE_KEY, WRIST_KEYS};
+
+/// Frames of a dataset, episode after episode.
+pub struct FrameStore {
+    /// `frames × cameras × size × size × 3` bytes (HWC per camera).
+    pub images: Vec<u8>,
+    /// Cameras per frame (scene, left wrist, right wrist).
+    pub cameras: usize,
+    /// Image side, pixels.
+    pub size: usize,
+    /// `frames × state_dim`.
+    pub state: Vec<f32>,
+    /// `frames × action_dim`.
+    pub action: Vec<f32>,
+    /// State dimension.
+    pub state_dim: usize,
+    /// Action dimension.
+    pub action_dim: usize,
+    /// Episode boundaries.
+    pub layout: EpisodeLayout,
+    /// Per episode: what the recorder knew (task, variant, success, hidden).
+    pub episodes: Vec<EpisodeSummary>,
+}
+
+impl FrameStore {
+    /// Reads every frame of a dataset recorded by `distal sim` (its episode
+    /// sidecar gives task, variant and success).
+    pub fn load(ds: &Dataset) -> Result<Self> {
+        let keys = [SCENE_KEY, WRIST_KEYS[0], WRIST_KEYS[1]];
+        let mut images = Vec::new();
+        let (mut state, mut action) = (Vec::new(), Vec::new());
+        let mut lengths = Vec::new();
+        let mut episodes = Vec::new();
+        let mut size = 0usize;
+        let (mut sd, mut ad) = (0, 0);
+        for e in 0..ds.num_episodes() {
+            let extra = ds
+                .episode_extra(e)
+                .with_context(|| format!("{}: episode {e} has no distal sidecar entry", ds.root().display()))?;
+            let summary: EpisodeSummary = serde_json::from_value(extra.clone())
+                .with_context(|| format!("{}: episode {e}: unreadable sidecar entry", ds.root().display()))?;
+            let frames = ds.read_episode(e, None)?;
+            let n = frames.index.len();
+            let cams: Vec<&[distal_data::RgbImage]> = keys
+                .iter()
+                .map(|k| {
+                    frames.columns.get(*k).and_then(|c| c.as_images()).with_context(|| {
+                        format!("{}: feature `{k}` is missing or not an image", ds.root().display())
+                    })
+                })
+                .collect::<Result<_>>()?;
+            let st = frames.columns.get("observation.state").and_then(|c| c.as_f32());
+            let ac = frames.columns.get("action").and_then(|c| c.as_f32());
+            let (Some(st), Some(ac)) = (st, ac) else {
+                bail!("{}: `observation.state` and `action` must be float32 features", ds.root().display());
+            };
+            if n == 0 {
+                bail!("{}: episode {e} has no frames", ds.root().display());
+            }
+            sd = st.len() / n;
+            ad = ac.len() / n;
+            for t in 0..n {
+                for cam in &cams {
+                    let img = &cam[t];
+                    if size == 0 {
+                        size = img.width() as usize;
+                    }
+                    if img.width() as usize != size || img.height() as usize != size {
+                        bail!("{}: every camera image must be {size}×{size}", ds.root().display());
+                    }
+                    images.extend_from_slice(img.as_bytes());
+                }
+            }
+            state.extend_from_slice(st);
+            action.extend_from_slice(ac);
+            lengths.push(n);
+            episodes.push(summary);
+        }
+        if lengths.is_empty() {
+            bail!("{}: the dataset has no episodes", ds.root().display());
+        }
+        Ok(Self {
+            images,
+            cameras: keys.len(),
+            size,
+            state,
+            action,
+            state_dim: sd,
+            action_dim: ad,
+            layout: EpisodeLayout::from_lengths(&lengths)?,
+            episodes,
+        })
+    }
+
+    /// Number of frames.
+    pub fn len(&self) -> usize {
+        self.layout.n_frames()
+    }
+
+    /// Whether there are no frames (never for a loaded store).
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Images of `frames` as `(B, cameras, 3, size, size)` in [-1, 1].
+    pub fn images_tensor(&self, frames: &[usize], device: &Device) -> Result<Tensor> {
+        let per = self.cameras * self.size * self.size * 3;
+        let mut out = Vec::with_capacity(frames.len() * per);
+        for &f in frames {
+            let src = &self.images[f * per..(f + 1) * per];
+            out.extend(chw(src, self.cameras, self.size));
+        }
+        Ok(Tensor::from_vec(out, (frames.len(), self.cameras, 3, self.size, self.size), device)?)
+    }
+
+    /// States of `frames`, `(B, state_dim)`.
+    pub fn state_tensor(&self, frames: &[usize], device: &Device) -> Result<Tensor> {
+        let d = self.state_dim;
+        let v: Vec<f32> = frames.iter().flat_map(|&f| self.state[f * d..(f + 1) * d].iter().copied()).collect();
+        Ok(Tensor::from_vec(v, (frames.len(), d), device)?)
+    }
+
+    /// Action chunks of length `h` starting at each of `frames`, `(B, h, A)`;
+    /// past its episode's end a chunk repeats the episode's last action.
+    pub fn chunk_tensor(&self, frames: &[usize], h: usize, device: &Device) -> Result<Tensor> {
+        let a = self.action_dim;
+        let ep = self.layout.episode_of_frames();
+        let mut v = Vec::with_capacity(frames.len() * h * a);
+        for &f in frames {
+            let end = self.layout.range(ep[f]).end;
+            for k in 0..h {
+                let t = (f + k).min(end - 1);
+                v.extend_from_slice(&self.action[t * a..(t + 1) * a]);
+            }
+        }
+        Ok(Tensor::from_vec(v, (frames.len(), h, a), device)?)
+    }
+}
+
+/// `cams × H × W × 3` bytes (HWC) → `cams × 3 × H × W` floats in [-1, 1].
+pub fn chw(src: &[u8], cams: usize, size: usize) -> Vec<f32> {
+    let hw = size * size;
+    let mut out = vec![0f32; cams * 3 * hw];
+    for c in 0..cams {
+        let img = &src[c * hw * 3..(c + 1) * hw * 3];
+        let dst = &mut out[c * 3 * hw..(c + 1) * 3 * hw];
+        for (p, px) in img.chunks_exact(3).enumerate() {
+            for ch in 0..3 {
+                dst[ch * hw + p] = f32::from(px[ch]) / 127.5 - 1.0;
+            }
+        }
+    }
+    out
+}

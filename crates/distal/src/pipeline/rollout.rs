@@ -1,0 +1,209 @@
+//! Closed-loop rollouts of a flow policy in the embedded benchmark, many
+//! episodes in lockstep so that one batched policy call serves every
+//! environment that needs a new action chunk.
+//!
+//! Each environment executes the first `replan` actions of every chunk it
+//! receives (openpi's LIBERO client replans every 5 of 10). The noise of each
+//! chunk comes from a stream seeded by the rollout seed and the episode's
+//! own seed, so results do not depend on how episodes are batched.
+
+use std::collections::VecDeque;
+
+use anyhow::Result;
+use candle_core::{Device, Tensor};
+use distal_data::Frame;
+use distal_nn::policy::{MiniPi05, ObsBatch};
+use distal_nn::tokenizer::{AdvantageLabel, WordTokenizer, prompt};
+use distal_sim::record::{self, EpisodeSummary};
+use distal_sim::{ACTION_DIM, Env, EnvConfig, Observation, Variant};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::frames::chw;
+
+/// How to run a policy.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct RolloutConfig {
+    /// Environments stepped in lockstep (the policy's batch).
+    pub parallel: usize,
+    /// Actions executed from each chunk before asking for a new one.
+    pub replan: usize,
+    /// Euler steps per chunk.
+    pub euler_steps: usize,
+    /// Classifier-free guidance weight (1 = conditional only).
+    pub guidance: f64,
+    /// Advantage label appended to the prompt (None: the plain instruction).
+    pub label: Option<AdvantageLabel>,
+    /// Seed of the sampling noise.
+    pub seed: u64,
+}
+
+impl Default for RolloutConfig {
+    fn default() -> Self {
+        Self {
+            parallel: 32,
+            replan: 4,
+            euler_steps: 10,
+            guidance: 1.0,
+            label: None,
+            seed: 0,
+        }
+    }
+}
+
+/// A finished episode: its summary and, when recording, its frames.
+pub struct Rollout {
+    /// What happened.
+    pub summary: EpisodeSummary,
+    /// The frames (observation before each action, the action, the outcome).
+    pub frames: Vec<Frame>,
+}
+
+struct Slot {
+    env: Env,
+    queue: VecDeque<[f32; ACTION_DIM]>,
+    frames: Vec<Frame>,
+    rng: ChaCha8Rng,
+}
+
+/// Observations → the policy's batch, for the given prompts.
+pub fn obs_batch(obs: &[&Observation], prompts: &[String], tok: &WordTokenizer, device: &Device) -> Result<ObsBatch> {
+    let b = obs.len();
+    let size = obs[0].scene.width as usize;
+    let mut images = Vec::with_capacity(b * 3 * 3 * size * size);
+    let mut state = Vec::with_capacity(b * obs[0].state.len());
+    for o in obs {
+        let mut bytes = Vec::with_capacity(3 * size * size * 3);
+        bytes.extend_from_slice(&o.scene.rgb);
+        for w in &o.wrists {
+            bytes.extend_from_slice(&w.rgb);
+        }
+        let cams = 1 + o.wrists.len();
+        images.extend(chw(&bytes, cams, size));
+        state.extend_from_slice(&o.state);
+    }
+    let cams = 1 + obs[0].wrists.len();
+    let sd = obs[0].state.len();
+    let (ids, mask) = tokens(prompts, tok);
+    let l = tok.max_len;
+    Ok(ObsBatch {
+        images: Some(Tensor::from_vec(images, (b, cams, 3, size, size), device)?),
+        image_tokens: None,
+        state: Tensor::from_vec(state, (b, sd), device)?,
+        tokens: Tensor::from_vec(ids, (b, l), device)?,
+        token_mask: Tensor::from_vec(mask, (b, l), device)?,
+    })
+}
+
+/// Token ids and masks of prompts, concatenated.
+pub fn tokens(prompts: &[String], tok: &WordTokenizer) -> (Vec<u32>, Vec<u8>) {
+    let (mut ids, mut mask) = (Vec::new(), Vec::new());
+    for p in prompts {
+        let (i, m) = tok.encode(p);
+        ids.extend(i);
+        mask.extend(m);
+    }
+    (ids, mask)
+}
+
+fn episode_rng(seed: u64, variant: &Variant, episode_seed: u64) -> ChaCha8Rng {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in variant.to_string().bytes().chain(episode_seed.to_le_bytes()).chain(seed.to_le_bytes()) {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x1000_0000_01b3);
+    }
+    ChaCha8Rng::seed_from_u64(h)
+}
+
+/// Runs every `(variant, seed)` episode to its end with `policy`, calling
+/// `on_done` for each finished one (in completion order) and `progress` with
+/// the number finished so far. With `record`, each rollout carries its frames.
+#[allow(clippy::too_many_arguments)]
+pub fn run_episodes(
+    policy: &MiniPi05,
+    tok: &WordTokenizer,
+    episodes: &[(Variant, u64)],
+    env_cfg: EnvConfig,
+    cfg: &RolloutConfig,
+    record: bool,
+    mut on_done: impl FnMut(Rollout) -> Result<()>,
+    progress: &dyn Fn(usize),
+) -> Result<Vec<EpisodeSummary>> {
+    let device = Device::Cpu;
+    let h = policy.config().action_horizon;
+    let a = policy.config().action_dim;
+    let replan = cfg.replan.clamp(1, h);
+    let mut pending = episodes.iter().rev().copied().collect::<Vec<_>>();
+    let mut slots: Vec<Slot> = Vec::new();
+    let mut summaries = Vec::with_capacity(episodes.len());
+    let mut finished = 0;
+    loop {
+        while slots.len() < cfg.parallel.max(1) {
+            let Some((v, seed)) = pending.pop() else { break };
+            slots.push(Slot {
+                env: Env::new(v, seed, env_cfg),
+                queue: VecDeque::new(),
+                frames: Vec::new(),
+                rng: episode_rng(cfg.seed, &v, seed),
+            });
+        }
+        if slots.is_empty() {
+            break;
+        }
+        let obs: Vec<Observation> = slots.iter_mut().map(|s| s.env.observe()).collect();
+        let need: Vec<usize> = (0..slots.len()).filter(|&i| slots[i].queue.is_empty()).collect();
+        if !need.is_empty() {
+            let sel: Vec<&Observation> = need.iter().map(|&i| &obs[i]).collect();
+            let instr: Vec<String> = need.iter().map(|&i| slots[i].env.instruction().to_string()).collect();
+            let cond_prompts: Vec<String> = instr.iter().map(|t| prompt(t, cfg.label)).collect();
+            let cond = obs_batch(&sel, &cond_prompts, tok, &device)?;
+            let uncond = if cfg.label.is_some() && cfg.guidance != 1.0 {
+                Some(obs_batch(&sel, &instr, tok, &device)?)
+            } else {
+                None
+            };
+            let mut noise = Vec::with_capacity(need.len() * h * a);
+            for &i in &need {
+                let n = distal_nn::policy::sample_noise(&mut slots[i].rng, 1, h, a, &device)?;
+                noise.extend(n.flatten_all()?.to_vec1::<f32>()?);
+            }
+            let noise = Tensor::from_vec(noise, (need.len(), h, a), &device)?;
+            let chunks = policy.sample(&cond, uncond.as_ref(), cfg.guidance, &noise, cfg.euler_steps)?;
+            let chunks = chunks.to_vec3::<f32>()?;
+            for (k, &i) in need.iter().enumerate() {
+                for step in chunks[k].iter().take(replan) {
+                    let mut act = [0f32; ACTION_DIM];
+                    for (d, v) in act.iter_mut().zip(step) {
+                        *d = *v;
+                    }
+                    slots[i].queue.push_back(act);
+                }
+            }
+        }
+        let mut done = Vec::new();
+        for (i, (slot, o)) in slots.iter_mut().zip(obs).enumerate() {
+            let act = slot.queue.pop_front().expect("every slot has a chunk");
+            let info = slot.env.step(&act);
+            if record {
+                slot.frames.push(record::frame(o, &act, &info)?);
+            }
+            if info.done {
+                done.push(i);
+            }
+        }
+        for &i in done.iter().rev() {
+            let slot = slots.swap_remove(i);
+            let summary = record::summary(&slot.env);
+            summaries.push(summary.clone());
+            on_done(Rollout {
+                summary,
+                frames: slot.frames,
+            })?;
+            finished += 1;
+            progress(finished);
+        }
+    }
+    Ok(summaries)
+}
