@@ -14,4 +14,7 @@ pub mod policy;
 pub mod tokenizer;
 pub mod train;
 pub mod traits;
+pub mod vae;
+pub mod value;
+pub mod variance;
 pub mod vit;

@@ -10,8 +10,99 @@
 //! (`q_proj`, `layer_norm1`, `mlp.fc1`, …) so that loading a real checkpoint
 //! is a prefix, not a mapping table.
 
-use candle_core::{D, DType, Module, Result, Tensor};
-use candle_nn::{Init, VarBuilder};
+use candle_core::{D, DType, Device, Module, Result, Shape, Tensor, Var};
+use candle_nn::var_builder::SimpleBackend;
+use candle_nn::{Init, VarBuilder, VarMap};
+use rand::{RngExt, SeedableRng};
+use rand_distr::{Distribution, Normal};
+
+/// Creates variables in a `VarMap` like `VarBuilder::from_varmap`, but draws
+/// their initial values from a seeded generator: each variable from its own
+/// ChaCha8 stream keyed by `(seed, full name)`. candle's CPU initialisers
+/// cannot be seeded, and reproducible experiments need seeded models.
+struct SeededBackend {
+    varmap: VarMap,
+    seed: u64,
+}
+
+fn name_hash(name: &str) -> u64 {
+    // FNV-1a: stable across runs and platforms.
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in name.bytes() {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x1000_0000_01b3);
+    }
+    h
+}
+
+impl SimpleBackend for SeededBackend {
+    fn get(&self, s: Shape, name: &str, h: Init, dtype: DType, dev: &Device) -> Result<Tensor> {
+        let mut data = self
+            .varmap
+            .data()
+            .lock()
+            .expect("the VarMap lock is never poisoned here");
+        if let Some(v) = data.get(name) {
+            if v.shape() != &s {
+                candle_core::bail!("shape mismatch on {name}: {s:?} <> {:?}", v.shape());
+            }
+            return Ok(v.as_tensor().clone());
+        }
+        let n = s.elem_count();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(self.seed ^ name_hash(name));
+        let values: Vec<f32> = match h {
+            Init::Const(c) => vec![c as f32; n],
+            Init::Uniform { lo, up } if lo < up => {
+                (0..n).map(|_| rng.random_range(lo..up) as f32).collect()
+            }
+            Init::Uniform { lo, .. } => vec![lo as f32; n],
+            Init::Randn { mean, stdev } => {
+                let d = Normal::new(mean, stdev.max(0.0)).map_err(|e| {
+                    candle_core::Error::Msg(format!("{name}: bad normal init: {e}"))
+                })?;
+                (0..n).map(|_| d.sample(&mut rng) as f32).collect()
+            }
+            Init::Kaiming { .. } => {
+                candle_core::bail!(
+                    "{name}: Kaiming init is not used by distal's models (use Uniform or Randn)"
+                )
+            }
+        };
+        let var = Var::from_tensor(&Tensor::from_vec(values, s, dev)?.to_dtype(dtype)?)?;
+        let t = var.as_tensor().clone();
+        data.insert(name.to_string(), var);
+        Ok(t)
+    }
+
+    fn get_unchecked(&self, name: &str, _dtype: DType, _dev: &Device) -> Result<Tensor> {
+        candle_core::bail!("{name}: parameters must be requested with a shape")
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.varmap
+            .data()
+            .lock()
+            .expect("the VarMap lock is never poisoned here")
+            .contains_key(name)
+    }
+}
+
+/// A `VarBuilder` over `varmap` with seeded initialisation (see above).
+pub fn seeded_var_builder(
+    varmap: &VarMap,
+    seed: u64,
+    dtype: DType,
+    device: &Device,
+) -> VarBuilder<'static> {
+    VarBuilder::from_backend(
+        Box::new(SeededBackend {
+            varmap: varmap.clone(),
+            seed,
+        }),
+        dtype,
+        device.clone(),
+    )
+}
 
 /// A linear layer `y = x Wᵀ + b`, with `W` of shape `(out, in)`.
 #[derive(Debug, Clone)]
@@ -58,10 +149,18 @@ impl Module for Linear {
         let dims = x.dims().to_vec();
         let in_dim = *dims.last().expect("at least 1-D input");
         let lead: usize = dims[..dims.len() - 1].iter().product();
-        let y = x.reshape((lead, in_dim))?.matmul(&self.weight.t()?)?;
+        let x2 = x.reshape((lead, in_dim))?;
         let y = match &self.bias {
-            Some(b) => y.broadcast_add(b)?,
-            None => y,
+            // The bias is folded into the matmul (`[x | 1]·[W | b]ᵀ`): its
+            // gradient then comes from the GEMM, not from candle's reduction
+            // over leading dimensions, which is several times slower.
+            Some(b) => {
+                let ones = Tensor::ones((lead, 1), x.dtype(), x.device())?;
+                let xa = Tensor::cat(&[&x2, &ones], 1)?;
+                let wa = Tensor::cat(&[&self.weight, &b.unsqueeze(1)?], 1)?;
+                xa.matmul(&wa.t()?)?
+            }
+            None => x2.matmul(&self.weight.t()?)?,
         };
         let mut out = dims;
         *out.last_mut().expect("non-empty") = self.weight.dim(0)?;
@@ -95,7 +194,14 @@ impl Module for LayerNorm {
         let xc = x.broadcast_sub(&mean)?;
         let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
         let xn = xc.broadcast_div(&(var + self.eps)?.sqrt()?)?;
-        xn.broadcast_mul(&self.weight)?.broadcast_add(&self.bias)
+        // The affine part with the weight and bias expanded by a matmul (see
+        // `expand_rows`), for a fast gradient.
+        let dims = x.dims();
+        let d = dims[dims.len() - 1];
+        let rows = x.elem_count() / d.max(1);
+        let w = expand_rows(&self.weight, rows)?.reshape(dims)?;
+        let b = expand_rows(&self.bias, rows)?.reshape(dims)?;
+        (xn * w)? + b
     }
 }
 
@@ -138,19 +244,57 @@ impl AdaRmsNorm {
     }
 }
 
-/// The two-layer MLP of SigLIP / ViT blocks: `fc2(gelu_tanh(fc1(x)))`.
+/// Hidden activations, by their Hugging Face `hidden_act` names.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+pub enum Activation {
+    /// `gelu_pytorch_tanh`: GELU with the tanh approximation (SigLIP, Gemma).
+    #[serde(rename = "gelu_pytorch_tanh")]
+    GeluTanh,
+    /// `quick_gelu`: `x·σ(1.702x)` (CLIP). On candle's CPU backend it costs
+    /// about a third of `gelu_pytorch_tanh` (one `exp` instead of `tanh` and
+    /// `pow`), so the benchmark tier uses it.
+    #[default]
+    #[serde(rename = "quick_gelu")]
+    QuickGelu,
+    /// `relu`.
+    #[serde(rename = "relu")]
+    Relu,
+}
+
+impl Activation {
+    /// Applies the activation (differentiably).
+    pub fn forward(self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            Activation::GeluTanh => x.gelu(),
+            Activation::QuickGelu => candle_nn::ops::silu(&(x * 1.702)?)? / 1.702,
+            Activation::Relu => x.relu(),
+        }
+    }
+}
+
+/// Expands `v` (`K` values) to `n` identical rows `(n, K)` by a matmul with a
+/// column of ones, so that the gradient of `v` is a GEMM rather than candle's
+/// reduction over a leading dimension, which is several times slower.
+pub fn expand_rows(v: &Tensor, n: usize) -> Result<Tensor> {
+    let k = v.elem_count();
+    Tensor::ones((n, 1), v.dtype(), v.device())?.matmul(&v.reshape((1, k))?)
+}
+
+/// The two-layer MLP of SigLIP / ViT blocks: `fc2(act(fc1(x)))`.
 #[derive(Debug, Clone)]
 pub struct Mlp {
     fc1: Linear,
     fc2: Linear,
+    act: Activation,
 }
 
 impl Mlp {
-    /// `dim → hidden → dim`.
-    pub fn new(vb: &VarBuilder, dim: usize, hidden: usize) -> Result<Self> {
+    /// `dim → hidden → dim` with the activation `act`.
+    pub fn new(vb: &VarBuilder, dim: usize, hidden: usize, act: Activation) -> Result<Self> {
         Ok(Self {
             fc1: Linear::new(&vb.pp("fc1"), dim, hidden, true)?,
             fc2: Linear::new(&vb.pp("fc2"), hidden, dim, true)?,
+            act,
         })
     }
 }
@@ -158,7 +302,7 @@ impl Mlp {
 impl Module for Mlp {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         // candle's `gelu` is the tanh approximation (gelu_pytorch_tanh).
-        self.fc2.forward(&self.fc1.forward(x)?.gelu()?)
+        self.fc2.forward(&self.act.forward(&self.fc1.forward(x)?)?)
     }
 }
 
@@ -255,8 +399,15 @@ pub struct Block {
 }
 
 impl Block {
-    /// A block of width `dim`, `heads` heads and MLP width `mlp`.
-    pub fn new(vb: &VarBuilder, dim: usize, heads: usize, mlp: usize, eps: f64) -> Result<Self> {
+    /// A block of width `dim`, `heads` heads, MLP width `mlp` and activation `act`.
+    pub fn new(
+        vb: &VarBuilder,
+        dim: usize,
+        heads: usize,
+        mlp: usize,
+        eps: f64,
+        act: Activation,
+    ) -> Result<Self> {
         Ok(Self {
             layer_norm1: LayerNorm::new(&vb.pp("layer_norm1"), dim, eps)?,
             self_attn: AttnProj::new(
@@ -268,7 +419,7 @@ impl Block {
                 "out_proj",
             )?,
             layer_norm2: LayerNorm::new(&vb.pp("layer_norm2"), dim, eps)?,
-            mlp: Mlp::new(&vb.pp("mlp"), dim, mlp)?,
+            mlp: Mlp::new(&vb.pp("mlp"), dim, mlp, act)?,
         })
     }
 

@@ -31,7 +31,8 @@ use rand_distr::{Beta, Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use crate::nn::{
-    AdaRmsNorm, AttnProj, LayerNorm, Linear, Mlp, attention, key_mask, sincos_embedding,
+    Activation, AdaRmsNorm, AttnProj, LayerNorm, Linear, Mlp, attention, expand_rows, key_mask,
+    seeded_var_builder, sincos_embedding,
 };
 use crate::vit::{Vit, VitConfig};
 
@@ -71,6 +72,8 @@ pub struct PolicyConfig {
     pub eps: f64,
     /// Weight of the backbone's auxiliary action loss (see [`MiniPi05::loss`]).
     pub aux_weight: f64,
+    /// MLP activation of both streams.
+    pub hidden_act: Activation,
 }
 
 impl Default for PolicyConfig {
@@ -93,6 +96,7 @@ impl Default for PolicyConfig {
             action_horizon: 8,
             eps: 1e-6,
             aux_weight: 0.5,
+            hidden_act: Activation::QuickGelu,
         }
     }
 }
@@ -187,9 +191,12 @@ pub struct MiniPi05 {
 }
 
 impl MiniPi05 {
-    /// A policy with fresh parameters in `varmap`.
-    pub fn new(varmap: &VarMap, cfg: &PolicyConfig, device: &Device) -> Result<Self> {
-        let vb = VarBuilder::from_varmap(varmap, DType::F32, device);
+    /// A policy with fresh parameters in `varmap`, initialised from `seed`
+    /// (each parameter from its own stream keyed by its name, so the
+    /// initialisation does not depend on construction order). Parameters
+    /// already in `varmap` are reused as they are.
+    pub fn new(varmap: &VarMap, cfg: &PolicyConfig, seed: u64, device: &Device) -> Result<Self> {
+        let vb = seeded_var_builder(varmap, seed, DType::F32, device);
         Self::from_vb(&vb, cfg)
     }
 
@@ -242,7 +249,7 @@ impl MiniPi05 {
                     cfg.width,
                     cfg.eps,
                 )?,
-                mlp: Mlp::new(&p.pp("mlp"), cfg.width, cfg.mlp)?,
+                mlp: Mlp::new(&p.pp("mlp"), cfg.width, cfg.mlp, cfg.hidden_act)?,
             });
             let e = ex.pp("layers").pp(i.to_string());
             expert_layers.push(ExpertLayer {
@@ -266,7 +273,12 @@ impl MiniPi05 {
                     cond,
                     cfg.eps,
                 )?,
-                mlp: Mlp::new(&e.pp("mlp"), cfg.expert_width, cfg.expert_mlp)?,
+                mlp: Mlp::new(
+                    &e.pp("mlp"),
+                    cfg.expert_width,
+                    cfg.expert_mlp,
+                    cfg.hidden_act,
+                )?,
             });
         }
         let prefix_norm = LayerNorm::new(&pre.pp("norm"), cfg.width, cfg.eps)?;
@@ -377,7 +389,7 @@ impl MiniPi05 {
                 self.cfg.prefix_len()
             );
         }
-        let mut x = x.broadcast_add(&self.prefix_pos.unsqueeze(0)?)?;
+        let mut x = (x + expand_rows(&self.prefix_pos, b)?.reshape((b, t, self.cfg.width))?)?;
         let n_img = img.dim(1)?;
         let valid = Tensor::cat(
             &[
@@ -419,10 +431,8 @@ impl MiniPi05 {
     pub fn velocity(&self, cache: &PrefixCache, x_t: &Tensor, t: &Tensor) -> Result<Tensor> {
         let (b, h, _) = x_t.dims3()?;
         let cond = self.time_cond(t)?;
-        let mut x = self
-            .action_in_proj
-            .forward(x_t)?
-            .broadcast_add(&self.expert_pos.unsqueeze(0)?)?;
+        let pos = expand_rows(&self.expert_pos, b)?.reshape((b, h, self.cfg.expert_width))?;
+        let mut x = (self.action_in_proj.forward(x_t)? + pos)?;
         // Action queries see every prefix key (masked by validity) and every
         // action key.
         let dev = x_t.device();

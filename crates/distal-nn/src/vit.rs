@@ -12,7 +12,7 @@ use candle_core::{D, Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 use serde::{Deserialize, Serialize};
 
-use crate::nn::{Block, LayerNorm};
+use crate::nn::{Activation, Block, LayerNorm, expand_rows};
 
 /// Sizes of a vision tower (Hugging Face `SiglipVisionConfig` names).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -34,6 +34,8 @@ pub struct VitConfig {
     pub intermediate_size: usize,
     /// LayerNorm epsilon.
     pub layer_norm_eps: f64,
+    /// MLP activation (`hidden_act`).
+    pub hidden_act: Activation,
 }
 
 impl Default for VitConfig {
@@ -48,6 +50,7 @@ impl Default for VitConfig {
             num_attention_heads: 4,
             intermediate_size: 128,
             layer_norm_eps: 1e-6,
+            hidden_act: Activation::QuickGelu,
         }
     }
 }
@@ -64,6 +67,7 @@ impl VitConfig {
             num_attention_heads: 16,
             intermediate_size: 4304,
             layer_norm_eps: 1e-6,
+            hidden_act: Activation::GeluTanh,
         }
     }
 
@@ -139,6 +143,7 @@ impl Vit {
                     cfg.num_attention_heads,
                     cfg.intermediate_size,
                     cfg.layer_norm_eps,
+                    cfg.hidden_act,
                 )
             })
             .collect::<Result<Vec<_>>>()?;
@@ -189,7 +194,8 @@ impl Vit {
             .matmul(&wmat.t()?)?
             .broadcast_add(&self.patch_bias)?
             .reshape((b, gh * gw, self.cfg.hidden_size))?;
-        let mut x = x.broadcast_add(&self.position.unsqueeze(0)?)?;
+        let mut x =
+            (x + expand_rows(&self.position, b)?.reshape((b, gh * gw, self.cfg.hidden_size))?)?;
         for layer in &self.layers {
             x = layer.forward(&x, None)?;
         }

@@ -37,6 +37,7 @@ fn tiny() -> PolicyConfig {
         action_horizon: 4,
         eps: 1e-6,
         aux_weight: 0.5,
+        hidden_act: distal_nn::nn::Activation::QuickGelu,
     }
 }
 
@@ -96,7 +97,7 @@ fn grads_by_name(vm: &VarMap, loss: &Tensor) -> Result<Vec<(String, Option<f32>)
 fn every_parameter_gets_a_gradient() -> Result<()> {
     let cfg = tiny();
     let vm = VarMap::new();
-    let policy = MiniPi05::new(&vm, &cfg, &Device::Cpu)?;
+    let policy = MiniPi05::new(&vm, &cfg, 0, &Device::Cpu)?;
     let tok = tokenizer();
     let obs = batch(
         &cfg,
@@ -144,7 +145,7 @@ fn every_parameter_gets_a_gradient() -> Result<()> {
 fn frozen_backbone_gets_no_gradient() -> Result<()> {
     let cfg = tiny();
     let vm = VarMap::new();
-    let policy = MiniPi05::new(&vm, &cfg, &Device::Cpu)?;
+    let policy = MiniPi05::new(&vm, &cfg, 0, &Device::Cpu)?;
     let tok = tokenizer();
     let obs = batch(
         &cfg,
@@ -189,7 +190,7 @@ fn frozen_backbone_gets_no_gradient() -> Result<()> {
 fn memorises_a_handful_of_chunks() -> Result<()> {
     let cfg = tiny();
     let vm = VarMap::new();
-    let policy = MiniPi05::new(&vm, &cfg, &Device::Cpu)?;
+    let policy = MiniPi05::new(&vm, &cfg, 0, &Device::Cpu)?;
     let tok = tokenizer();
     let prompts: Vec<String> = vec![
         "push the red block".into(),
@@ -263,7 +264,7 @@ fn repeat(o: &ObsBatch, n: usize) -> Result<ObsBatch> {
 fn cfg_limits_are_exact() -> Result<()> {
     let cfg = tiny();
     let vm = VarMap::new();
-    let policy = MiniPi05::new(&vm, &cfg, &Device::Cpu)?;
+    let policy = MiniPi05::new(&vm, &cfg, 0, &Device::Cpu)?;
     // Train one step so that the zero-initialised modulations are live.
     let tok = tokenizer();
     let task = "push the red block";
@@ -344,12 +345,12 @@ fn cfg_limits_are_exact() -> Result<()> {
 fn save_load_gives_identical_outputs() -> Result<()> {
     let cfg = tiny();
     let vm = VarMap::new();
-    let policy = MiniPi05::new(&vm, &cfg, &Device::Cpu)?;
+    let policy = MiniPi05::new(&vm, &cfg, 0, &Device::Cpu)?;
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("policy.safetensors");
     vm.save(&path)?;
     let mut vm2 = VarMap::new();
-    let policy2 = MiniPi05::new(&vm2, &cfg, &Device::Cpu)?;
+    let policy2 = MiniPi05::new(&vm2, &cfg, 1, &Device::Cpu)?;
     vm2.load(&path)?;
     let tok = tokenizer();
     let obs = batch(&cfg, &tok, &["pick the cube".into()], 9)?;
@@ -378,5 +379,33 @@ fn save_load_gives_identical_outputs() -> Result<()> {
     );
     assert_eq!(policy.post_lm_features(&obs)?.dims(), &[1, 32]);
     let _ = DType::F32;
+    Ok(())
+}
+
+#[test]
+fn initialisation_is_seeded() -> Result<()> {
+    let cfg = tiny();
+    let params = |seed: u64| -> Result<Vec<(String, Vec<f32>)>> {
+        let vm = VarMap::new();
+        MiniPi05::new(&vm, &cfg, seed, &Device::Cpu)?;
+        let data = vm.data().lock().unwrap();
+        let mut v: Vec<(String, Vec<f32>)> = data
+            .iter()
+            .map(|(k, var)| {
+                (
+                    k.clone(),
+                    var.as_tensor()
+                        .flatten_all()
+                        .unwrap()
+                        .to_vec1::<f32>()
+                        .unwrap(),
+                )
+            })
+            .collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        Ok(v)
+    };
+    assert_eq!(params(3)?, params(3)?);
+    assert_ne!(params(3)?, params(4)?);
     Ok(())
 }

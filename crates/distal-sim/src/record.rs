@@ -113,7 +113,11 @@ fn rgb(img: Image) -> distal_data::Result<RgbImage> {
 
 /// One recorded frame: the observation before `action`, the action, and the
 /// outcome of the step.
-pub fn frame(obs: Observation, action: &[f32; ACTION_DIM], info: &StepInfo) -> distal_data::Result<Frame> {
+pub fn frame(
+    obs: Observation,
+    action: &[f32; ACTION_DIM],
+    info: &StepInfo,
+) -> distal_data::Result<Frame> {
     let mut wrists = obs.wrists.into_iter();
     let (Some(wl), Some(wr)) = (wrists.next(), wrists.next()) else {
         return Err(distal_data::Error::Usage(

@@ -41,25 +41,46 @@ impl FrameStore {
         let mut size = 0usize;
         let (mut sd, mut ad) = (0, 0);
         for e in 0..ds.num_episodes() {
-            let extra = ds
-                .episode_extra(e)
-                .with_context(|| format!("{}: episode {e} has no distal sidecar entry", ds.root().display()))?;
-            let summary: EpisodeSummary = serde_json::from_value(extra.clone())
-                .with_context(|| format!("{}: episode {e}: unreadable sidecar entry", ds.root().display()))?;
+            let extra = ds.episode_extra(e).with_context(|| {
+                format!(
+                    "{}: episode {e} has no distal sidecar entry",
+                    ds.root().display()
+                )
+            })?;
+            let summary: EpisodeSummary =
+                serde_json::from_value(extra.clone()).with_context(|| {
+                    format!(
+                        "{}: episode {e}: unreadable sidecar entry",
+                        ds.root().display()
+                    )
+                })?;
             let frames = ds.read_episode(e, None)?;
             let n = frames.index.len();
             let cams: Vec<&[distal_data::RgbImage]> = keys
                 .iter()
                 .map(|k| {
-                    frames.columns.get(*k).and_then(|c| c.as_images()).with_context(|| {
-                        format!("{}: feature `{k}` is missing or not an image", ds.root().display())
-                    })
+                    frames
+                        .columns
+                        .get(*k)
+                        .and_then(|c| c.as_images())
+                        .with_context(|| {
+                            format!(
+                                "{}: feature `{k}` is missing or not an image",
+                                ds.root().display()
+                            )
+                        })
                 })
                 .collect::<Result<_>>()?;
-            let st = frames.columns.get("observation.state").and_then(|c| c.as_f32());
+            let st = frames
+                .columns
+                .get("observation.state")
+                .and_then(|c| c.as_f32());
             let ac = frames.columns.get("action").and_then(|c| c.as_f32());
             let (Some(st), Some(ac)) = (st, ac) else {
-                bail!("{}: `observation.state` and `action` must be float32 features", ds.root().display());
+                bail!(
+                    "{}: `observation.state` and `action` must be float32 features",
+                    ds.root().display()
+                );
             };
             if n == 0 {
                 bail!("{}: episode {e} has no frames", ds.root().display());
@@ -73,7 +94,10 @@ impl FrameStore {
                         size = img.width() as usize;
                     }
                     if img.width() as usize != size || img.height() as usize != size {
-                        bail!("{}: every camera image must be {size}×{size}", ds.root().display());
+                        bail!(
+                            "{}: every camera image must be {size}×{size}",
+                            ds.root().display()
+                        );
                     }
                     images.extend_from_slice(img.as_bytes());
                 }
@@ -117,13 +141,20 @@ impl FrameStore {
             let src = &self.images[f * per..(f + 1) * per];
             out.extend(chw(src, self.cameras, self.size));
         }
-        Ok(Tensor::from_vec(out, (frames.len(), self.cameras, 3, self.size, self.size), device)?)
+        Ok(Tensor::from_vec(
+            out,
+            (frames.len(), self.cameras, 3, self.size, self.size),
+            device,
+        )?)
     }
 
     /// States of `frames`, `(B, state_dim)`.
     pub fn state_tensor(&self, frames: &[usize], device: &Device) -> Result<Tensor> {
         let d = self.state_dim;
-        let v: Vec<f32> = frames.iter().flat_map(|&f| self.state[f * d..(f + 1) * d].iter().copied()).collect();
+        let v: Vec<f32> = frames
+            .iter()
+            .flat_map(|&f| self.state[f * d..(f + 1) * d].iter().copied())
+            .collect();
         Ok(Tensor::from_vec(v, (frames.len(), d), device)?)
     }
 

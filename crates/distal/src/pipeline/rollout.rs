@@ -69,7 +69,12 @@ struct Slot {
 }
 
 /// Observations → the policy's batch, for the given prompts.
-pub fn obs_batch(obs: &[&Observation], prompts: &[String], tok: &WordTokenizer, device: &Device) -> Result<ObsBatch> {
+pub fn obs_batch(
+    obs: &[&Observation],
+    prompts: &[String],
+    tok: &WordTokenizer,
+    device: &Device,
+) -> Result<ObsBatch> {
     let b = obs.len();
     let size = obs[0].scene.width as usize;
     let mut images = Vec::with_capacity(b * 3 * 3 * size * size);
@@ -110,7 +115,12 @@ pub fn tokens(prompts: &[String], tok: &WordTokenizer) -> (Vec<u32>, Vec<u8>) {
 
 fn episode_rng(seed: u64, variant: &Variant, episode_seed: u64) -> ChaCha8Rng {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in variant.to_string().bytes().chain(episode_seed.to_le_bytes()).chain(seed.to_le_bytes()) {
+    for b in variant
+        .to_string()
+        .bytes()
+        .chain(episode_seed.to_le_bytes())
+        .chain(seed.to_le_bytes())
+    {
         h ^= u64::from(b);
         h = h.wrapping_mul(0x1000_0000_01b3);
     }
@@ -141,7 +151,9 @@ pub fn run_episodes(
     let mut finished = 0;
     loop {
         while slots.len() < cfg.parallel.max(1) {
-            let Some((v, seed)) = pending.pop() else { break };
+            let Some((v, seed)) = pending.pop() else {
+                break;
+            };
             slots.push(Slot {
                 env: Env::new(v, seed, env_cfg),
                 queue: VecDeque::new(),
@@ -153,10 +165,15 @@ pub fn run_episodes(
             break;
         }
         let obs: Vec<Observation> = slots.iter_mut().map(|s| s.env.observe()).collect();
-        let need: Vec<usize> = (0..slots.len()).filter(|&i| slots[i].queue.is_empty()).collect();
+        let need: Vec<usize> = (0..slots.len())
+            .filter(|&i| slots[i].queue.is_empty())
+            .collect();
         if !need.is_empty() {
             let sel: Vec<&Observation> = need.iter().map(|&i| &obs[i]).collect();
-            let instr: Vec<String> = need.iter().map(|&i| slots[i].env.instruction().to_string()).collect();
+            let instr: Vec<String> = need
+                .iter()
+                .map(|&i| slots[i].env.instruction().to_string())
+                .collect();
             let cond_prompts: Vec<String> = instr.iter().map(|t| prompt(t, cfg.label)).collect();
             let cond = obs_batch(&sel, &cond_prompts, tok, &device)?;
             let uncond = if cfg.label.is_some() && cfg.guidance != 1.0 {
@@ -170,7 +187,13 @@ pub fn run_episodes(
                 noise.extend(n.flatten_all()?.to_vec1::<f32>()?);
             }
             let noise = Tensor::from_vec(noise, (need.len(), h, a), &device)?;
-            let chunks = policy.sample(&cond, uncond.as_ref(), cfg.guidance, &noise, cfg.euler_steps)?;
+            let chunks = policy.sample(
+                &cond,
+                uncond.as_ref(),
+                cfg.guidance,
+                &noise,
+                cfg.euler_steps,
+            )?;
             let chunks = chunks.to_vec3::<f32>()?;
             for (k, &i) in need.iter().enumerate() {
                 for step in chunks[k].iter().take(replan) {

@@ -1,0 +1,413 @@
+//! The benchmark tier's distributional value net: the paper's value model
+//! (SigLIP → projector → Gemma3-270M → last token → MLP head over 201 return
+//! bins) at small size.
+//!
+//! * **Inputs:** the same conditioning the policy sees. The image part is
+//!   the *frozen* vision tower's output, cached: patch tokens
+//!   `(B, cameras·patches, vision width)` (e.g. from
+//!   [`crate::policy::MiniPi05::image_tokens`], detached), or pooled features
+//!   `(B, vision width)` read as one token. The net has no vision tower of
+//!   its own, so an [`ObsBatch`] that only carries raw images is refused.
+//!   The tokens are detached: no gradient reaches the tower that made them.
+//! * **Trunk:** a linear `projector` maps image tokens to the trunk width;
+//!   the prompt's word tokens (own `embed_tokens`, scaled by √width, as
+//!   Gemma) and one state token (`state_proj`) follow; learned positions are
+//!   added and pre-norm [`Block`]s attend over the sequence (padding keys
+//!   masked), then a final LayerNorm. The paper's Gemma trunk is causal; this
+//!   one is bidirectional like the policy's prefix — the last token sees the
+//!   whole sequence either way.
+//! * **Head:** the last token's (the state token's) hidden state →
+//!   `Linear–GELU–Linear` → `num_bins` logits (GELU with erf, as torch's
+//!   `nn.GELU()`).
+//! * **Loss and prediction:** cross-entropy against soft targets over the
+//!   bins of [`ValueBins`] (one-hot, two-hot or HL-Gauss, from
+//!   `distal-core`), computed with `log_softmax` (differentiable); the
+//!   prediction is the expected bin centre under `softmax(logits)`.
+//!
+//! Parameter names (under the builder's prefix): `projector.{weight,bias}`,
+//! `trunk.embed_tokens.weight`, `trunk.state_proj.*`,
+//! `trunk.position_embedding.weight`, `trunk.layers.N.*` (the [`Block`]
+//! names), `trunk.norm.*`, `head.fc1.*`, `head.fc2.*`.
+
+use candle_core::{D, DType, Device, Module, Result, Tensor, bail};
+use candle_nn::{Embedding, Init, VarBuilder, VarMap};
+use distal_core::bins::{TargetKind, ValueBins};
+use serde::{Deserialize, Serialize};
+
+use crate::nn::{Block, LayerNorm, Linear, key_mask};
+use crate::policy::{ObsBatch, PolicyConfig};
+use crate::traits::ValueModel;
+
+/// Sizes of the value net.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ValueConfig {
+    /// Width of the cached image tokens (the frozen tower's hidden size).
+    pub image_dim: usize,
+    /// Image tokens per observation (`cameras · patches`; 1 for pooled
+    /// features).
+    pub image_tokens: usize,
+    /// Trunk width.
+    pub width: usize,
+    /// Trunk blocks.
+    pub layers: usize,
+    /// Attention heads (`width` must be a multiple).
+    pub heads: usize,
+    /// Trunk MLP width.
+    pub mlp: usize,
+    /// Hidden width of the head's `Linear–GELU–Linear`.
+    pub head_hidden: usize,
+    /// Word vocabulary size.
+    pub vocab_size: usize,
+    /// Prompt length in tokens.
+    pub max_prompt_len: usize,
+    /// Proprioceptive state dimension.
+    pub state_dim: usize,
+    /// Return bins over [-1, 0] (the paper: 201).
+    pub num_bins: usize,
+    /// Norm epsilon.
+    pub eps: f64,
+}
+
+impl Default for ValueConfig {
+    /// Sized for CPU and for the default [`PolicyConfig`]'s inputs: 3
+    /// cameras × 16 patches of width 64, width 64, 2 layers, 4 heads,
+    /// MLP 128, 201 bins.
+    fn default() -> Self {
+        Self {
+            image_dim: 64,
+            image_tokens: 48,
+            width: 64,
+            layers: 2,
+            heads: 4,
+            mlp: 128,
+            head_hidden: 64,
+            vocab_size: 64,
+            max_prompt_len: 16,
+            state_dim: 8,
+            num_bins: distal_core::bins::DEFAULT_N_BINS,
+            eps: 1e-6,
+        }
+    }
+}
+
+impl ValueConfig {
+    /// The default trunk, with the input sizes (image tokens, vocabulary,
+    /// prompt length, state) of a policy whose frozen tower feeds it.
+    pub fn for_policy(policy: &PolicyConfig) -> Self {
+        Self {
+            image_dim: policy.vision.hidden_size,
+            image_tokens: policy.cameras * policy.vision.num_patches(),
+            vocab_size: policy.vocab_size,
+            max_prompt_len: policy.max_prompt_len,
+            state_dim: policy.state_dim,
+            ..Self::default()
+        }
+    }
+
+    /// Trunk sequence length: image tokens, prompt, state.
+    pub fn seq_len(&self) -> usize {
+        self.image_tokens + self.max_prompt_len + 1
+    }
+
+    fn check(&self) -> Result<()> {
+        let positive = [
+            ("image_dim", self.image_dim),
+            ("image_tokens", self.image_tokens),
+            ("width", self.width),
+            ("layers", self.layers),
+            ("heads", self.heads),
+            ("mlp", self.mlp),
+            ("head_hidden", self.head_hidden),
+            ("vocab_size", self.vocab_size),
+            ("state_dim", self.state_dim),
+        ];
+        if let Some((name, _)) = positive.iter().find(|(_, v)| *v == 0) {
+            bail!("value config: {name} must be positive");
+        }
+        if !self.width.is_multiple_of(self.heads) {
+            bail!(
+                "value config: width {} is not a multiple of heads {}",
+                self.width,
+                self.heads
+            );
+        }
+        if self.num_bins < 2 {
+            bail!("value config: need at least 2 bins, got {}", self.num_bins);
+        }
+        Ok(())
+    }
+}
+
+/// The value net (see the module docs).
+pub struct ValueNet {
+    cfg: ValueConfig,
+    bins: ValueBins,
+    centres: Tensor,
+    projector: Linear,
+    embed_tokens: Embedding,
+    state_proj: Linear,
+    position_embedding: Tensor,
+    layers: Vec<Block>,
+    norm: LayerNorm,
+    head_fc1: Linear,
+    head_fc2: Linear,
+}
+
+impl ValueNet {
+    /// A value net with fresh parameters in `varmap`, initialised from
+    /// `seed` (see [`crate::nn::seeded_var_builder`]).
+    pub fn new(varmap: &VarMap, cfg: &ValueConfig, seed: u64, device: &Device) -> Result<Self> {
+        let vb = crate::nn::seeded_var_builder(varmap, seed, DType::F32, device);
+        Self::from_vb(&vb, cfg)
+    }
+
+    /// A value net reading (or creating) its parameters through `vb`.
+    pub fn from_vb(vb: &VarBuilder, cfg: &ValueConfig) -> Result<Self> {
+        cfg.check()?;
+        let bins = ValueBins::new(cfg.num_bins).map_err(candle_core::Error::wrap)?;
+        let centres: Vec<f32> = bins.centres().iter().map(|&c| c as f32).collect();
+        let centres = Tensor::from_vec(centres, cfg.num_bins, vb.device())?;
+        let w = cfg.width;
+        let trunk = vb.pp("trunk");
+        let embed = trunk.pp("embed_tokens").get_with_hints(
+            (cfg.vocab_size, w),
+            "weight",
+            Init::Randn {
+                mean: 0.0,
+                stdev: 1.0 / (w as f64).sqrt(),
+            },
+        )?;
+        let position_embedding = trunk.pp("position_embedding").get_with_hints(
+            (cfg.seq_len(), w),
+            "weight",
+            Init::Randn {
+                mean: 0.0,
+                stdev: 0.02,
+            },
+        )?;
+        let layers = (0..cfg.layers)
+            .map(|i| {
+                Block::new(
+                    &trunk.pp("layers").pp(i.to_string()),
+                    w,
+                    cfg.heads,
+                    cfg.mlp,
+                    cfg.eps,
+                    crate::nn::Activation::QuickGelu,
+                )
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let head = vb.pp("head");
+        Ok(Self {
+            projector: Linear::new(&vb.pp("projector"), cfg.image_dim, w, true)?,
+            embed_tokens: Embedding::new(embed, w),
+            state_proj: Linear::new(&trunk.pp("state_proj"), cfg.state_dim, w, true)?,
+            position_embedding,
+            layers,
+            norm: LayerNorm::new(&trunk.pp("norm"), w, cfg.eps)?,
+            head_fc1: Linear::new(&head.pp("fc1"), w, cfg.head_hidden, true)?,
+            head_fc2: Linear::new(&head.pp("fc2"), cfg.head_hidden, cfg.num_bins, true)?,
+            cfg: cfg.clone(),
+            bins,
+            centres,
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &ValueConfig {
+        &self.cfg
+    }
+
+    /// The return bins (their centres are the support of the prediction).
+    pub fn bins(&self) -> &ValueBins {
+        &self.bins
+    }
+
+    /// Checks an observation batch against the config; returns its image
+    /// tokens as `(B, image_tokens, image_dim)` and the batch size.
+    fn inputs(&self, obs: &ObsBatch) -> Result<(Tensor, usize)> {
+        let cfg = &self.cfg;
+        let img = match (&obs.image_tokens, &obs.images) {
+            (Some(t), _) => t,
+            (None, Some(_)) => bail!(
+                "the value net reads cached image tokens of the frozen vision tower; \
+                 fill `image_tokens` (e.g. with MiniPi05::image_tokens) instead of raw images"
+            ),
+            (None, None) => bail!("an observation batch needs image tokens"),
+        };
+        let img = match img.rank() {
+            2 => img.unsqueeze(1)?,
+            3 => img.clone(),
+            r => bail!(
+                "image tokens must be (B, tokens, dim) or pooled (B, dim), got rank {r} {:?}",
+                img.dims()
+            ),
+        };
+        let (b, n, d) = img.dims3()?;
+        if b == 0 {
+            bail!("empty observation batch");
+        }
+        if n != cfg.image_tokens || d != cfg.image_dim {
+            bail!(
+                "image tokens are ({n}, {d}) per observation, the value net was built for ({}, {})",
+                cfg.image_tokens,
+                cfg.image_dim
+            );
+        }
+        let want2 = |what: &str, t: &Tensor, cols: usize| -> Result<()> {
+            match t.dims() {
+                [tb, tc] if *tb == b && *tc == cols => Ok(()),
+                dims => bail!("{what} must be ({b}, {cols}), got {dims:?}"),
+            }
+        };
+        want2("state", &obs.state, cfg.state_dim)?;
+        want2("prompt tokens", &obs.tokens, cfg.max_prompt_len)?;
+        want2("prompt mask", &obs.token_mask, cfg.max_prompt_len)?;
+        if !obs.tokens.dtype().is_int() {
+            bail!(
+                "prompt tokens must be integer ids, got {:?}",
+                obs.tokens.dtype()
+            );
+        }
+        if cfg.max_prompt_len > 0 {
+            let ids = obs
+                .tokens
+                .to_dtype(DType::I64)?
+                .flatten_all()?
+                .to_vec1::<i64>()?;
+            if let Some(&bad) = ids
+                .iter()
+                .find(|&&i| i < 0 || i as u64 >= cfg.vocab_size as u64)
+            {
+                bail!(
+                    "prompt token id {bad} is outside the vocabulary of {}",
+                    cfg.vocab_size
+                );
+            }
+        }
+        // The tower is frozen: no gradient flows back into whatever made them.
+        Ok((img.to_dtype(DType::F32)?.detach(), b))
+    }
+
+    /// The final-norm hidden state of the last (state) token, `(B, width)`.
+    pub fn last_hidden(&self, obs: &ObsBatch) -> Result<Tensor> {
+        let (img, b) = self.inputs(obs)?;
+        let dev = img.device().clone();
+        let img = self.projector.forward(&img)?;
+        let n_img = img.dim(1)?;
+        let mut parts = vec![img];
+        if self.cfg.max_prompt_len > 0 {
+            parts.push((self.embed_tokens.forward(&obs.tokens)? * (self.cfg.width as f64).sqrt())?);
+        }
+        parts.push(
+            self.state_proj
+                .forward(&obs.state.to_dtype(DType::F32)?)?
+                .unsqueeze(1)?,
+        );
+        let x = Tensor::cat(&parts, 1)?;
+        let mut x = x.broadcast_add(&self.position_embedding.unsqueeze(0)?)?;
+        let valid = Tensor::cat(
+            &[
+                Tensor::ones((b, n_img), DType::F32, &dev)?,
+                obs.token_mask.to_dtype(DType::F32)?,
+                Tensor::ones((b, 1), DType::F32, &dev)?,
+            ],
+            1,
+        )?;
+        let mask = key_mask(&valid)?;
+        for block in &self.layers {
+            x = block.forward(&x, Some(&mask))?;
+        }
+        let t = x.dim(1)?;
+        self.norm.forward(&x.narrow(1, t - 1, 1)?.squeeze(1)?)
+    }
+
+    /// Logits over the bins, `(B, num_bins)`.
+    pub fn logits(&self, obs: &ObsBatch) -> Result<Tensor> {
+        let h = self.last_hidden(obs)?;
+        self.head_fc2
+            .forward(&self.head_fc1.forward(&h)?.gelu_erf()?)
+    }
+
+    /// Mean cross-entropy of the predicted bin distribution against soft
+    /// `targets` `(B, num_bins)` (see [`cross_entropy`]); differentiable.
+    pub fn loss(&self, obs: &ObsBatch, targets: &Tensor) -> Result<Tensor> {
+        cross_entropy(&self.logits(obs)?, targets)
+    }
+
+    /// The value predictions: the expected bin centre under
+    /// `softmax(logits)`, one per observation.
+    pub fn expected_values(&self, obs: &ObsBatch) -> Result<Vec<f32>> {
+        self.expected_values_of(&self.logits(obs)?)?
+            .to_vec1::<f32>()
+    }
+
+    /// The expected bin centre of every row of `logits` `(B, num_bins)`,
+    /// `(B,)`, differentiable.
+    pub fn expected_values_of(&self, logits: &Tensor) -> Result<Tensor> {
+        let (_, k) = logits.dims2()?;
+        if k != self.cfg.num_bins {
+            bail!(
+                "logits have {k} bins, the value net has {}",
+                self.cfg.num_bins
+            );
+        }
+        let p = candle_nn::ops::softmax(&logits.to_dtype(DType::F32)?, D::Minus1)?;
+        p.broadcast_mul(&self.centres.unsqueeze(0)?)?.sum(1)
+    }
+
+    /// Training targets for normalised `returns` in [-1, 0] over this net's
+    /// bins (see [`targets_tensor`]).
+    pub fn targets(&self, returns: &[f64], kind: TargetKind) -> Result<Tensor> {
+        targets_tensor(&self.bins, returns, kind, self.centres.device())
+    }
+}
+
+impl ValueModel for ValueNet {
+    fn num_bins(&self) -> usize {
+        self.cfg.num_bins
+    }
+
+    fn logits(&self, obs: &ObsBatch) -> Result<Tensor> {
+        ValueNet::logits(self, obs)
+    }
+}
+
+/// Mean over rows of the cross-entropy `-Σ_i t_i log softmax(l)_i` of
+/// `logits` against soft `targets` (both `(B, bins)`), as
+/// `torch.nn.functional.cross_entropy` with probability targets and
+/// `reduction="mean"`. Uses `candle_nn::ops::log_softmax` (a composition of
+/// differentiable ops). Target rows are used as given.
+pub fn cross_entropy(logits: &Tensor, targets: &Tensor) -> Result<Tensor> {
+    let (b, k) = logits.dims2()?;
+    if targets.dims() != [b, k] {
+        bail!(
+            "targets must match the logits' shape ({b}, {k}), got {:?}",
+            targets.dims()
+        );
+    }
+    if b == 0 {
+        bail!("cross-entropy of zero rows");
+    }
+    let logp = candle_nn::ops::log_softmax(logits, D::Minus1)?;
+    let t = targets.to_dtype(logp.dtype())?;
+    (t * logp)?.sum(1)?.mean(0)?.neg()
+}
+
+/// Target distributions for normalised `returns` in [-1, 0], `(n, bins)`
+/// `f32`: [`ValueBins::targets`] (one-hot, two-hot or HL-Gauss) converted to
+/// a tensor on `device`. Errors on a return that is not finite or outside
+/// [-1, 0].
+pub fn targets_tensor(
+    bins: &ValueBins,
+    returns: &[f64],
+    kind: TargetKind,
+    device: &Device,
+) -> Result<Tensor> {
+    let rows = bins
+        .targets(returns, kind)
+        .map_err(candle_core::Error::wrap)?;
+    let rows: Vec<f32> = rows.into_iter().map(|x| x as f32).collect();
+    Tensor::from_vec(rows, (returns.len(), bins.n_bins()), device)
+}
