@@ -9,6 +9,7 @@
 //! fused softmax, norms and `sdpa` have no backward; these modules use
 //! differentiable compositions instead (see [`nn`]).
 
+pub mod cnn;
 pub mod nn;
 pub mod policy;
 pub mod tokenizer;

@@ -30,18 +30,35 @@ use rand::{Rng, RngExt};
 use rand_distr::{Beta, Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
+use crate::cnn::{CnnConfig, KeypointCnn};
 use crate::nn::{
     Activation, AdaRmsNorm, AttnProj, LayerNorm, Linear, Mlp, attention, expand_rows, key_mask,
     seeded_var_builder, sincos_embedding,
 };
 use crate::vit::{Vit, VitConfig};
 
+/// Which image encoder the policy uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EncoderKind {
+    /// The SigLIP-style ViT (the real tier's architecture, and the
+    /// benchmark tier's default).
+    #[default]
+    Vit,
+    /// The keypoint CNN (see [`crate::cnn`]).
+    Cnn,
+}
+
 /// Sizes of the policy.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct PolicyConfig {
-    /// The vision tower (shared by all cameras).
+    /// Which image encoder.
+    pub encoder: EncoderKind,
+    /// The ViT (used when `encoder` is `vit`; shared by all cameras).
     pub vision: VitConfig,
+    /// The keypoint CNN (used when `encoder` is `cnn`).
+    pub cnn: CnnConfig,
     /// Cameras per observation.
     pub cameras: usize,
     /// Prefix width.
@@ -80,7 +97,9 @@ impl Default for PolicyConfig {
     /// The benchmark tier: three 64×64 cameras, width 64, 2 layers, H = 8.
     fn default() -> Self {
         Self {
+            encoder: EncoderKind::Vit,
             vision: VitConfig::default(),
+            cnn: CnnConfig::default(),
             cameras: 3,
             width: 64,
             expert_width: 64,
@@ -102,9 +121,42 @@ impl Default for PolicyConfig {
 }
 
 impl PolicyConfig {
-    /// Prefix tokens: image patches, prompt, state.
+    /// Image tokens per camera.
+    pub fn tokens_per_camera(&self) -> usize {
+        match self.encoder {
+            EncoderKind::Vit => self.vision.num_patches(),
+            EncoderKind::Cnn => self.cnn.keypoints,
+        }
+    }
+
+    /// Width of the encoder's image tokens.
+    pub fn vision_width(&self) -> usize {
+        match self.encoder {
+            EncoderKind::Vit => self.vision.hidden_size,
+            EncoderKind::Cnn => self.cnn.token_width,
+        }
+    }
+
+    /// Input image side.
+    pub fn image_size(&self) -> usize {
+        match self.encoder {
+            EncoderKind::Vit => self.vision.image_size,
+            EncoderKind::Cnn => self.cnn.image_size,
+        }
+    }
+
+    /// Dimension of the encoder features (the detectors' "pre-LM" features):
+    /// the ViT's pooled width, or the CNN's flattened keypoints of all cameras.
+    pub fn feature_dim(&self) -> usize {
+        match self.encoder {
+            EncoderKind::Vit => self.vision.hidden_size,
+            EncoderKind::Cnn => self.cameras * self.cnn.keypoints * 2,
+        }
+    }
+
+    /// Prefix tokens: image tokens, prompt, state.
     pub fn prefix_len(&self) -> usize {
-        self.cameras * self.vision.num_patches() + self.max_prompt_len + 1
+        self.cameras * self.tokens_per_camera() + self.max_prompt_len + 1
     }
 }
 
@@ -170,10 +222,15 @@ struct ExpertLayer {
     mlp: Mlp,
 }
 
+enum Vision {
+    Vit(Vit),
+    Cnn(KeypointCnn),
+}
+
 /// The policy.
 pub struct MiniPi05 {
     cfg: PolicyConfig,
-    vision: Vit,
+    vision: Vision,
     projector: Linear,
     embed_tokens: Embedding,
     state_proj: Linear,
@@ -206,8 +263,11 @@ impl MiniPi05 {
         if inner == 0 || cfg.layers == 0 {
             candle_core::bail!("policy config: heads, head_dim and layers must be positive");
         }
-        let vision = Vit::new(&vb.pp("vision"), &cfg.vision)?;
-        let projector = Linear::new(&vb.pp("projector"), cfg.vision.hidden_size, cfg.width, true)?;
+        let vision = match cfg.encoder {
+            EncoderKind::Vit => Vision::Vit(Vit::new(&vb.pp("vision"), &cfg.vision)?),
+            EncoderKind::Cnn => Vision::Cnn(KeypointCnn::new(&vb.pp("vision"), &cfg.cnn)?),
+        };
+        let projector = Linear::new(&vb.pp("projector"), cfg.vision_width(), cfg.width, true)?;
         let pre = vb.pp("prefix");
         let embed = pre.pp("embed_tokens").get_with_hints(
             (cfg.vocab_size, cfg.width),
@@ -341,22 +401,34 @@ impl MiniPi05 {
         &self.cfg
     }
 
-    /// Vision-tower patch tokens of every camera: images
-    /// `(B, cameras, 3, H, W)` → `(B, cameras·patches, vision width)`.
+    /// Image tokens of every camera: images `(B, cameras, 3, H, W)` →
+    /// `(B, cameras·tokens per camera, vision width)`.
     pub fn image_tokens(&self, images: &Tensor) -> Result<Tensor> {
         let (b, c, ch, h, w) = images.dims5()?;
         if c != self.cfg.cameras {
             candle_core::bail!("policy expects {} cameras, got {c}", self.cfg.cameras);
         }
-        let tokens = self.vision.forward(&images.reshape((b * c, ch, h, w))?)?;
+        let flat = images.reshape((b * c, ch, h, w))?;
+        let tokens = match &self.vision {
+            Vision::Vit(v) => v.forward(&flat)?,
+            Vision::Cnn(cnn) => cnn.tokens(&flat)?,
+        };
         let (_, p, d) = tokens.dims3()?;
         tokens.reshape((b, c * p, d))
     }
 
-    /// The paper's "SigLIP features (pre-LM)": vision-tower tokens
-    /// mean-pooled over all patches of all cameras, `(B, vision width)`.
+    /// The detectors' "pre-LM" encoder features `(B, feature_dim)`: the
+    /// ViT's tokens mean-pooled over all patches of all cameras (the paper's
+    /// SigLIP features), or the CNN's keypoints of all cameras, flattened.
     pub fn encoder_features(&self, images: &Tensor) -> Result<Tensor> {
-        self.image_tokens(images)?.mean(1)
+        match &self.vision {
+            Vision::Vit(_) => self.image_tokens(images)?.mean(1),
+            Vision::Cnn(cnn) => {
+                let (b, c, ch, h, w) = images.dims5()?;
+                let kp = cnn.keypoints(&images.reshape((b * c, ch, h, w))?)?;
+                kp.reshape((b, c * self.cfg.cnn.keypoints * 2))
+            }
+        }
     }
 
     /// The "post-LM" features: prefix outputs mean-pooled over the valid
@@ -489,6 +561,22 @@ impl MiniPi05 {
         let pred = self.aux_head.forward(&pooled)?.reshape(actions.shape())?;
         let aux = (pred - actions)?.sqr()?.mean_all()?;
         flow + (aux * self.cfg.aux_weight)?
+    }
+
+    /// The auxiliary head's chunk regression `(B, H, A)` (a diagnostic of
+    /// what the backbone has learnt).
+    pub fn regress(&self, obs: &ObsBatch) -> Result<Tensor> {
+        let cache = self.prefix(obs)?;
+        let v = cache.valid.unsqueeze(D::Minus1)?;
+        let pooled = cache
+            .hidden
+            .broadcast_mul(&v)?
+            .sum(1)?
+            .broadcast_div(&v.sum(1)?)?;
+        let b = pooled.dim(0)?;
+        self.aux_head
+            .forward(&pooled)?
+            .reshape((b, self.cfg.action_horizon, self.cfg.action_dim))
     }
 
     /// The flow-matching loss alone, from a prefix already computed (e.g.

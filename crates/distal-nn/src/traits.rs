@@ -72,7 +72,7 @@ impl FlowPolicy for crate::policy::MiniPi05 {
 
 impl Encoder for crate::policy::MiniPi05 {
     fn feature_dim(&self) -> usize {
-        self.config().vision.hidden_size
+        self.config().feature_dim()
     }
 
     fn encode(&self, images: &Tensor) -> Result<Tensor> {

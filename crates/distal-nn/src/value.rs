@@ -96,8 +96,8 @@ impl ValueConfig {
     /// prompt length, state) of a policy whose frozen tower feeds it.
     pub fn for_policy(policy: &PolicyConfig) -> Self {
         Self {
-            image_dim: policy.vision.hidden_size,
-            image_tokens: policy.cameras * policy.vision.num_patches(),
+            image_dim: policy.vision_width(),
+            image_tokens: policy.cameras * policy.tokens_per_camera(),
             vocab_size: policy.vocab_size,
             max_prompt_len: policy.max_prompt_len,
             state_dim: policy.state_dim,

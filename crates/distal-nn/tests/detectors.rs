@@ -577,7 +577,7 @@ fn tiny_policy() -> PolicyConfig {
 fn obs_batch(cfg: &PolicyConfig, prompts: &[String], seed: u64) -> Result<ObsBatch> {
     let dev = Device::Cpu;
     let b = prompts.len();
-    let s = cfg.vision.image_size;
+    let s = cfg.image_size();
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let images: Vec<f32> = (0..b * cfg.cameras * 3 * s * s)
         .map(|_| rng.random::<f32>() * 2.0 - 1.0)

@@ -4,8 +4,9 @@
 
 use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::{Optimizer, VarMap};
+use distal_nn::cnn::CnnConfig;
 use distal_nn::policy::{
-    BACKBONE_PREFIXES, MiniPi05, ObsBatch, PolicyConfig, flow_inputs, sample_noise,
+    BACKBONE_PREFIXES, EncoderKind, MiniPi05, ObsBatch, PolicyConfig, flow_inputs, sample_noise,
 };
 use distal_nn::tokenizer::{AdvantageLabel, WordTokenizer, prompt};
 use distal_nn::vit::VitConfig;
@@ -13,6 +14,14 @@ use rand::SeedableRng;
 
 fn tiny() -> PolicyConfig {
     PolicyConfig {
+        encoder: EncoderKind::Vit,
+        cnn: CnnConfig {
+            image_size: 16,
+            channels: [8, 8],
+            keypoints: 4,
+            token_width: 32,
+            temperature: 1.0,
+        },
         vision: VitConfig {
             image_size: 16,
             patch_size: 8,
@@ -49,7 +58,7 @@ fn batch(
 ) -> Result<ObsBatch> {
     let dev = Device::Cpu;
     let b = prompts.len();
-    let s = cfg.vision.image_size;
+    let s = cfg.image_size();
     let images = Tensor::rand(-1f32, 1.0, (b, cfg.cameras, 3, s, s), &dev)?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let state = sample_noise(&mut rng, b, 1, cfg.state_dim, &dev)?.reshape((b, cfg.state_dim))?;
@@ -95,7 +104,12 @@ fn grads_by_name(vm: &VarMap, loss: &Tensor) -> Result<Vec<(String, Option<f32>)
 
 #[test]
 fn every_parameter_gets_a_gradient() -> Result<()> {
-    let cfg = tiny();
+    every_parameter_gets_a_gradient_with(EncoderKind::Vit)?;
+    every_parameter_gets_a_gradient_with(EncoderKind::Cnn)
+}
+
+fn every_parameter_gets_a_gradient_with(encoder: EncoderKind) -> Result<()> {
+    let cfg = PolicyConfig { encoder, ..tiny() };
     let vm = VarMap::new();
     let policy = MiniPi05::new(&vm, &cfg, 0, &Device::Cpu)?;
     let tok = tokenizer();
@@ -137,13 +151,18 @@ fn every_parameter_gets_a_gradient() -> Result<()> {
     // Embedding rows of words the batch does not use get no gradient; the
     // table as a whole must.
     assert!(dead.is_empty(), "parameters without gradient: {dead:?}");
-    assert!(report.len() > 40, "{} parameters", report.len());
+    assert!(report.len() > 20, "{} parameters", report.len());
     Ok(())
 }
 
 #[test]
 fn frozen_backbone_gets_no_gradient() -> Result<()> {
-    let cfg = tiny();
+    frozen_backbone_gets_no_gradient_with(EncoderKind::Vit)?;
+    frozen_backbone_gets_no_gradient_with(EncoderKind::Cnn)
+}
+
+fn frozen_backbone_gets_no_gradient_with(encoder: EncoderKind) -> Result<()> {
+    let cfg = PolicyConfig { encoder, ..tiny() };
     let vm = VarMap::new();
     let policy = MiniPi05::new(&vm, &cfg, 0, &Device::Cpu)?;
     let tok = tokenizer();

@@ -133,17 +133,21 @@ impl FrameStore {
         self.len() == 0
     }
 
-    /// Images of `frames` as `(B, cameras, 3, size, size)` in [-1, 1].
-    pub fn images_tensor(&self, frames: &[usize], device: &Device) -> Result<Tensor> {
+    /// Images of `frames` as `(B, cams, 3, size, size)` in [-1, 1], for the
+    /// first `cams` cameras (scene, left wrist, right wrist).
+    pub fn images_tensor(&self, frames: &[usize], cams: usize, device: &Device) -> Result<Tensor> {
+        if cams == 0 || cams > self.cameras {
+            bail!("{cams} cameras requested, the dataset has {}", self.cameras);
+        }
         let per = self.cameras * self.size * self.size * 3;
-        let mut out = Vec::with_capacity(frames.len() * per);
+        let used = cams * self.size * self.size * 3;
+        let mut out = Vec::with_capacity(frames.len() * used);
         for &f in frames {
-            let src = &self.images[f * per..(f + 1) * per];
-            out.extend(chw(src, self.cameras, self.size));
+            out.extend(chw(&self.images[f * per..f * per + used], cams, self.size));
         }
         Ok(Tensor::from_vec(
             out,
-            (frames.len(), self.cameras, 3, self.size, self.size),
+            (frames.len(), cams, 3, self.size, self.size),
             device,
         )?)
     }

@@ -1,4 +1,7 @@
 //! Pipeline stages on the embedded benchmark and on recorded datasets.
 
+pub mod detect;
 pub mod frames;
+pub mod labels;
+pub mod policy_train;
 pub mod rollout;

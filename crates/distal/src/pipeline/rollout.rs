@@ -68,28 +68,34 @@ struct Slot {
     rng: ChaCha8Rng,
 }
 
-/// Observations → the policy's batch, for the given prompts.
+/// Observations → the policy's batch, for the given prompts, with the first
+/// `cams` cameras (scene, left wrist, right wrist).
 pub fn obs_batch(
     obs: &[&Observation],
+    cams: usize,
     prompts: &[String],
     tok: &WordTokenizer,
     device: &Device,
 ) -> Result<ObsBatch> {
     let b = obs.len();
     let size = obs[0].scene.width as usize;
-    let mut images = Vec::with_capacity(b * 3 * 3 * size * size);
+    if cams == 0 || cams > 1 + obs[0].wrists.len() {
+        anyhow::bail!(
+            "{cams} cameras requested, the environment renders {}",
+            1 + obs[0].wrists.len()
+        );
+    }
+    let mut images = Vec::with_capacity(b * cams * 3 * size * size);
     let mut state = Vec::with_capacity(b * obs[0].state.len());
     for o in obs {
-        let mut bytes = Vec::with_capacity(3 * size * size * 3);
+        let mut bytes = Vec::with_capacity(cams * size * size * 3);
         bytes.extend_from_slice(&o.scene.rgb);
-        for w in &o.wrists {
+        for w in o.wrists.iter().take(cams - 1) {
             bytes.extend_from_slice(&w.rgb);
         }
-        let cams = 1 + o.wrists.len();
         images.extend(chw(&bytes, cams, size));
         state.extend_from_slice(&o.state);
     }
-    let cams = 1 + obs[0].wrists.len();
     let sd = obs[0].state.len();
     let (ids, mask) = tokens(prompts, tok);
     let l = tok.max_len;
@@ -175,9 +181,10 @@ pub fn run_episodes(
                 .map(|&i| slots[i].env.instruction().to_string())
                 .collect();
             let cond_prompts: Vec<String> = instr.iter().map(|t| prompt(t, cfg.label)).collect();
-            let cond = obs_batch(&sel, &cond_prompts, tok, &device)?;
+            let cams = policy.config().cameras;
+            let cond = obs_batch(&sel, cams, &cond_prompts, tok, &device)?;
             let uncond = if cfg.label.is_some() && cfg.guidance != 1.0 {
-                Some(obs_batch(&sel, &instr, tok, &device)?)
+                Some(obs_batch(&sel, cams, &instr, tok, &device)?)
             } else {
                 None
             };

@@ -1,0 +1,170 @@
+//! Steps 2–4 of DistAL on a deployment dataset: per-frame rewards (DistAL's
+//! kNN distance or RECAP's binary reward), normalised returns, a
+//! distributional value net fitted to them, Monte-Carlo advantages and the
+//! per-task 30%-positive labels.
+
+use anyhow::{Result, bail};
+use candle_core::{Device, Tensor};
+use candle_nn::VarMap;
+use distal_core::advantage::{AdvantageKind, AdvantageLabels, advantages, label_advantages};
+use distal_core::bins::TargetKind;
+use distal_core::returns::{ReturnConfig, Returns, normalised_returns};
+use distal_core::reward::{DistalRewardConfig, distal_rewards, recap_rewards};
+use distal_nn::tokenizer::WordTokenizer;
+use distal_nn::train::{StepStats, TrainConfig, Trainer};
+use distal_nn::value::{ValueConfig, ValueNet};
+use serde::{Deserialize, Serialize};
+
+use super::frames::FrameStore;
+use super::policy_train::{TokenCache, frame_batch};
+
+/// Where the per-frame reward comes from.
+#[derive(Debug, Clone, PartialEq)]
+pub enum RewardSource {
+    /// DistAL: a per-frame distance (higher = further from the training
+    /// data), shaped by `cfg`.
+    Distance {
+        distances: Vec<f64>,
+        cfg: DistalRewardConfig,
+    },
+    /// RECAP: -1 per step and the terminal rule with `c_fail`.
+    Binary { c_fail: f64 },
+}
+
+/// Settings of the value stage.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ValueStageConfig {
+    /// The value net.
+    pub net: ValueConfig,
+    /// Its training.
+    pub train: TrainConfig,
+    /// Target distribution over the bins (the paper: one-hot).
+    pub targets: TargetKind,
+    /// Return normalisation.
+    pub returns: ReturnConfig,
+    /// Advantage estimator (the paper: Monte-Carlo).
+    pub advantage: AdvantageKind,
+    /// Per-task percentile of the threshold (70 → 30% positive).
+    pub percentile: f64,
+}
+
+impl Default for ValueStageConfig {
+    fn default() -> Self {
+        Self {
+            net: ValueConfig::default(),
+            train: TrainConfig {
+                steps: 300,
+                batch_size: 64,
+                lr: 1e-3,
+                warmup_steps: 20,
+                ..TrainConfig::default()
+            },
+            targets: TargetKind::OneHot,
+            returns: ReturnConfig::default(),
+            advantage: AdvantageKind::MonteCarlo,
+            percentile: 70.0,
+        }
+    }
+}
+
+/// Everything the labels stage computed, per frame.
+pub struct LabelRun {
+    /// Rewards (after shaping and the terminal rule).
+    pub rewards: Vec<f64>,
+    /// Normalised returns in [-1, 0].
+    pub returns: Returns,
+    /// The value net's expected values.
+    pub values: Vec<f64>,
+    /// Advantages.
+    pub advantages: Vec<f64>,
+    /// Labels and their per-task summary.
+    pub labels: AdvantageLabels,
+    /// Value-net training losses.
+    pub losses: Vec<f64>,
+}
+
+/// Per-episode task ids (position of the task in `distal_sim::TaskKind::ALL`).
+pub fn episode_tasks(store: &FrameStore) -> Vec<usize> {
+    store
+        .episodes
+        .iter()
+        .map(|e| {
+            distal_sim::TaskKind::ALL
+                .iter()
+                .position(|t| t.name() == e.task_kind)
+                .unwrap_or(usize::MAX)
+        })
+        .collect()
+}
+
+/// Runs rewards → returns → value net → advantages → labels.
+pub fn label_frames(
+    store: &FrameStore,
+    cache: &TokenCache,
+    tok: &WordTokenizer,
+    source: &RewardSource,
+    cfg: &ValueStageConfig,
+    on_step: &mut dyn FnMut(&StepStats),
+) -> Result<LabelRun> {
+    let layout = &store.layout;
+    let success: Vec<bool> = store.episodes.iter().map(|e| e.success).collect();
+    let tasks = episode_tasks(store);
+    if tasks.contains(&usize::MAX) {
+        bail!("an episode's task is not one of the benchmark's tasks");
+    }
+    let rewards = match source {
+        RewardSource::Distance { distances, cfg } => {
+            distal_rewards(distances, layout, &success, cfg)?.rewards
+        }
+        RewardSource::Binary { c_fail } => recap_rewards(layout, &success, *c_fail)?,
+    };
+    let returns = normalised_returns(&rewards, layout, &tasks, &cfg.returns)?;
+
+    // The value net reads the frozen tower's tokens, the instruction and the state.
+    let dev = Device::Cpu;
+    let varmap = VarMap::new();
+    let net = ValueNet::new(&varmap, &cfg.net, cfg.train.seed, &dev)?;
+    let n = store.len();
+    let targets = net.targets(&returns.returns, cfg.targets)?;
+    let prompts: Vec<String> = layout
+        .episode_of_frames()
+        .iter()
+        .map(|&e| store.episodes[e].instruction.clone())
+        .collect();
+    let mut trainer = Trainer::new(&varmap, cfg.train.clone(), &[], n)?;
+    let mut loss_fn =
+        |batch: &[usize], _rng: &mut rand_chacha::ChaCha8Rng| -> candle_core::Result<Tensor> {
+            let err = |e: anyhow::Error| candle_core::Error::Msg(format!("{e:#}"));
+            let p: Vec<String> = batch.iter().map(|&f| prompts[f].clone()).collect();
+            let obs = frame_batch(store, batch, 1, &p, tok, Some(cache)).map_err(err)?;
+            let idx = Tensor::from_vec(
+                batch.iter().map(|&f| f as u32).collect::<Vec<_>>(),
+                batch.len(),
+                &dev,
+            )?;
+            net.loss(&obs, &targets.index_select(&idx, 0)?)
+        };
+    trainer.run(cfg.train.steps, &mut loss_fn, on_step)?;
+    let losses = trainer.losses().to_vec();
+    if trainer.ema().is_some() {
+        trainer.swap_ema()?;
+    }
+    let mut values = Vec::with_capacity(n);
+    for start in (0..n).step_by(256) {
+        let batch: Vec<usize> = (start..(start + 256).min(n)).collect();
+        let p: Vec<String> = batch.iter().map(|&f| prompts[f].clone()).collect();
+        let obs = frame_batch(store, &batch, 1, &p, tok, Some(cache))?;
+        values.extend(net.expected_values(&obs)?.into_iter().map(f64::from));
+    }
+    let adv = advantages(cfg.advantage, &returns, &values, layout)?;
+    let labels = label_advantages(&adv, layout, &tasks, cfg.percentile)?;
+    Ok(LabelRun {
+        rewards,
+        returns,
+        values,
+        advantages: adv,
+        labels,
+        losses,
+    })
+}

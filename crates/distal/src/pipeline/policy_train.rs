@@ -1,0 +1,218 @@
+//! Training the flow policy: behaviour cloning of the base policy (everything
+//! trains), and the fine-tunes of the paper (the action expert only, the
+//! backbone frozen, optionally conditioned on advantage labels that are
+//! dropped with probability `p` so that classifier-free guidance works).
+
+use anyhow::{Result, bail};
+use candle_core::{Device, Tensor};
+use candle_nn::VarMap;
+use distal_nn::policy::{BACKBONE_PREFIXES, MiniPi05, ObsBatch, PolicyConfig, flow_inputs};
+use distal_nn::tokenizer::{AdvantageLabel, WordTokenizer, prompt};
+use distal_nn::train::{StepStats, TrainConfig, Trainer};
+use rand::RngExt;
+use serde::{Deserialize, Serialize};
+
+use super::frames::FrameStore;
+use super::rollout::tokens;
+
+/// What the fine-tune conditions on.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Conditioning {
+    /// The plain instruction (behaviour cloning, success-filtered SFT).
+    None,
+    /// "Advantage: positive/negative" per frame (`true` = positive), dropped
+    /// with probability `dropout`.
+    Advantage { labels: Vec<bool>, dropout: f64 },
+}
+
+/// Training settings of one policy run.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct PolicyTrainConfig {
+    /// Optimiser, schedule, steps and batch.
+    pub train: TrainConfig,
+    /// Train the action expert only (the paper's fine-tunes).
+    pub expert_only: bool,
+}
+
+
+/// Vision-tower tokens of frames, computed once for a frozen tower.
+pub struct TokenCache {
+    tokens: Tensor,
+}
+
+impl TokenCache {
+    /// Embeds every frame of `store` with the policy's (frozen) tower.
+    pub fn build(policy: &MiniPi05, store: &FrameStore, progress: &dyn Fn(usize)) -> Result<Self> {
+        let dev = Device::Cpu;
+        let mut parts = Vec::new();
+        let n = store.len();
+        let mut done = 0;
+        for start in (0..n).step_by(64) {
+            let idx: Vec<usize> = (start..(start + 64).min(n)).collect();
+            let images = store.images_tensor(&idx, policy.config().cameras, &dev)?;
+            parts.push(policy.image_tokens(&images)?.detach());
+            done += idx.len();
+            progress(done);
+        }
+        Ok(Self {
+            tokens: Tensor::cat(&parts, 0)?,
+        })
+    }
+
+    /// Tokens of `frames`, `(B, tokens, width)`.
+    pub fn get(&self, frames: &[usize]) -> Result<Tensor> {
+        let idx = Tensor::from_vec(
+            frames.iter().map(|&f| f as u32).collect::<Vec<_>>(),
+            frames.len(),
+            self.tokens.device(),
+        )?;
+        Ok(self.tokens.index_select(&idx, 0)?)
+    }
+
+    /// Pooled tokens (the encoder features) of every frame, `(N, width)` row-major.
+    pub fn pooled(&self) -> Result<Vec<f32>> {
+        Ok(self.tokens.mean(1)?.flatten_all()?.to_vec1::<f32>()?)
+    }
+}
+
+/// An observation batch of `frames` of `store`, with the given prompts.
+pub fn frame_batch(
+    store: &FrameStore,
+    frames: &[usize],
+    cams: usize,
+    prompts: &[String],
+    tok: &WordTokenizer,
+    cache: Option<&TokenCache>,
+) -> Result<ObsBatch> {
+    let dev = Device::Cpu;
+    let (ids, mask) = tokens(prompts, tok);
+    let b = frames.len();
+    let (images, image_tokens) = match cache {
+        Some(c) => (None, Some(c.get(frames)?)),
+        None => (Some(store.images_tensor(frames, cams, &dev)?), None),
+    };
+    Ok(ObsBatch {
+        images,
+        image_tokens,
+        state: store.state_tensor(frames, &dev)?,
+        tokens: Tensor::from_vec(ids, (b, tok.max_len), &dev)?,
+        token_mask: Tensor::from_vec(mask, (b, tok.max_len), &dev)?,
+    })
+}
+
+/// Trains a policy on `frames` of `store` (indices into the store), starting
+/// from `init` weights if given. Returns the weights (EMA if configured) and
+/// the per-step losses.
+#[allow(clippy::too_many_arguments)]
+pub fn train_policy(
+    store: &FrameStore,
+    frames: &[usize],
+    tok: &WordTokenizer,
+    policy_cfg: &PolicyConfig,
+    cfg: &PolicyTrainConfig,
+    init: Option<&VarMap>,
+    conditioning: &Conditioning,
+    cache: Option<&TokenCache>,
+    on_step: &mut dyn FnMut(&StepStats),
+) -> Result<(VarMap, Vec<f64>)> {
+    if frames.is_empty() {
+        bail!("no frames to train on");
+    }
+    if let Conditioning::Advantage { labels, dropout } = conditioning {
+        if labels.len() != store.len() {
+            bail!(
+                "{} advantage labels for {} frames",
+                labels.len(),
+                store.len()
+            );
+        }
+        if !(0.0..=1.0).contains(dropout) {
+            bail!("label dropout {dropout} is not a probability");
+        }
+    }
+    if cfg.expert_only && cache.is_none() {
+        bail!("expert-only training needs the frozen tower's token cache");
+    }
+    let dev = Device::Cpu;
+    let varmap = VarMap::new();
+    let policy = MiniPi05::new(&varmap, policy_cfg, cfg.train.seed, &dev)?;
+    if let Some(src) = init {
+        copy_varmap(src, &varmap)?;
+    }
+    let freeze: Vec<&str> = if cfg.expert_only {
+        BACKBONE_PREFIXES
+            .iter()
+            .map(|p| p.trim_end_matches('.'))
+            .collect()
+    } else {
+        Vec::new()
+    };
+    let mut trainer = Trainer::new(&varmap, cfg.train.clone(), &freeze, frames.len())?;
+    let h = policy_cfg.action_horizon;
+    let a = policy_cfg.action_dim;
+    let task_of: Vec<usize> = store.layout.episode_of_frames();
+    let mut loss_fn =
+        |batch: &[usize], rng: &mut rand_chacha::ChaCha8Rng| -> candle_core::Result<Tensor> {
+            let idx: Vec<usize> = batch.iter().map(|&i| frames[i]).collect();
+            let prompts: Vec<String> = idx
+                .iter()
+                .map(|&f| {
+                    let task = &store.episodes[task_of[f]].instruction;
+                    match conditioning {
+                        Conditioning::None => prompt(task, None),
+                        Conditioning::Advantage { labels, dropout } => {
+                            let keep = rng.random::<f64>() >= *dropout;
+                            let label = if labels[f] {
+                                AdvantageLabel::Positive
+                            } else {
+                                AdvantageLabel::Negative
+                            };
+                            prompt(task, keep.then_some(label))
+                        }
+                    }
+                })
+                .collect();
+            let err = |e: anyhow::Error| candle_core::Error::Msg(format!("{e:#}"));
+            let obs = frame_batch(
+                store,
+                &idx,
+                policy_cfg.cameras,
+                &prompts,
+                tok,
+                if cfg.expert_only { cache } else { None },
+            )
+            .map_err(err)?;
+            let actions = store.chunk_tensor(&idx, h, &dev).map_err(err)?;
+            let (noise, t) = flow_inputs(rng, idx.len(), h, a, &dev)?;
+            if cfg.expert_only {
+                let prefix = policy.prefix(&obs)?.detach();
+                policy.loss_with_cache(&prefix, &actions, &noise, &t)
+            } else {
+                policy.loss(&obs, &actions, &noise, &t)
+            }
+        };
+    let steps = cfg.train.steps;
+    trainer.run(steps, &mut loss_fn, on_step)?;
+    let losses = trainer.losses().to_vec();
+    if trainer.ema().is_some() {
+        trainer.swap_ema()?;
+    }
+    let out = VarMap::new();
+    MiniPi05::new(&out, policy_cfg, 0, &dev)?;
+    copy_varmap(&varmap, &out)?;
+    Ok((out, losses))
+}
+
+/// Copies every variable of `src` into the same-named variable of `dst`.
+pub fn copy_varmap(src: &VarMap, dst: &VarMap) -> Result<()> {
+    let s = src.data().lock().expect("VarMap lock");
+    let d = dst.data().lock().expect("VarMap lock");
+    for (name, var) in d.iter() {
+        let Some(v) = s.get(name) else {
+            bail!("weights: `{name}` is missing from the source");
+        };
+        var.set(v.as_tensor())?;
+    }
+    Ok(())
+}
