@@ -614,7 +614,7 @@ pub fn balanced_sample(
             }
         };
         if n_pos < n || n_neg < n {
-            tracing::warn!(
+            tracing::debug!(
                 group,
                 available_failures = pos.len(),
                 available_successes = neg.len(),

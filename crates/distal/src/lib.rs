@@ -2,4 +2,6 @@
 //! experiment` (and of the CLI commands) is one of these, callable from Rust
 //! on your own data and models.
 
+pub mod experiment;
 pub mod pipeline;
+pub mod progress;

@@ -2,7 +2,8 @@
 
 mod cmd;
 mod npy;
-mod progress;
+
+use distal::progress;
 
 use clap::{Parser, Subcommand};
 

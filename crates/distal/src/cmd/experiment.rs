@@ -1,42 +1,86 @@
 //! `distal experiment`: the paper's whole protocol on the embedded benchmark.
 
+use std::path::PathBuf;
+use std::time::Instant;
+
 use anyhow::Result;
 use clap::Args;
+use distal::experiment::{self, ExperimentConfig, report};
 
 /// Run the paper's protocol end to end on the embedded benchmark.
 ///
-/// Stages: scripted demonstrations → base policy → deployment rollouts →
-/// failure prediction (AUROC of five detectors) → rewards, value nets,
-/// advantages → SFT / RECAP / DistAL fine-tunes → evaluation → report.
+/// Stages, each sealed in its own directory under --out with a manifest:
+///
+///   demos      scripted expert demonstrations per task (LeRobot dataset)
+///   base       behaviour cloning of the base flow policy; its vision tower
+///              then plays "the VLA's SigLIP" and stays frozen
+///   deploy     rollouts of the base policy on every clean and perturbed
+///              variant, with success labels (LeRobot dataset)
+///   detect     five OOD detectors as failure predictors: kNN on encoder and
+///              on trunk ("post-LM") features, Mahalanobis, VAE, action-chunk
+///              variance; AUROC per trajectory and per timestep (Tables I, II)
+///   labels_*   DistAL (kNN reward) and RECAP (binary reward): returns, a
+///              201-bin value net, MC advantages, 30%-positive labels
+///   finetune_* SFT (success-filtered), RECAP and DistAL fine-tunes of the
+///              action expert from the base policy
+///   eval_*     success per task and perturbation over test seeds; the CFG
+///              weight is picked on a held-out seed (Table III)
+///
+/// The report goes to <out>/report.md and <out>/report.json, with figures.
 #[derive(Args, Debug)]
-pub struct ExperimentArgs {}
+#[command(after_help = "Examples:\n  \
+    distal experiment                               # the quick preset into runs/quick\n  \
+    distal experiment --preset paper --out runs/paper\n  \
+    distal experiment --print-config > my.toml      # every knob, to edit\n  \
+    distal experiment --config my.toml --out runs/mine\n  \
+    distal experiment --out runs/mine --config my.toml --resume   # redo only what changed")]
+pub struct ExperimentArgs {
+    /// Preset to start from: quick (minutes), paper (the paper's counts),
+    /// tiny (a seconds-long smoke test whose numbers mean nothing).
+    #[arg(long, default_value = "quick")]
+    pub preset: String,
+    /// TOML file overriding any knob of the preset.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Run directory (default: runs/<preset>).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Reuse the finished stages of an earlier run in --out whose settings
+    /// and inputs are unchanged.
+    #[arg(long)]
+    pub resume: bool,
+    /// Print the resolved configuration as TOML and exit.
+    #[arg(long)]
+    pub print_config: bool,
+}
 
-/// The stages and whether this build has them yet.
-const STAGES: &[(&str, bool)] = &[
-    (
-        "kNN distance score (eq. 1), rewards, returns, bins, advantages, AUROC, Mahalanobis",
-        true,
-    ),
-    (
-        "embedded tabletop benchmark and scripted demonstrations (issue #3)",
-        false,
-    ),
-    (
-        "encoder, flow policy with advantage conditioning and CFG, value net, VAE (issue #4)",
-        false,
-    ),
-    ("end-to-end orchestration and report (issue #5)", false),
-];
-
-pub fn run(_args: &ExperimentArgs) -> Result<()> {
-    println!("distal experiment: the end-to-end protocol needs every stage below.\n");
-    for (stage, ready) in STAGES {
-        println!("  [{}] {stage}", if *ready { "ready" } else { "to come" });
+pub fn run(args: &ExperimentArgs) -> Result<()> {
+    let cfg = ExperimentConfig::load(&args.preset, args.config.as_deref())?;
+    if args.print_config {
+        print!("{}", cfg.to_toml());
+        return Ok(());
     }
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("runs").join(&cfg.preset));
+    let t0 = Instant::now();
+    eprintln!(
+        "distal experiment: preset `{}`, {} task(s), {} perturbation kind(s) → {}",
+        cfg.preset,
+        cfg.tasks.len(),
+        cfg.perturbations.len(),
+        out.display()
+    );
+    let log = |m: &str| eprintln!("  [{:>6.1} s] {m}", t0.elapsed().as_secs_f64());
+    let outputs = experiment::run(&cfg, &out, args.resume, &log)?;
+    let r = report::build(&outputs);
+    report::write(&outputs, &r)?;
+    println!("{}", report::terminal_summary(&r));
     println!(
-        "\nUsable today: `distal knn` and `distal auroc` on your own embeddings, and\n\
-         `distal sim list | render | demos | bench` for the benchmark (see README.md).\n\
-         Nothing was run and no files were written."
+        "report: {} ({:.0} s)",
+        out.join("report.md").display(),
+        t0.elapsed().as_secs_f64()
     );
     Ok(())
 }

@@ -8,7 +8,7 @@ use clap::{Args, Subcommand};
 use distal_data::{DatasetWriter, PngCompression, WriterOptions};
 use distal_sim::{Env, EnvConfig, Image, PerturbKind, TaskKind, Variant, record};
 
-use crate::progress;
+use distal::progress;
 
 #[derive(Subcommand, Debug)]
 pub enum SimCommand {

@@ -35,7 +35,6 @@ pub struct PolicyTrainConfig {
     pub expert_only: bool,
 }
 
-
 /// Vision-tower tokens of frames, computed once for a frozen tower.
 pub struct TokenCache {
     tokens: Tensor,

@@ -1,0 +1,536 @@
+//! The experiment's configuration: two presets and TOML overrides.
+//!
+//! Every knob of every stage lives in [`ExperimentConfig`]. A run starts
+//! from a preset (`quick` or `paper`) and a `--config FILE.toml` overrides
+//! any subset of it, e.g.
+//!
+//! ```toml
+//! tasks = ["push_block", "pick_place"]
+//! [demos]
+//! per_task = 40
+//! [bc.train]
+//! steps = 2000
+//! ```
+//!
+//! A key that is not a knob is an error naming the key, so a typo never
+//! silently runs the default.
+
+use std::path::Path;
+
+use anyhow::{Context, Result, bail};
+use distal_core::reward::DistalRewardConfig;
+use distal_nn::policy::PolicyConfig;
+use distal_nn::train::TrainConfig;
+use distal_nn::vae::VaeConfig;
+use distal_nn::variance::VarianceConfig;
+use distal_sim::{PerturbKind, TaskKind};
+use serde::{Deserialize, Serialize};
+
+use crate::pipeline::labels::ValueStageConfig;
+use crate::pipeline::policy_train::PolicyTrainConfig;
+use crate::pipeline::rollout::RolloutConfig;
+
+/// Stage 1: scripted demonstrations.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct DemoConfig {
+    /// Successful expert episodes per task.
+    pub per_task: usize,
+}
+
+impl Default for DemoConfig {
+    fn default() -> Self {
+        Self { per_task: 30 }
+    }
+}
+
+/// Stage 2: the deployment set.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct DeployConfig {
+    /// Rollouts of the base policy per variant (each clean task and each
+    /// perturbation of it).
+    pub episodes_per_variant: usize,
+    /// How the base policy is run.
+    pub rollout: RolloutConfig,
+}
+
+impl Default for DeployConfig {
+    fn default() -> Self {
+        Self {
+            episodes_per_variant: 50,
+            rollout: RolloutConfig::default(),
+        }
+    }
+}
+
+/// Stage 3: the failure detectors and their AUROC.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct DetectConfig {
+    /// Neighbours of the kNN score (the paper: 10).
+    pub k: usize,
+    /// Subsample the index to at most this many training frames.
+    pub max_index_frames: Option<usize>,
+    /// The VAE detector.
+    pub vae: VaeConfig,
+    /// Its training.
+    pub vae_train: TrainConfig,
+    /// The action-chunk variance detector.
+    pub variance: VarianceConfig,
+    /// Score the variance detector on every `variance_stride`-th frame of
+    /// each episode (it samples `variance.samples` chunks per frame).
+    pub variance_stride: usize,
+    /// Bootstrap resamples of each AUROC's CI.
+    pub bootstrap: usize,
+    /// Balanced sampling: at most this many failed and as many successful
+    /// episodes per variant.
+    pub per_class: usize,
+}
+
+impl Default for DetectConfig {
+    fn default() -> Self {
+        Self {
+            k: 10,
+            max_index_frames: None,
+            vae: VaeConfig::benchmark(),
+            vae_train: TrainConfig {
+                steps: 400,
+                batch_size: 128,
+                lr: 1e-3,
+                warmup_steps: 20,
+                ..TrainConfig::default()
+            },
+            variance: VarianceConfig::default(),
+            variance_stride: 1,
+            bootstrap: 1000,
+            per_class: 25,
+        }
+    }
+}
+
+/// Stage 5: the three fine-tunes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct FinetuneConfig {
+    /// Training of each fine-tune (the action expert only).
+    pub train: TrainConfig,
+    /// Probability of dropping the advantage label (RECAP, DistAL).
+    pub label_dropout: f64,
+}
+
+impl Default for FinetuneConfig {
+    fn default() -> Self {
+        Self {
+            train: TrainConfig {
+                steps: 500,
+                batch_size: 64,
+                lr: 1e-3,
+                warmup_steps: 25,
+                ..TrainConfig::default()
+            },
+            label_dropout: 0.3,
+        }
+    }
+}
+
+/// Stage 6: evaluation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct EvalConfig {
+    /// Test seeds (each runs `episodes_per_variant` episodes per variant).
+    pub seeds: usize,
+    /// Episodes per variant and seed.
+    pub episodes_per_variant: usize,
+    /// CFG weights swept on the held-out seed for RECAP and DistAL.
+    pub guidance: Vec<f64>,
+    /// Evaluate the perturbed variants too (not only the clean tasks).
+    pub perturbed: bool,
+    /// How policies are run (its `guidance`, `label` and `seed` are set
+    /// per policy and seed).
+    pub rollout: RolloutConfig,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        Self {
+            seeds: 3,
+            episodes_per_variant: 50,
+            guidance: vec![1.0, 1.5, 2.0, 2.5],
+            perturbed: true,
+            rollout: RolloutConfig::default(),
+        }
+    }
+}
+
+/// Every knob of `distal experiment`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ExperimentConfig {
+    /// The preset this configuration started from (informational).
+    pub preset: String,
+    /// Master seed (episode seeds, initialisations, data order).
+    pub seed: u64,
+    /// Benchmark tasks (`distal sim list`).
+    pub tasks: Vec<String>,
+    /// Perturbation kinds applied to every task in deployment and evaluation.
+    pub perturbations: Vec<String>,
+    /// Level (1–3) of every perturbation.
+    pub perturbation_level: u8,
+    /// Camera image side, pixels (the policy's input size follows it).
+    pub image_size: u32,
+    /// Stage 1.
+    pub demos: DemoConfig,
+    /// The policy's sizes (`vocab_size` and the image size are set from the
+    /// data).
+    pub policy: PolicyConfig,
+    /// Behaviour cloning of the base policy.
+    pub bc: PolicyTrainConfig,
+    /// Stage 2.
+    pub deploy: DeployConfig,
+    /// Stage 3.
+    pub detect: DetectConfig,
+    /// DistAL's reward shaping (the kNN distance → [-1, 0]).
+    pub reward: DistalRewardConfig,
+    /// RECAP's terminal failure penalty.
+    pub recap_c_fail: f64,
+    /// Stage 4: the value nets, advantages and labels (both methods).
+    pub value: ValueStageConfig,
+    /// Stage 5.
+    pub finetune: FinetuneConfig,
+    /// Stage 6.
+    pub eval: EvalConfig,
+}
+
+impl Default for ExperimentConfig {
+    fn default() -> Self {
+        Self::paper()
+    }
+}
+
+fn all_perturbations() -> Vec<String> {
+    PerturbKind::ALL
+        .iter()
+        .map(|k| k.name().to_string())
+        .collect()
+}
+
+impl ExperimentConfig {
+    /// The names of the presets.
+    pub const PRESETS: [&str; 3] = ["quick", "paper", "tiny"];
+
+    /// A preset by name.
+    pub fn preset(name: &str) -> Result<Self> {
+        match name {
+            "quick" => Ok(Self::quick()),
+            "paper" => Ok(Self::paper()),
+            "tiny" => Ok(Self::tiny()),
+            other => bail!(
+                "unknown preset `{other}` (choose one of {})",
+                Self::PRESETS.join(", ")
+            ),
+        }
+    }
+
+    /// The paper's counts: every task, all seven perturbations at level 2,
+    /// 50 deployment rollouts per variant, 3 test seeds × 50 episodes.
+    pub fn paper() -> Self {
+        let policy = PolicyConfig {
+            cameras: 1,
+            ..PolicyConfig::default()
+        };
+        Self {
+            preset: "paper".into(),
+            seed: 0,
+            tasks: TaskKind::ALL.iter().map(|t| t.name().to_string()).collect(),
+            perturbations: all_perturbations(),
+            perturbation_level: 2,
+            image_size: 64,
+            demos: DemoConfig::default(),
+            policy,
+            bc: PolicyTrainConfig {
+                train: TrainConfig {
+                    steps: 3000,
+                    batch_size: 32,
+                    lr: 3e-3,
+                    warmup_steps: 150,
+                    ..TrainConfig::default()
+                },
+                expert_only: false,
+            },
+            deploy: DeployConfig::default(),
+            detect: DetectConfig::default(),
+            reward: DistalRewardConfig::default(),
+            recap_c_fail: distal_core::reward::DEFAULT_C_FAIL,
+            value: ValueStageConfig::default(),
+            finetune: FinetuneConfig::default(),
+            eval: EvalConfig::default(),
+        }
+    }
+
+    /// A few minutes on two cores: one visual-failure and one
+    /// hidden-failure task, fewer rollouts and episodes (the report states
+    /// every count).
+    pub fn quick() -> Self {
+        let mut c = Self::paper();
+        c.preset = "quick".into();
+        c.tasks = vec!["push_block".into(), "pick_place".into()];
+        c.perturbations = vec!["camera".into(), "light".into(), "language".into()];
+        c.deploy.episodes_per_variant = 12;
+        c.detect.variance.samples = 8;
+        c.detect.variance_stride = 4;
+        c.detect.bootstrap = 200;
+        c.detect.per_class = 10;
+        c.detect.vae_train.steps = 200;
+        c.value.train.steps = 200;
+        c.finetune.train.steps = 200;
+        c.eval.seeds = 3;
+        c.eval.episodes_per_variant = 6;
+        c.eval.guidance = vec![1.0, 2.0];
+        c
+    }
+
+    /// A seconds-long smoke test of the whole pipeline (the integration
+    /// test): its numbers mean nothing.
+    pub fn tiny() -> Self {
+        let mut c = Self::quick();
+        c.preset = "tiny".into();
+        c.tasks = vec!["push_block".into(), "pick_place".into()];
+        c.perturbations = vec!["camera".into()];
+        c.image_size = 32;
+        c.policy.vision.patch_size = 16;
+        c.policy.layers = 1;
+        c.policy.vision.num_hidden_layers = 1;
+        c.demos.per_task = 2;
+        c.bc.train.steps = 10;
+        c.bc.train.batch_size = 8;
+        c.bc.train.warmup_steps = 2;
+        c.deploy.episodes_per_variant = 3;
+        c.deploy.rollout.euler_steps = 2;
+        c.detect.variance.samples = 2;
+        c.detect.variance.steps = 2;
+        c.detect.variance_stride = 20;
+        c.detect.bootstrap = 20;
+        c.detect.per_class = 3;
+        c.detect.vae_train.steps = 5;
+        c.detect.vae_train.warmup_steps = 1;
+        c.value.net.layers = 1;
+        c.value.train.steps = 5;
+        c.value.train.warmup_steps = 1;
+        c.finetune.train.steps = 5;
+        c.finetune.train.batch_size = 8;
+        c.finetune.train.warmup_steps = 1;
+        c.eval.seeds = 2;
+        c.eval.episodes_per_variant = 1;
+        c.eval.guidance = vec![1.0, 2.0];
+        c.eval.rollout.euler_steps = 2;
+        c
+    }
+
+    /// `base` with the keys of the TOML document `text` (from `path`, for
+    /// errors) replacing its values.
+    pub fn with_overrides(base: &Self, text: &str, path: &Path) -> Result<Self> {
+        let file: toml::Table = toml::from_str(text)
+            .with_context(|| format!("{}: not a valid TOML document", path.display()))?;
+        let mut merged = toml::Table::try_from(base).context("serialising the preset")?;
+        merge(&mut merged, &file);
+        let cfg: Self = toml::Value::Table(merged)
+            .try_into()
+            .with_context(|| format!("{}: a value has the wrong type", path.display()))?;
+        // Keys serde ignored are typos: every key of the file must survive
+        // a round trip.
+        let back = toml::Table::try_from(&cfg).context("serialising the configuration")?;
+        if let Some(key) = unknown_key(&file, &back, "") {
+            bail!(
+                "{}: `{key}` is not a setting of `distal experiment` (see `distal experiment --print-config`)",
+                path.display()
+            );
+        }
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Loads `path` over the preset `preset`.
+    pub fn load(preset: &str, path: Option<&Path>) -> Result<Self> {
+        let base = Self::preset(preset)?;
+        let Some(path) = path else {
+            base.validate()?;
+            return Ok(base);
+        };
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read {}", path.display()))?;
+        Self::with_overrides(&base, &text, path)
+    }
+
+    /// The configuration as TOML.
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("the configuration serialises")
+    }
+
+    /// The tasks, parsed.
+    pub fn task_kinds(&self) -> Result<Vec<TaskKind>> {
+        self.tasks
+            .iter()
+            .map(|t| {
+                t.parse::<TaskKind>()
+                    .map_err(|e| anyhow::anyhow!("config `tasks`: {e}"))
+            })
+            .collect()
+    }
+
+    /// The perturbation kinds, parsed.
+    pub fn perturb_kinds(&self) -> Result<Vec<PerturbKind>> {
+        self.perturbations
+            .iter()
+            .map(|k| {
+                k.parse::<PerturbKind>()
+                    .map_err(|e| anyhow::anyhow!("config `perturbations`: {e}"))
+            })
+            .collect()
+    }
+
+    /// Checks the settings that would otherwise fail deep inside a stage.
+    pub fn validate(&self) -> Result<()> {
+        if self.tasks.is_empty() {
+            bail!("config `tasks`: at least one task is needed");
+        }
+        self.task_kinds()?;
+        self.perturb_kinds()?;
+        if !(1..=3).contains(&self.perturbation_level) {
+            bail!(
+                "config `perturbation_level`: {} is not in 1..=3",
+                self.perturbation_level
+            );
+        }
+        let positive = [
+            ("demos.per_task", self.demos.per_task),
+            (
+                "deploy.episodes_per_variant",
+                self.deploy.episodes_per_variant,
+            ),
+            ("eval.seeds", self.eval.seeds),
+            ("eval.episodes_per_variant", self.eval.episodes_per_variant),
+            ("detect.k", self.detect.k),
+            ("detect.variance_stride", self.detect.variance_stride),
+            ("image_size", self.image_size as usize),
+        ];
+        if let Some((name, _)) = positive.iter().find(|(_, v)| *v == 0) {
+            bail!("config `{name}` must be positive");
+        }
+        if self.eval.guidance.is_empty() || self.eval.guidance.iter().any(|w| !w.is_finite()) {
+            bail!("config `eval.guidance`: give at least one finite CFG weight");
+        }
+        if !(0.0..=1.0).contains(&self.finetune.label_dropout) {
+            bail!(
+                "config `finetune.label_dropout`: {} is not a probability",
+                self.finetune.label_dropout
+            );
+        }
+        if self.policy.cameras == 0 || self.policy.cameras > 3 {
+            bail!(
+                "config `policy.cameras`: {} (the benchmark renders 1 scene and 2 wrist cameras)",
+                self.policy.cameras
+            );
+        }
+        let p = self.policy.vision.patch_size;
+        if p == 0 || !(self.image_size as usize).is_multiple_of(p) {
+            bail!(
+                "config `policy.vision.patch_size` {p} must divide `image_size` {}",
+                self.image_size
+            );
+        }
+        for (name, t) in [
+            ("bc.train", &self.bc.train),
+            ("finetune.train", &self.finetune.train),
+            ("value.train", &self.value.train),
+            ("detect.vae_train", &self.detect.vae_train),
+        ] {
+            t.validate()
+                .map_err(|e| anyhow::anyhow!("config `{name}`: {e}"))?;
+        }
+        Ok(())
+    }
+
+    /// The policy configuration for a tokenizer of `vocab` words.
+    pub fn policy_config(&self, vocab: usize) -> PolicyConfig {
+        let mut p = self.policy.clone();
+        p.vocab_size = vocab;
+        p.vision.image_size = self.image_size as usize;
+        p.cnn.image_size = self.image_size as usize;
+        p
+    }
+}
+
+fn merge(dst: &mut toml::Table, src: &toml::Table) {
+    for (k, v) in src {
+        match (dst.get_mut(k), v) {
+            (Some(toml::Value::Table(d)), toml::Value::Table(s)) => merge(d, s),
+            _ => {
+                dst.insert(k.clone(), v.clone());
+            }
+        }
+    }
+}
+
+fn unknown_key(file: &toml::Table, back: &toml::Table, prefix: &str) -> Option<String> {
+    for (k, v) in file {
+        let path = if prefix.is_empty() {
+            k.clone()
+        } else {
+            format!("{prefix}.{k}")
+        };
+        match (back.get(k), v) {
+            (None, _) => return Some(path),
+            (Some(toml::Value::Table(b)), toml::Value::Table(f)) => {
+                if let Some(p) = unknown_key(f, b, &path) {
+                    return Some(p);
+                }
+            }
+            _ => {}
+        }
+    }
+    None
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_validate_and_round_trip() {
+        for name in ExperimentConfig::PRESETS {
+            let c = ExperimentConfig::preset(name).unwrap();
+            c.validate().unwrap();
+            let back =
+                ExperimentConfig::with_overrides(&c, &c.to_toml(), Path::new("x.toml")).unwrap();
+            assert_eq!(back, c, "{name}");
+        }
+    }
+
+    #[test]
+    fn overrides_apply_and_typos_are_named() {
+        let base = ExperimentConfig::quick();
+        let c = ExperimentConfig::with_overrides(
+            &base,
+            "seed = 7\n[bc.train]\nsteps = 12\n",
+            Path::new("o.toml"),
+        )
+        .unwrap();
+        assert_eq!(c.seed, 7);
+        assert_eq!(c.bc.train.steps, 12);
+        assert_eq!(c.bc.train.lr, base.bc.train.lr);
+        let err = ExperimentConfig::with_overrides(
+            &base,
+            "[bc.train]\nstepz = 12\n",
+            Path::new("o.toml"),
+        )
+        .unwrap_err();
+        assert!(format!("{err:#}").contains("bc.train.stepz"), "{err:#}");
+        let err = ExperimentConfig::with_overrides(&base, "tasks = [\"fly\"]", Path::new("o.toml"))
+            .unwrap_err();
+        assert!(format!("{err:#}").contains("tasks"), "{err:#}");
+        let err = ExperimentConfig::with_overrides(&base, "seed = \"x\"", Path::new("o.toml"))
+            .unwrap_err();
+        assert!(format!("{err:#}").contains("o.toml"), "{err:#}");
+    }
+}
