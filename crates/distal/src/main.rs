@@ -19,7 +19,8 @@ struct Cli {
     /// Log level (error, warn, info, debug, trace), also via RUST_LOG.
     #[arg(long, global = true, default_value = "warn")]
     log: String,
-    /// Worker threads (default: all cores).
+    /// Worker threads of distal's own parallel work (kNN, rendering; default:
+    /// all cores). candle's tensor ops follow RAYON_NUM_THREADS (default 1).
     #[arg(long, global = true)]
     threads: Option<usize>,
     #[command(subcommand)]
@@ -42,7 +43,25 @@ enum Command {
     Bench(cmd::bench::BenchCommand),
 }
 
+/// candle sizes its matmul parallelism from `RAYON_NUM_THREADS` (falling
+/// back to counting physical cores through /proc/cpuinfo on every matmul).
+/// The benchmark tier's models are small enough that one thread per op is
+/// fastest (docs/PERFORMANCE.md), so unless the user chose, candle gets one
+/// thread; distal's own rayon work (kNN, rendering) still uses every core
+/// through the global pool built below.
+fn default_candle_threads() {
+    for var in ["RAYON_NUM_THREADS", "CANDLE_NUM_THREADS"] {
+        if std::env::var_os(var).is_none() {
+            // SAFETY: this runs first thing in `main`, before any other thread
+            // exists (no pool, logger or runtime has started yet), so no
+            // concurrent reader or writer of the environment can exist.
+            unsafe { std::env::set_var(var, "1") };
+        }
+    }
+}
+
 fn main() -> std::process::ExitCode {
+    default_candle_threads();
     let cli = Cli::parse();
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(&cli.log));
@@ -50,12 +69,14 @@ fn main() -> std::process::ExitCode {
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
         .init();
-    if let Some(t) = cli.threads
-        && let Err(e) = rayon::ThreadPoolBuilder::new()
-            .num_threads(t)
-            .build_global()
+    let threads = cli
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    if let Err(e) = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build_global()
     {
-        eprintln!("error: cannot start {t} threads: {e}");
+        eprintln!("error: cannot start {threads} threads: {e}");
         return std::process::ExitCode::FAILURE;
     }
     let result = match &cli.command {

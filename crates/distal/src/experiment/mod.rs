@@ -867,7 +867,8 @@ pub fn run(cfg: &ExperimentConfig, out: &Path, resume: bool, log: Log<'_>) -> Re
     let demos_dir = ctx.stage("demos", &k_demos, |c, work| {
         record_demos(c.cfg, &work.join("data"))
     })?;
-    let demos = FrameStore::load(&Dataset::open(demos_dir.join("data"))?)?;
+    let demos =
+        FrameStore::load_cameras(&Dataset::open(demos_dir.join("data"))?, cfg.policy.cameras)?;
 
     // 2a. Base policy.
     let k_base = StageKey::new("base", &(&cfg.policy, &cfg.bc), &[&k_demos]);
@@ -916,7 +917,8 @@ pub fn run(cfg: &ExperimentConfig, out: &Path, resume: bool, log: Log<'_>) -> Re
         write_json(&work.join("counts.json"), &counts)
     })?;
     let deploy_counts: Vec<VariantCount> = read_json(&deploy_dir.join("counts.json"))?;
-    let deploy = FrameStore::load(&Dataset::open(deploy_dir.join("data"))?)?;
+    let deploy =
+        FrameStore::load_cameras(&Dataset::open(deploy_dir.join("data"))?, cfg.policy.cameras)?;
     let (base_vm, base_policy, tok) = PolicyFiles::load(&base_dir)?;
 
     // 3. Detectors.
@@ -1045,17 +1047,22 @@ pub fn run(cfg: &ExperimentConfig, out: &Path, resume: bool, log: Log<'_>) -> Re
         } else {
             (ctx.run.dir(&format!("finetune_{name}")), &ft_keys[i - 1])
         };
+        let conditioned = matches!(*name, "recap" | "distal");
+        // The CFG sweep matters only to the conditioned policies.
+        let mut eval_cfg = cfg.eval.clone();
+        if !conditioned {
+            eval_cfg.guidance.clear();
+        }
         let key = StageKey::new(
             &stage,
             &(
-                &cfg.eval,
+                &eval_cfg,
                 &cfg.perturbations,
                 &cfg.perturbation_level,
                 &cfg.seed,
             ),
             &[upstream],
         );
-        let conditioned = matches!(*name, "recap" | "distal");
         let dir = ctx.stage(&stage, &key, |c, work| {
             write_json(
                 &work.join("eval.json"),

@@ -33,7 +33,21 @@ impl FrameStore {
     /// Reads every frame of a dataset recorded by `distal sim` (its episode
     /// sidecar gives task, variant and success).
     pub fn load(ds: &Dataset) -> Result<Self> {
-        let keys = [SCENE_KEY, WRIST_KEYS[0], WRIST_KEYS[1]];
+        Self::load_cameras(ds, 3)
+    }
+
+    /// [`FrameStore::load`] keeping only the first `cams` cameras (scene,
+    /// left wrist, right wrist), which is all a policy with `cams` cameras
+    /// reads and a third of the memory per camera left out.
+    pub fn load_cameras(ds: &Dataset, cams: usize) -> Result<Self> {
+        let all = [SCENE_KEY, WRIST_KEYS[0], WRIST_KEYS[1]];
+        if cams == 0 || cams > all.len() {
+            bail!(
+                "{cams} cameras requested, a benchmark dataset has {}",
+                all.len()
+            );
+        }
+        let keys = &all[..cams];
         let mut images = Vec::new();
         let (mut state, mut action) = (Vec::new(), Vec::new());
         let mut lengths = Vec::new();
@@ -54,7 +68,9 @@ impl FrameStore {
                         ds.root().display()
                     )
                 })?;
-            let frames = ds.read_episode(e, None)?;
+            let mut wanted: Vec<&str> = keys.to_vec();
+            wanted.extend(["observation.state", "action"]);
+            let frames = ds.read_episode(e, Some(&wanted))?;
             let n = frames.index.len();
             let cams: Vec<&[distal_data::RgbImage]> = keys
                 .iter()

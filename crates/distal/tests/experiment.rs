@@ -1,0 +1,111 @@
+//! The whole protocol end to end on the `tiny` preset, and `--resume`.
+
+use distal::experiment::{self, ExperimentConfig, report};
+
+fn finite(v: &serde_json::Value, path: &str) {
+    match v {
+        serde_json::Value::Number(n) => {
+            assert!(
+                n.as_f64().is_some_and(f64::is_finite),
+                "{path} is not finite"
+            )
+        }
+        serde_json::Value::Array(a) => {
+            for (i, x) in a.iter().enumerate() {
+                finite(x, &format!("{path}[{i}]"));
+            }
+        }
+        serde_json::Value::Object(o) => {
+            for (k, x) in o {
+                finite(x, &format!("{path}.{k}"));
+            }
+        }
+        _ => {}
+    }
+}
+
+#[test]
+fn tiny_preset_runs_end_to_end_and_resumes_without_work() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("run");
+    let cfg = ExperimentConfig::tiny();
+    let t0 = std::time::Instant::now();
+    let o = experiment::run(&cfg, &out, false, &|_| {}).unwrap();
+    let r = report::build(&o);
+    report::write(&o, &r).unwrap();
+    eprintln!("tiny preset: {:.1} s", t0.elapsed().as_secs_f64());
+
+    let text = std::fs::read_to_string(out.join("report.json")).unwrap();
+    let json: serde_json::Value = serde_json::from_str(&text).unwrap();
+    for key in [
+        "config",
+        "seeds",
+        "timings",
+        "git_commit",
+        "base_training",
+        "deployment",
+        "failure_prediction",
+        "failure_prediction_mean",
+        "labels",
+        "finetunes",
+        "evaluation",
+    ] {
+        assert!(json.get(key).is_some(), "report.json lacks `{key}`");
+    }
+    finite(&json, "report");
+    // Every detector × column × level has a cell; every policy an evaluation.
+    assert_eq!(r.failure_prediction.len(), 5 * 3 * 3);
+    for p in experiment::POLICIES {
+        let e = &r.evaluation[p];
+        for t in &cfg.tasks {
+            let s = &e.per_task[t];
+            assert!((0.0..=1.0).contains(&s.mean));
+            assert_eq!(s.per_seed.len(), cfg.eval.seeds);
+        }
+        assert!(e.perturbed.is_some());
+    }
+    for k in ["recap", "distal"] {
+        assert_eq!(r.evaluation[k].sweep.len(), cfg.eval.guidance.len());
+        let l = &r.labels[k].summary;
+        assert!(
+            (l.positive_fraction - 0.3).abs() < 0.1,
+            "{k}: {}",
+            l.positive_fraction
+        );
+    }
+    for f in [
+        "report.md",
+        "detectors.png",
+        "values.png",
+        "success.png",
+        "config.toml",
+    ] {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+
+    // A second run with --resume reuses every stage and reproduces the report.
+    let again = experiment::run(&cfg, &out, true, &|_| {}).unwrap();
+    assert!(
+        again.timings.iter().all(|t| t.reused),
+        "{:?}",
+        again.timings
+    );
+    let r2 = report::build(&again);
+    assert_eq!(r2.evaluation, r.evaluation);
+    assert_eq!(r2.failure_prediction, r.failure_prediction);
+
+    // A changed downstream knob redoes only the stages below it.
+    let mut changed = cfg.clone();
+    changed.eval.guidance = vec![1.0, 3.0];
+    let third = experiment::run(&changed, &out, true, &|_| {}).unwrap();
+    let ran: Vec<&str> = third
+        .timings
+        .iter()
+        .filter(|t| !t.reused)
+        .map(|t| t.stage.as_str())
+        .collect();
+    assert_eq!(ran, ["eval_recap", "eval_distal"]);
+
+    // Without --resume an earlier run is never overwritten.
+    assert!(experiment::run(&cfg, &out, false, &|_| {}).is_err());
+}
