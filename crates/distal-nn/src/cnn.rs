@@ -149,7 +149,11 @@ impl KeypointCnn {
         let x = self.conv3.forward(&x)?;
         let (_, k, fh, fw) = x.dims4()?;
         let logits = (x.reshape((b, k, fh * fw))? / self.cfg.temperature)?;
-        let p = candle_nn::ops::softmax(&logits, D::Minus1)?;
+        let p = if crate::fused::fusable(&logits) {
+            crate::fused::softmax_last_dim(&logits)?
+        } else {
+            candle_nn::ops::softmax(&logits, D::Minus1)?
+        };
         // Expected coordinates: (B, k, h·w) × (h·w, 2).
         p.reshape((b * k, fh * fw))?
             .matmul(&self.coords)?

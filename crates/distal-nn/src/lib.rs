@@ -10,6 +10,7 @@
 //! differentiable compositions instead (see [`nn`]).
 
 pub mod cnn;
+pub mod fused;
 pub mod nn;
 pub mod policy;
 pub mod tokenizer;

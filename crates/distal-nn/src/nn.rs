@@ -151,6 +151,10 @@ impl Module for Linear {
         let lead: usize = dims[..dims.len() - 1].iter().product();
         let x2 = x.reshape((lead, in_dim))?;
         let y = match &self.bias {
+            // A fused bias add whose backward is a plain column sum.
+            Some(b) if crate::fused::fusable(&x2) => {
+                crate::fused::add_bias(&x2.matmul(&self.weight.t()?)?, b)?
+            }
             // The bias is folded into the matmul (`[x | 1]·[W | b]ᵀ`): its
             // gradient then comes from the GEMM, not from candle's reduction
             // over leading dimensions, which is several times slower.
@@ -190,6 +194,9 @@ impl LayerNorm {
 
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if crate::fused::fusable(x) {
+            return crate::fused::layer_norm(x, &self.weight, &self.bias, self.eps);
+        }
         let mean = x.mean_keepdim(D::Minus1)?;
         let xc = x.broadcast_sub(&mean)?;
         let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
@@ -207,6 +214,9 @@ impl Module for LayerNorm {
 
 /// RMS normalisation without a learned scale: `x / sqrt(mean(x²) + eps)`.
 pub fn rms(x: &Tensor, eps: f64) -> Result<Tensor> {
+    if crate::fused::fusable(x) {
+        return crate::fused::rms(x, eps);
+    }
     let ms = x.sqr()?.mean_keepdim(D::Minus1)?;
     x.broadcast_div(&(ms + eps)?.sqrt()?)
 }
@@ -266,6 +276,7 @@ impl Activation {
     pub fn forward(self, x: &Tensor) -> Result<Tensor> {
         match self {
             Activation::GeluTanh => x.gelu(),
+            Activation::QuickGelu if crate::fused::fusable(x) => crate::fused::quick_gelu(x),
             Activation::QuickGelu => candle_nn::ops::silu(&(x * 1.702)?)? / 1.702,
             Activation::Relu => x.relu(),
         }
@@ -373,12 +384,18 @@ impl AttnProj {
 /// value where not.
 pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
     let dh = q.dim(D::Minus1)?;
-    let scores = (q.matmul(&k.transpose(2, 3)?.contiguous()?)? / (dh as f64).sqrt())?;
+    // Scaling the queries costs `Tq·Dh` per head rather than `Tq·Tk`.
+    let q = (q * (1.0 / (dh as f64).sqrt()))?;
+    let scores = q.matmul(&k.transpose(2, 3)?)?;
     let scores = match mask {
         Some(m) => scores.broadcast_add(m)?,
         None => scores,
     };
-    let p = candle_nn::ops::softmax(&scores, D::Minus1)?;
+    let p = if crate::fused::fusable(&scores) {
+        crate::fused::softmax_last_dim(&scores)?
+    } else {
+        candle_nn::ops::softmax(&scores, D::Minus1)?
+    };
     p.matmul(v)
 }
 

@@ -36,6 +36,10 @@ pub struct VitConfig {
     pub layer_norm_eps: f64,
     /// MLP activation (`hidden_act`).
     pub hidden_act: Activation,
+    /// Initialise a fresh (not loaded) position embedding with the fixed 2D
+    /// sin-cos table of MAE instead of `N(0, 0.02²)`, so that patch position
+    /// is available from the first step. It stays a learned parameter.
+    pub sincos_init: bool,
 }
 
 impl Default for VitConfig {
@@ -51,6 +55,7 @@ impl Default for VitConfig {
             intermediate_size: 128,
             layer_norm_eps: 1e-6,
             hidden_act: Activation::QuickGelu,
+            sincos_init: false,
         }
     }
 }
@@ -68,6 +73,7 @@ impl VitConfig {
             intermediate_size: 4304,
             layer_norm_eps: 1e-6,
             hidden_act: Activation::GeluTanh,
+            sincos_init: false,
         }
     }
 
@@ -75,6 +81,34 @@ impl VitConfig {
     pub fn num_patches(&self) -> usize {
         (self.image_size / self.patch_size).pow(2)
     }
+}
+
+/// MAE's fixed 2D sin-cos position table for a `side × side` grid, row-major
+/// `(side², dim)`: the first half of the features encode the row, the second
+/// the column, each as `dim/4` sines then `dim/4` cosines of frequencies
+/// `1/10000^(i/(dim/4))`.
+pub fn sincos_2d(side: usize, dim: usize) -> Vec<f32> {
+    let q = (dim / 4).max(1);
+    let mut out = vec![0f32; side * side * dim];
+    for r in 0..side {
+        for c in 0..side {
+            let row = &mut out[(r * side + c) * dim..][..dim];
+            for (half, pos) in [(0, r), (1, c)] {
+                for i in 0..q {
+                    let w = 1.0 / 10000f64.powf(i as f64 / q as f64);
+                    let a = pos as f64 * w;
+                    let base = half * 2 * q;
+                    if base + i < dim {
+                        row[base + i] = a.sin() as f32;
+                    }
+                    if base + q + i < dim {
+                        row[base + q + i] = a.cos() as f32;
+                    }
+                }
+            }
+        }
+    }
+    out
 }
 
 /// The vision tower.
@@ -126,7 +160,9 @@ impl Vit {
                 up: bound,
             },
         )?;
-        let position = emb.pp("position_embedding").get_with_hints(
+        let pos_vb = emb.pp("position_embedding");
+        let fresh = !pos_vb.contains_tensor("weight");
+        let position = pos_vb.get_with_hints(
             (cfg.num_patches(), cfg.hidden_size),
             "weight",
             Init::Randn {
@@ -134,6 +170,14 @@ impl Vit {
                 stdev: 0.02,
             },
         )?;
+        if fresh && cfg.sincos_init {
+            let side = cfg.image_size / p;
+            let table = sincos_2d(side, cfg.hidden_size);
+            let t = Tensor::from_vec(table, (side * side, cfg.hidden_size), position.device())?
+                .to_dtype(position.dtype())?;
+            // In place: `position` shares the new variable's storage.
+            position.slice_set(&t, 0, 0)?;
+        }
         let enc = vb.pp("encoder").pp("layers");
         let layers = (0..cfg.num_hidden_layers)
             .map(|i| {

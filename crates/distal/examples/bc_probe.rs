@@ -5,7 +5,24 @@ use distal_nn::tokenizer::WordTokenizer;
 use distal_nn::train::TrainConfig;
 use distal_sim::{Env, TaskKind, Variant, record};
 
+fn env_or<T: std::str::FromStr>(key: &str, default: T) -> T {
+    std::env::var(key)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
 fn main() -> anyhow::Result<()> {
+    // candle 0.11's matmul sizes its thread pool from RAYON_NUM_THREADS (or
+    // the physical cores, re-reading /proc/cpuinfo on every call), not from
+    // CANDLE_NUM_THREADS: make them agree before any pool starts.
+    if let (Ok(n), Err(_)) = (
+        std::env::var("CANDLE_NUM_THREADS"),
+        std::env::var("RAYON_NUM_THREADS"),
+    ) {
+        // SAFETY: no other thread runs yet.
+        unsafe { std::env::set_var("RAYON_NUM_THREADS", n) };
+    }
     let args: Vec<String> = std::env::args().skip(1).collect();
     let a: Vec<usize> = args[..5].iter().map(|s| s.parse().unwrap()).collect();
     let (demos, steps, eval, cams, batch) = (a[0], a[1], a[2], a[3], a[4]);
@@ -49,7 +66,10 @@ fn main() -> anyhow::Result<()> {
         store.len(),
         t0.elapsed().as_secs_f64()
     );
-    let tok = WordTokenizer::build(store.episodes.iter().map(|e| e.instruction.as_str()), 16);
+    let tok = WordTokenizer::build(
+        store.episodes.iter().map(|e| e.instruction.as_str()),
+        env_or("PROMPT_LEN", 16),
+    );
     let enc = if std::env::var("ENC").as_deref() == Ok("vit") {
         distal_nn::policy::EncoderKind::Vit
     } else {
@@ -61,11 +81,14 @@ fn main() -> anyhow::Result<()> {
         .unwrap_or(16);
     let mut pcfg = PolicyConfig {
         vocab_size: tok.len(),
+        max_prompt_len: tok.max_len,
         cameras: cams,
         encoder: enc,
         ..PolicyConfig::default()
     };
+    pcfg.aux_weight = env_or("AUX", pcfg.aux_weight);
     pcfg.vision.patch_size = patch;
+    pcfg.vision.sincos_init = env_or("SINCOS", 0) == 1;
     pcfg.vision.image_size = size as usize;
     pcfg.cnn.image_size = size as usize;
     let tcfg = PolicyTrainConfig {
@@ -73,7 +96,10 @@ fn main() -> anyhow::Result<()> {
             steps,
             batch_size: batch,
             lr,
-            warmup_steps: steps / 20,
+            warmup_steps: env_or("WARMUP", steps / 20),
+            weight_decay: env_or("WD", TrainConfig::default().weight_decay),
+            min_lr_ratio: env_or("MINLR", TrainConfig::default().min_lr_ratio),
+            ema_decay: std::env::var("EMA").ok().and_then(|v| v.parse().ok()),
             ..TrainConfig::default()
         },
         expert_only: false,
@@ -158,11 +184,31 @@ fn main() -> anyhow::Result<()> {
         println!("aux regression left dx,dy MSE {mr:.4}");
         println!("first pred {:?}\nfirst true {:?}", &p0[..8], &t0[..8]);
     }
+    // Consistency check: the live observations of training episode 0,
+    // replayed with the expert, against the stored frames the policy trained on.
+    {
+        let dev = candle_core::Device::Cpu;
+        let mut env = Env::new(Variant::clean(tasks[0]), 1000, cfg);
+        let instr = env.instruction().to_string();
+        let (mut di, mut ds) = (0f32, 0f32);
+        for k in 0..10.min(store.len()) {
+            let o = env.observe();
+            let live = obs_batch(&[&o], cams, std::slice::from_ref(&instr), &tok, &dev)?;
+            let img = store.images_tensor(&[k], cams, &dev)?;
+            let st = store.state_tensor(&[k], &dev)?;
+            let li = live.images.as_ref().expect("images");
+            di = di.max((li - &img)?.abs()?.max_all()?.to_scalar::<f32>()?);
+            ds = ds.max((&live.state - &st)?.abs()?.max_all()?.to_scalar::<f32>()?);
+            let act = env.expert_action();
+            env.step(&act);
+        }
+        println!("live vs stored (10 frames): max |image diff| {di:.4}, max |state diff| {ds:.4}");
+    }
     let t0 = std::time::Instant::now();
     let mut eps = Vec::new();
     for &t in &tasks {
         for s in 0..eval as u64 {
-            eps.push((Variant::clean(t), 50_000 + s));
+            eps.push((Variant::clean(t), env_or("EVAL_SEED", 50_000u64) + s));
         }
     }
     let res = run_episodes(
@@ -175,6 +221,8 @@ fn main() -> anyhow::Result<()> {
         |_| Ok(()),
         &|_| {},
     )?;
+    println!("config: {}", serde_json::to_string(&pcfg)?);
+    println!("train: {}", serde_json::to_string(&tcfg)?);
     println!(
         "eval {} episodes in {:.1}s",
         res.len(),

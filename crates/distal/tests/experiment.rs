@@ -108,4 +108,20 @@ fn tiny_preset_runs_end_to_end_and_resumes_without_work() {
 
     // Without --resume an earlier run is never overwritten.
     assert!(experiment::run(&cfg, &out, false, &|_| {}).is_err());
+
+    // The same configuration in a fresh directory gives the same numbers:
+    // every stage is deterministic given the seeds.
+    let fresh = experiment::run(&cfg, &tmp.path().join("again"), false, &|_| {}).unwrap();
+    let r3 = report::build(&fresh);
+    assert_eq!(r3.deployment, r.deployment);
+    assert_eq!(r3.failure_prediction, r.failure_prediction);
+    assert_eq!(r3.labels, r.labels);
+    assert_eq!(r3.evaluation, r.evaluation);
+    let base =
+        |root: &std::path::Path| std::fs::read(root.join("base/policy.safetensors")).unwrap();
+    assert_eq!(
+        base(&out),
+        base(&tmp.path().join("again")),
+        "base weights differ"
+    );
 }
