@@ -17,9 +17,20 @@ use candle_core::{
     CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Storage, Tensor,
 };
 
-/// Whether `t` can take the fused kernels.
+static ENABLED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+
+/// Turns the fused kernels on (the default) or off process-wide; off, every
+/// caller uses the explicit candle compositions (the benchmark's anchor).
+pub fn set_enabled(on: bool) {
+    ENABLED.store(on, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// Whether `t` can take the fused kernels (and they are enabled).
 pub fn fusable(t: &Tensor) -> bool {
-    t.dtype() == DType::F32 && t.device().is_cpu() && t.rank() >= 1
+    ENABLED.load(std::sync::atomic::Ordering::Relaxed)
+        && t.dtype() == DType::F32
+        && t.device().is_cpu()
+        && t.rank() >= 1
 }
 
 fn slice<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {

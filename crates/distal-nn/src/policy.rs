@@ -91,6 +91,15 @@ pub struct PolicyConfig {
     pub aux_weight: f64,
     /// MLP activation of both streams.
     pub hidden_act: Activation,
+    /// Width of the perception targets (0: no perception head). See
+    /// [`MiniPi05::loss_with_perception`].
+    pub perception_dim: usize,
+    /// Weight of the perception loss.
+    pub perception_weight: f64,
+    /// The first `2·perception_points` perception targets are `(x, y)`
+    /// positions, read out by spatial soft-argmax keypoints over the ViT's
+    /// patches (see [`PerceptionHead`]); the rest linearly.
+    pub perception_points: usize,
 }
 
 impl Default for PolicyConfig {
@@ -116,6 +125,9 @@ impl Default for PolicyConfig {
             eps: 1e-6,
             aux_weight: 0.5,
             hidden_act: Activation::QuickGelu,
+            perception_dim: 0,
+            perception_weight: 1.0,
+            perception_points: 0,
         }
     }
 }
@@ -162,7 +174,7 @@ impl PolicyConfig {
 
 /// Parameter name prefixes of the backbone (vision tower, projector and
 /// prefix stream), frozen when fine-tuning the action expert only.
-pub const BACKBONE_PREFIXES: [&str; 3] = ["vision.", "projector.", "prefix."];
+pub const BACKBONE_PREFIXES: [&str; 4] = ["vision.", "projector.", "prefix.", "perception_head."];
 
 /// One batch of observations.
 #[derive(Debug, Clone)]
@@ -245,6 +257,104 @@ pub struct MiniPi05 {
     time_mlp_in: Linear,
     time_mlp_out: Linear,
     aux_head: Linear,
+    perception_head: Option<PerceptionHead>,
+    perception_proj: Option<Linear>,
+}
+
+/// The perception read-out of the first camera's tokens.
+///
+/// Positions come from spatial soft-argmax keypoints (Levine et al.): per
+/// point a softmax over the patches of a learned score, the expected patch
+/// centre plus the expected learned offset within the patch, then a learned
+/// 2-D map per point from image to table coordinates. Everything else is a
+/// linear map of the flattened tokens.
+#[derive(Debug, Clone)]
+pub struct PerceptionHead {
+    points: usize,
+    scores: Option<Linear>,
+    offsets: Option<Linear>,
+    to_table: Option<Linear>,
+    centres: Option<Tensor>,
+    rest: Option<Linear>,
+}
+
+impl PerceptionHead {
+    fn new(vb: &VarBuilder, cfg: &PolicyConfig, device: &Device) -> Result<Self> {
+        let d = cfg.vision_width();
+        let n = cfg.tokens_per_camera();
+        let points = if cfg.encoder == EncoderKind::Vit {
+            cfg.perception_points.min(cfg.perception_dim / 2)
+        } else {
+            0
+        };
+        let rest_dim = cfg.perception_dim - 2 * points;
+        let (scores, offsets, to_table, centres) = if points > 0 {
+            let g = (n as f64).sqrt().round() as usize;
+            let mut c = Vec::with_capacity(n * 2);
+            for k in 0..n {
+                let (r, col) = (k / g, k % g);
+                c.push(((col as f64 + 0.5) / g as f64 * 2.0 - 1.0) as f32);
+                c.push(((r as f64 + 0.5) / g as f64 * 2.0 - 1.0) as f32);
+            }
+            (
+                Some(Linear::new(&vb.pp("scores"), d, points, true)?),
+                Some(Linear::new(&vb.pp("offsets"), d, 2 * points, true)?),
+                Some(Linear::new(
+                    &vb.pp("to_table"),
+                    2 * points,
+                    2 * points,
+                    true,
+                )?),
+                Some(Tensor::from_vec(c, (n, 2), device)?),
+            )
+        } else {
+            (None, None, None, None)
+        };
+        let rest = (rest_dim > 0)
+            .then(|| Linear::new(&vb.pp("rest"), n * d, rest_dim, true))
+            .transpose()?;
+        Ok(Self {
+            points,
+            scores,
+            offsets,
+            to_table,
+            centres,
+            rest,
+        })
+    }
+
+    /// `(B, N, D)` tokens of one camera → `(B, perception_dim)`.
+    fn forward(&self, tokens: &Tensor) -> Result<Tensor> {
+        let (b, n, d) = tokens.dims3()?;
+        let mut parts = Vec::new();
+        if let (Some(sc), Some(of), Some(tt), Some(c)) =
+            (&self.scores, &self.offsets, &self.to_table, &self.centres)
+        {
+            let p = self.points;
+            // (B, P, N) patch weights of each point.
+            let w = sc.forward(tokens)?.transpose(1, 2)?.contiguous()?;
+            let w = if crate::fused::fusable(&w) {
+                crate::fused::softmax_last_dim(&w)?
+            } else {
+                candle_nn::ops::softmax(&w, D::Minus1)?
+            };
+            // Expected patch centre (B, P, 2).
+            let centre = w.matmul(&c.unsqueeze(0)?.broadcast_as((b, n, 2))?.contiguous()?)?;
+            // Expected offset: Σ_n w[b,p,n] · o[b,n,p,:].
+            let o = of
+                .forward(tokens)?
+                .reshape((b, n, p, 2))?
+                .permute((0, 2, 1, 3))?
+                .contiguous()?;
+            let off = o.broadcast_mul(&w.unsqueeze(D::Minus1)?)?.sum(2)?;
+            let xy = (centre + off)?.reshape((b, 2 * p))?;
+            parts.push(tt.forward(&xy)?);
+        }
+        if let Some(r) = &self.rest {
+            parts.push(r.forward(&tokens.reshape((b, n * d))?)?);
+        }
+        Tensor::cat(&parts, 1)
+    }
 }
 
 impl MiniPi05 {
@@ -393,6 +503,19 @@ impl MiniPi05 {
                 cfg.action_horizon * cfg.action_dim,
                 true,
             )?,
+            perception_head: (cfg.perception_dim > 0)
+                .then(|| PerceptionHead::new(&vb.pp("perception_head"), cfg, vb.device()))
+                .transpose()?,
+            perception_proj: (cfg.perception_dim > 0)
+                .then(|| {
+                    Linear::new(
+                        &pre.pp("perception_proj"),
+                        cfg.perception_dim,
+                        cfg.width,
+                        true,
+                    )
+                })
+                .transpose()?,
         })
     }
 
@@ -443,16 +566,56 @@ impl MiniPi05 {
     /// Runs the prefix stream once: its per-layer keys and values and its
     /// final hidden states.
     pub fn prefix(&self, obs: &ObsBatch) -> Result<PrefixCache> {
-        let img = match (&obs.image_tokens, &obs.images) {
-            (Some(t), _) => t.clone(),
-            (None, Some(images)) => self.image_tokens(images)?,
+        let img = self.obs_image_tokens(obs)?;
+        self.prefix_with_tokens(obs, &img)
+    }
+
+    /// The batch's image tokens: given, or computed from its images.
+    fn obs_image_tokens(&self, obs: &ObsBatch) -> Result<Tensor> {
+        match (&obs.image_tokens, &obs.images) {
+            (Some(t), _) => Ok(t.clone()),
+            (None, Some(images)) => self.image_tokens(images),
             (None, None) => candle_core::bail!("an observation batch needs images or image tokens"),
+        }
+    }
+
+    /// The perception head's reading of the first camera's image tokens
+    /// `(B, perception_dim)`, or `None` without a head.
+    pub fn perceive(&self, image_tokens: &Tensor) -> Result<Option<Tensor>> {
+        let Some(head) = &self.perception_head else {
+            return Ok(None);
         };
-        let b = img.dim(0)?;
-        let dev = img.device().clone();
-        let img = self.projector.forward(&img)?;
+        let n = self.cfg.tokens_per_camera();
+        Ok(Some(
+            head.forward(&image_tokens.narrow(1, 0, n)?.contiguous()?)?,
+        ))
+    }
+
+    /// The perception loss alone, from single-camera images `(B, 3, H, W)`
+    /// of the first camera and their targets `(B, perception_dim)`: the
+    /// objective of the tower's perception pretraining.
+    pub fn perception_loss(&self, images: &Tensor, targets: &Tensor) -> Result<Tensor> {
+        let tokens = match &self.vision {
+            Vision::Vit(v) => v.forward(images)?,
+            Vision::Cnn(cnn) => cnn.tokens(images)?,
+        };
+        let Some(pred) = self.perceive(&tokens)? else {
+            candle_core::bail!("perception pretraining needs a policy with a perception head");
+        };
+        (pred - targets)?.sqr()?.mean_all()
+    }
+
+    fn prefix_with_tokens(&self, obs: &ObsBatch, img_tokens: &Tensor) -> Result<PrefixCache> {
+        let b = img_tokens.dim(0)?;
+        let dev = img_tokens.device().clone();
+        let img = self.projector.forward(img_tokens)?;
         let lang = (self.embed_tokens.forward(&obs.tokens)? * (self.cfg.width as f64).sqrt())?;
-        let state = self.state_proj.forward(&obs.state)?.unsqueeze(1)?;
+        let mut state = self.state_proj.forward(&obs.state)?;
+        // The tower's own reading of the scene layout joins the state token.
+        if let (Some(p), Some(proj)) = (self.perceive(img_tokens)?, &self.perception_proj) {
+            state = (state + proj.forward(&p)?)?;
+        }
+        let state = state.unsqueeze(1)?;
         let x = Tensor::cat(&[&img, &lang, &state], 1)?;
         let t = x.dim(1)?;
         if t != self.cfg.prefix_len() {
@@ -547,8 +710,41 @@ impl MiniPi05 {
         noise: &Tensor,
         t: &Tensor,
     ) -> Result<Tensor> {
-        let cache = self.prefix(obs)?;
-        let flow = self.loss_with_cache(&cache, actions, noise, t)?;
+        self.loss_with_perception(obs, actions, noise, t, None)
+    }
+
+    /// [`MiniPi05::loss`] plus, with `targets` `(B, perception_dim)`,
+    /// `perception_weight` times the MSE of the perception head (a linear
+    /// read-out of the first camera's image tokens) against them.
+    ///
+    /// Why: pi0.5's SigLIP arrives pretrained and already localises objects;
+    /// a tower trained from scratch on a few thousand benchmark frames does
+    /// not learn to within the CPU budget (behaviour cloning then ignores the
+    /// image). Supervising the tower with the simulator's ground-truth scene
+    /// layout stands in for that pretraining. The head reads the tower's
+    /// tokens, and its reading (never the targets) joins the state token
+    /// through `prefix.perception_proj`: at inference the policy sees pixels,
+    /// state and prompt only.
+    pub fn loss_with_perception(
+        &self,
+        obs: &ObsBatch,
+        actions: &Tensor,
+        noise: &Tensor,
+        t: &Tensor,
+        targets: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        let img = self.obs_image_tokens(obs)?;
+        let cache = self.prefix_with_tokens(obs, &img)?;
+        let mut flow = self.loss_with_cache(&cache, actions, noise, t)?;
+        if let Some(targets) = targets {
+            let Some(pred) = self.perceive(&img)? else {
+                candle_core::bail!(
+                    "perception targets given to a policy without a perception head"
+                );
+            };
+            let p = (pred - targets)?.sqr()?.mean_all()?;
+            flow = (flow + (p * self.cfg.perception_weight)?)?;
+        }
         if self.cfg.aux_weight == 0.0 {
             return Ok(flow);
         }

@@ -47,6 +47,9 @@ fn tiny() -> PolicyConfig {
         eps: 1e-6,
         aux_weight: 0.5,
         hidden_act: distal_nn::nn::Activation::QuickGelu,
+        perception_dim: 0,
+        perception_weight: 1.0,
+        perception_points: 0,
     }
 }
 
@@ -109,7 +112,12 @@ fn every_parameter_gets_a_gradient() -> Result<()> {
 }
 
 fn every_parameter_gets_a_gradient_with(encoder: EncoderKind) -> Result<()> {
-    let cfg = PolicyConfig { encoder, ..tiny() };
+    let cfg = PolicyConfig {
+        encoder,
+        perception_dim: 5,
+        perception_points: 2,
+        ..tiny()
+    };
     let vm = VarMap::new();
     let policy = MiniPi05::new(&vm, &cfg, 0, &Device::Cpu)?;
     let tok = tokenizer();
@@ -140,9 +148,17 @@ fn every_parameter_gets_a_gradient_with(encoder: EncoderKind) -> Result<()> {
     // The adaRMS modulations start at zero, so their own gradient is
     // non-zero but everything behind a zero gate gets none on step 0: take
     // one optimizer step first, as training does.
+    let targets = Tensor::rand(-1f32, 1.0, (2, 5), &Device::Cpu)?;
+    let loss = || policy.loss_with_perception(&obs, &actions, &noise, &t, Some(&targets));
     let mut opt = candle_nn::AdamW::new_lr(vm.all_vars(), 1e-2)?;
-    opt.backward_step(&policy.loss(&obs, &actions, &noise, &t)?)?;
-    let report = grads_by_name(&vm, &policy.loss(&obs, &actions, &noise, &t)?)?;
+    opt.backward_step(&loss()?)?;
+    let report = grads_by_name(&vm, &loss()?)?;
+    assert!(
+        report
+            .iter()
+            .any(|(n, g)| n.starts_with("perception_head") && g.is_some_and(|g| g > 0.0)),
+        "the perception head trains"
+    );
     let dead: Vec<_> = report
         .iter()
         .filter(|(_, g)| g.is_none_or(|g| g == 0.0))
@@ -162,7 +178,12 @@ fn frozen_backbone_gets_no_gradient() -> Result<()> {
 }
 
 fn frozen_backbone_gets_no_gradient_with(encoder: EncoderKind) -> Result<()> {
-    let cfg = PolicyConfig { encoder, ..tiny() };
+    let cfg = PolicyConfig {
+        encoder,
+        perception_dim: 5,
+        perception_points: 2,
+        ..tiny()
+    };
     let vm = VarMap::new();
     let policy = MiniPi05::new(&vm, &cfg, 0, &Device::Cpu)?;
     let tok = tokenizer();

@@ -16,6 +16,15 @@ pub const ACTION_DIM: usize = 8;
 /// table half side, angles by π.
 pub const STATE_DIM: usize = 8;
 
+/// Objects described by [`Env::scene_layout`].
+pub const LAYOUT_OBJECTS: usize = 3;
+/// Goal markings described by [`Env::scene_layout`].
+pub const LAYOUT_GOALS: usize = 2;
+/// Position pairs at the start of [`Env::scene_layout`].
+pub const LAYOUT_POINTS: usize = LAYOUT_OBJECTS + LAYOUT_GOALS;
+/// Length of [`Env::scene_layout`].
+pub const LAYOUT_DIM: usize = 2 * LAYOUT_POINTS + 2 * LAYOUT_OBJECTS;
+
 /// Rendering settings.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
@@ -287,6 +296,43 @@ impl Env {
             done: self.done(),
             events: self.world.events.clone(),
         }
+    }
+
+    /// Ground truth of what the scene shows, for supervised perception
+    /// pretraining (never part of an observation): the `x, y` (over the
+    /// table half side) of the first [`LAYOUT_OBJECTS`] objects, then of the
+    /// centres of the first [`LAYOUT_GOALS`] goal markings, then `cos θ,
+    /// sin θ` of the objects; absent entries are 0. Length [`LAYOUT_DIM`];
+    /// the first [`LAYOUT_POINTS`] pairs are positions.
+    pub fn scene_layout(&self) -> [f32; LAYOUT_DIM] {
+        let mut out = [0f32; LAYOUT_DIM];
+        for (i, _) in self.world.objects.iter().enumerate().take(LAYOUT_OBJECTS) {
+            let p = self.world.object_pose(i);
+            out[2 * i] = p[0] / TABLE_HALF;
+            out[2 * i + 1] = p[1] / TABLE_HALF;
+            let a = 2 * LAYOUT_POINTS + 2 * i;
+            out[a] = p[2].cos();
+            out[a + 1] = p[2].sin();
+        }
+        let mut prims = Vec::new();
+        self.task.goals(&mut prims);
+        let centres = prims.iter().filter_map(|p| match p {
+            Prim::Disc { c, .. } | Prim::Ring { c, .. } => Some(*c),
+            Prim::Poly { pts, .. } | Prim::Outline { pts, .. } if !pts.is_empty() => {
+                let n = pts.len() as f32;
+                Some([
+                    pts.iter().map(|q| q[0]).sum::<f32>() / n,
+                    pts.iter().map(|q| q[1]).sum::<f32>() / n,
+                ])
+            }
+            _ => None,
+        });
+        for (j, c) in centres.take(LAYOUT_GOALS).enumerate() {
+            let k = 2 * LAYOUT_OBJECTS + 2 * j;
+            out[k] = c[0] / TABLE_HALF;
+            out[k + 1] = c[1] / TABLE_HALF;
+        }
+        out
     }
 
     /// The scripted expert's action for the current state.

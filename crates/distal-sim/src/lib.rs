@@ -26,7 +26,9 @@ pub mod render;
 pub mod tasks;
 pub mod world;
 
-pub use env::{ACTION_DIM, Env, EnvConfig, Observation, STATE_DIM, StepInfo};
+pub use env::{
+    ACTION_DIM, Env, EnvConfig, LAYOUT_DIM, LAYOUT_POINTS, Observation, STATE_DIM, StepInfo,
+};
 pub use perturb::{PerturbKind, Variant};
 pub use render::Image;
 pub use tasks::{FailureVisibility, TaskKind};

@@ -1,8 +1,10 @@
 //! Diagnostic: BC once (or load), then closed-loop success on training seeds
 //! vs new seeds, for several replan intervals.
 //! `bc_eval TASK DEMOS STEPS CAMS WEIGHTS_DIR`
+mod common;
 use distal::experiment::PolicyFiles;
-use distal::pipeline::{frames::FrameStore, policy_train::*, rollout::*};
+use distal::pipeline::rollout::obs_batch;
+use distal::pipeline::{frames::FrameStore, rollout::*};
 use distal_nn::policy::PolicyConfig;
 use distal_nn::tokenizer::WordTokenizer;
 use distal_nn::train::TrainConfig;
@@ -34,51 +36,109 @@ fn main() -> anyhow::Result<()> {
             }
         }
         w.finish()?;
-        let store = FrameStore::load_cameras(&distal_data::Dataset::open(&root)?, cams)?;
+        let mut store = FrameStore::load_cameras(&distal_data::Dataset::open(&root)?, cams)?;
+        let perception = std::env::var("PERCEPTION")
+            .ok()
+            .and_then(|v| v.parse::<f64>().ok());
+        if perception.is_some() {
+            store.replay_layouts()?;
+        }
         let tok = WordTokenizer::build(store.episodes.iter().map(|e| e.instruction.as_str()), 16);
         let pcfg = PolicyConfig {
             vocab_size: tok.len(),
             cameras: cams,
+            perception_dim: if perception.is_some() {
+                distal_sim::LAYOUT_DIM
+            } else {
+                0
+            },
+            perception_weight: perception.unwrap_or(1.0),
+            perception_points: if std::env::var("KP").is_ok() {
+                distal_sim::LAYOUT_POINTS
+            } else {
+                0
+            },
             ..PolicyConfig::default()
         };
-        let tcfg = PolicyTrainConfig {
-            train: TrainConfig {
-                steps,
-                batch_size: 32,
-                lr: 3e-3,
-                warmup_steps: steps / 20,
-                ..TrainConfig::default()
-            },
-            expert_only: false,
+        let init = match std::env::var("PRETRAIN")
+            .ok()
+            .and_then(|v| v.parse::<usize>().ok())
+        {
+            Some(psteps) => {
+                let env_n = |k: &str, d: usize| {
+                    std::env::var(k)
+                        .ok()
+                        .and_then(|v| v.parse().ok())
+                        .unwrap_or(d)
+                };
+                let pc = distal::pipeline::perception::PerceptionConfig {
+                    train: TrainConfig {
+                        steps: psteps,
+                        ..distal::pipeline::perception::PerceptionConfig::default().train
+                    },
+                    episodes_per_task: env_n("PEPS", 200),
+                    stride: env_n("PSTRIDE", 3),
+                    ..Default::default()
+                };
+                let t0 = std::time::Instant::now();
+                let data = distal::pipeline::perception::render_data(&[task], 64, &pc, &|_| {})?;
+                let (vm, losses) =
+                    distal::pipeline::perception::pretrain_tower(&data, &pcfg, &pc, &mut |s| {
+                        if s.step % 250 == 0 {
+                            eprintln!("pretrain step {} loss {:.4}", s.step, s.loss);
+                        }
+                    })?;
+                println!(
+                    "pretrained on {} frames in {:.0} s, final loss {:.4}",
+                    data.len(),
+                    t0.elapsed().as_secs_f64(),
+                    losses.last().copied().unwrap_or(f64::NAN)
+                );
+                Some(vm)
+            }
+            None => None,
         };
-        let frames: Vec<usize> = (0..store.len()).collect();
-        let t0 = std::time::Instant::now();
-        let (vm, _) = train_policy(
-            &store,
-            &frames,
-            &tok,
-            &pcfg,
-            &tcfg,
-            None,
-            &Conditioning::None,
-            None,
-            &mut |s| {
-                if s.step % 250 == 0 {
-                    eprintln!("step {} loss {:.4}", s.step, s.loss);
-                }
-            },
-        )?;
-        println!(
-            "trained {} frames {steps} steps in {:.0}s",
-            store.len(),
-            t0.elapsed().as_secs_f64()
-        );
+        let vm = common::train_bc(&store, &tok, &pcfg, steps, init.as_ref())?;
         std::fs::create_dir_all(&wdir)?;
         PolicyFiles::save(&wdir, &vm, &pcfg, &tok)?;
     }
     let (_, policy, tok) = PolicyFiles::load(&wdir)?;
+    if policy.config().perception_dim > 0 {
+        // Perception accuracy on expert frames of new and of training seeds.
+        for (name, base) in [("train", 1000u64), ("new", 50_000)] {
+            let dev = candle_core::Device::Cpu;
+            let (mut err, mut var, mut n) = (0f64, 0f64, 0usize);
+            for s in 0..10 {
+                let mut env = Env::new(Variant::clean(task), base + s, cfg);
+                let (mut obs, mut lay) = (vec![], vec![]);
+                while !env.done() {
+                    obs.push(env.observe());
+                    lay.push(env.scene_layout());
+                    let a = env.expert_action();
+                    env.step(&a);
+                }
+                let refs: Vec<&distal_sim::Observation> = obs.iter().collect();
+                let p: Vec<String> = vec![env.instruction().to_string(); refs.len()];
+                let ob = obs_batch(&refs, policy.config().cameras, &p, &tok, &dev)?;
+                let toks = policy.image_tokens(ob.images.as_ref().unwrap())?;
+                let pred = policy.perceive(&toks)?.unwrap().to_vec2::<f32>()?;
+                for (pr, l) in pred.iter().zip(&lay) {
+                    for k in [0usize, 1] {
+                        err += f64::from(pr[k] - l[k]).powi(2);
+                        var += f64::from(l[k]).powi(2);
+                        n += 1;
+                    }
+                }
+            }
+            println!(
+                "perception object xy on {name} seeds: MSE {:.4} vs E[x²] {:.4}",
+                err / n as f64,
+                var / n as f64
+            );
+        }
+    }
     for (name, base) in [("train seeds", 1000u64), ("new seeds", 50_000)] {
-        for replan in [1usize, 2, 4, 8] {
+        for replan in [2usize, 4] {
             let eps: Vec<(Variant, u64)> =
                 (0..30).map(|s| (Variant::clean(task), base + s)).collect();
             let rc = RolloutConfig {

@@ -27,6 +27,7 @@ use distal_sim::{PerturbKind, TaskKind};
 use serde::{Deserialize, Serialize};
 
 use crate::pipeline::labels::ValueStageConfig;
+use crate::pipeline::perception::PerceptionConfig;
 use crate::pipeline::policy_train::PolicyTrainConfig;
 use crate::pipeline::rollout::RolloutConfig;
 
@@ -179,11 +180,21 @@ pub struct ExperimentConfig {
     pub perturbation_level: u8,
     /// Camera image side, pixels (the policy's input size follows it).
     pub image_size: u32,
+    /// The privileged observation mode: the policy's state carries the
+    /// ground-truth scene layout (object and goal positions, object angles)
+    /// after the proprioception, besides the images and the prompt. A
+    /// stand-in for a competent pretrained VLA, which a from-scratch pixel
+    /// policy on two CPU cores is not (docs/EXPERIMENT.md has the measured
+    /// pixel-only numbers). The detectors still read the images.
+    pub privileged_layout: bool,
     /// Stage 1.
     pub demos: DemoConfig,
     /// The policy's sizes (`vocab_size` and the image size are set from the
     /// data).
     pub policy: PolicyConfig,
+    /// Perception pretraining of the tower before behaviour cloning (used
+    /// when `policy.perception_dim` > 0; see `distal::pipeline::perception`).
+    pub perception: PerceptionConfig,
     /// Behaviour cloning of the base policy.
     pub bc: PolicyTrainConfig,
     /// Stage 2.
@@ -235,8 +246,10 @@ impl ExperimentConfig {
     /// The paper's counts: every task, all seven perturbations at level 2,
     /// 50 deployment rollouts per variant, 3 test seeds × 50 episodes.
     pub fn paper() -> Self {
+        // Scene and left-wrist cameras: the wrist view roughly halved the
+        // open-loop error of BC on push_block (docs/EXPERIMENT.md).
         let policy = PolicyConfig {
-            cameras: 1,
+            cameras: 2,
             ..PolicyConfig::default()
         };
         Self {
@@ -246,8 +259,10 @@ impl ExperimentConfig {
             perturbations: all_perturbations(),
             perturbation_level: 2,
             image_size: 64,
-            demos: DemoConfig::default(),
+            privileged_layout: true,
+            demos: DemoConfig { per_task: 100 },
             policy,
+            perception: PerceptionConfig::default(),
             bc: PolicyTrainConfig {
                 train: TrainConfig {
                     steps: 3000,
@@ -276,9 +291,13 @@ impl ExperimentConfig {
         c.preset = "quick".into();
         c.tasks = vec!["push_block".into(), "pick_place".into()];
         c.perturbations = vec!["camera".into(), "light".into(), "language".into()];
+        c.policy.cameras = 1;
+        c.demos.per_task = 40;
+        c.bc.train.steps = 1000;
+        c.bc.train.warmup_steps = 50;
         c.deploy.episodes_per_variant = 12;
         c.detect.variance.samples = 8;
-        c.detect.variance_stride = 4;
+        c.detect.variance_stride = 8;
         c.detect.bootstrap = 200;
         c.detect.per_class = 10;
         c.detect.vae_train.steps = 200;
@@ -444,6 +463,7 @@ impl ExperimentConfig {
             ("finetune.train", &self.finetune.train),
             ("value.train", &self.value.train),
             ("detect.vae_train", &self.detect.vae_train),
+            ("perception.train", &self.perception.train),
         ] {
             t.validate()
                 .map_err(|e| anyhow::anyhow!("config `{name}`: {e}"))?;
@@ -454,6 +474,9 @@ impl ExperimentConfig {
     /// The policy configuration for a tokenizer of `vocab` words.
     pub fn policy_config(&self, vocab: usize) -> PolicyConfig {
         let mut p = self.policy.clone();
+        if self.privileged_layout {
+            p.state_dim = distal_sim::STATE_DIM + distal_sim::LAYOUT_DIM;
+        }
         p.vocab_size = vocab;
         p.vision.image_size = self.image_size as usize;
         p.cnn.image_size = self.image_size as usize;

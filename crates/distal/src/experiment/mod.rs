@@ -125,11 +125,20 @@ fn env_config(cfg: &ExperimentConfig) -> EnvConfig {
     record::recording_config(cfg.image_size, cfg.image_size)
 }
 
-fn writer_options() -> WriterOptions {
-    WriterOptions {
+/// A LeRobot v3.0 writer for benchmark episodes (PNG images, fast
+/// compression).
+fn benchmark_writer(out: &Path, env_cfg: &EnvConfig) -> Result<DatasetWriter> {
+    let options = WriterOptions {
         png_compression: PngCompression::Fast,
         ..WriterOptions::default()
-    }
+    };
+    Ok(DatasetWriter::create_with(
+        out,
+        record::FPS,
+        Some("distal_sim"),
+        record::features(env_cfg),
+        options,
+    )?)
 }
 
 fn train_bar(steps: usize, what: &str) -> indicatif::ProgressBar {
@@ -149,13 +158,7 @@ fn on_step(pb: &indicatif::ProgressBar) -> impl FnMut(&StepStats) + '_ {
 pub fn record_demos(cfg: &ExperimentConfig, out: &Path) -> Result<()> {
     let tasks = cfg.task_kinds()?;
     let env_cfg = env_config(cfg);
-    let mut w = DatasetWriter::create_with(
-        out,
-        record::FPS,
-        Some("distal_sim"),
-        record::features(&env_cfg),
-        writer_options(),
-    )?;
+    let mut w = benchmark_writer(out, &env_cfg)?;
     let pb = progress::bar((tasks.len() * cfg.demos.per_task) as u64, "demos");
     for (ti, &t) in tasks.iter().enumerate() {
         let (mut kept, mut tried) = (0, 0u64);
@@ -222,23 +225,38 @@ pub struct TrainSummary {
     pub loss_start: f64,
     /// See `loss_start`.
     pub loss_end: f64,
-    /// Loss per step.
+    /// Loss per step (left out of the report).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub losses: Vec<f64>,
+}
+
+/// Mean of the first and of the last 10% (at least one) of `v`.
+pub fn head_tail_means(v: &[f64]) -> (f64, f64) {
+    let n = v.len();
+    let w = (n / 10).max(1).min(n);
+    let mean = |s: &[f64]| s.iter().sum::<f64>() / s.len().max(1) as f64;
+    (mean(&v[..w]), mean(&v[n - w..]))
 }
 
 impl TrainSummary {
     fn new(frames: usize, losses: Vec<f64>, seconds: f64) -> Self {
-        let n = losses.len();
-        let w = (n / 10).max(1);
-        let mean = |s: &[f64]| s.iter().sum::<f64>() / s.len().max(1) as f64;
+        let (loss_start, loss_end) = head_tail_means(&losses);
         Self {
             frames,
-            steps: n,
+            steps: losses.len(),
             seconds,
-            steps_per_second: n as f64 / seconds.max(1e-9),
-            loss_start: mean(&losses[..w.min(n)]),
-            loss_end: mean(&losses[n.saturating_sub(w)..]),
+            steps_per_second: losses.len() as f64 / seconds.max(1e-9),
+            loss_start,
+            loss_end,
             losses,
+        }
+    }
+
+    /// The same summary without the per-step losses (for the report).
+    pub fn without_losses(&self) -> Self {
+        Self {
+            losses: Vec::new(),
+            ..self.clone()
         }
     }
 }
@@ -338,16 +356,11 @@ pub fn record_deployment(
         }
     }
     let env_cfg = env_config(cfg);
-    let mut w = DatasetWriter::create_with(
-        out,
-        record::FPS,
-        Some("distal_sim"),
-        record::features(&env_cfg),
-        writer_options(),
-    )?;
+    let mut w = benchmark_writer(out, &env_cfg)?;
     let pb = progress::bar(eps.len() as u64, "deploy");
     let rollout = RolloutConfig {
         seed: cfg.seed,
+        privileged_layout: cfg.privileged_layout,
         ..cfg.deploy.rollout.clone()
     };
     let summaries = run_episodes(
@@ -744,6 +757,7 @@ fn run_eval(
         guidance,
         label,
         seed: cfg.seed * 1000 + seed as u64,
+        privileged_layout: cfg.privileged_layout,
         ..cfg.eval.rollout.clone()
     };
     let cams = policy.config().cameras;
@@ -867,11 +881,23 @@ pub fn run(cfg: &ExperimentConfig, out: &Path, resume: bool, log: Log<'_>) -> Re
     let demos_dir = ctx.stage("demos", &k_demos, |c, work| {
         record_demos(c.cfg, &work.join("data"))
     })?;
-    let demos =
+    let mut demos =
         FrameStore::load_cameras(&Dataset::open(demos_dir.join("data"))?, cfg.policy.cameras)?;
+    if cfg.policy.perception_dim > 0 || cfg.privileged_layout {
+        // Ground truth for the tower's perception loss (see
+        // `MiniPi05::loss_with_perception`) or the privileged state, by
+        // replaying the demonstrations.
+        demos.replay_layouts()?;
+        demos.privileged = cfg.privileged_layout;
+    }
 
     // 2a. Base policy.
-    let k_base = StageKey::new("base", &(&cfg.policy, &cfg.bc), &[&k_demos]);
+    let perception = (cfg.policy.perception_dim > 0).then_some(&cfg.perception);
+    let k_base = StageKey::new(
+        "base",
+        &(&cfg.policy, &cfg.bc, perception, cfg.privileged_layout),
+        &[&k_demos],
+    );
     let base_dir = ctx.stage("base", &k_base, |c, work| {
         let tok = WordTokenizer::build(
             demos.episodes.iter().map(|e| e.instruction.as_str()),
@@ -886,13 +912,53 @@ pub fn run(cfg: &ExperimentConfig, out: &Path, resume: bool, log: Log<'_>) -> Re
             },
             expert_only: c.cfg.bc.expert_only,
         };
+        // The tower's perception pretraining (SigLIP's stand-in), if any.
+        let init = match perception {
+            Some(pc) => {
+                let pc = crate::pipeline::perception::PerceptionConfig {
+                    seed: pc.seed + c.cfg.seed * 10_000_000,
+                    train: distal_nn::train::TrainConfig {
+                        seed: c.cfg.seed,
+                        ..pc.train.clone()
+                    },
+                    ..pc.clone()
+                };
+                let tasks = c.cfg.task_kinds()?;
+                let pb = progress::bar(
+                    (tasks.len() * pc.episodes_per_task) as u64,
+                    "perception data",
+                );
+                let data = crate::pipeline::perception::render_data(
+                    &tasks,
+                    c.cfg.image_size,
+                    &pc,
+                    &|n| pb.set_position(n as u64),
+                )?;
+                pb.finish_and_clear();
+                let pb = train_bar(pc.train.steps, "perception");
+                let t0 = Instant::now();
+                let (vm, losses) = crate::pipeline::perception::pretrain_tower(
+                    &data,
+                    &pcfg,
+                    &pc,
+                    &mut on_step(&pb),
+                )?;
+                pb.finish_and_clear();
+                write_json(
+                    &work.join("perception.json"),
+                    &TrainSummary::new(data.len(), losses, t0.elapsed().as_secs_f64()),
+                )?;
+                Some(vm)
+            }
+            None => None,
+        };
         train_and_save(
             &demos,
             &frames,
             &tok,
             &pcfg,
             &train,
-            None,
+            init.as_ref(),
             &Conditioning::None,
             None,
             work,
@@ -917,8 +983,12 @@ pub fn run(cfg: &ExperimentConfig, out: &Path, resume: bool, log: Log<'_>) -> Re
         write_json(&work.join("counts.json"), &counts)
     })?;
     let deploy_counts: Vec<VariantCount> = read_json(&deploy_dir.join("counts.json"))?;
-    let deploy =
+    let mut deploy =
         FrameStore::load_cameras(&Dataset::open(deploy_dir.join("data"))?, cfg.policy.cameras)?;
+    if cfg.privileged_layout {
+        deploy.replay_layouts()?;
+        deploy.privileged = true;
+    }
     let (base_vm, base_policy, tok) = PolicyFiles::load(&base_dir)?;
 
     // 3. Detectors.

@@ -11,7 +11,10 @@ use serde::{Deserialize, Serialize};
 
 use super::manifest::write_json;
 use super::plots::{self, Line, TracePanel};
-use super::{DETECTORS, EvalFile, POLICIES, RunOutputs, StageTiming, TrainSummary, VariantCount};
+use super::{
+    DETECTORS, EvalFile, POLICIES, RunOutputs, StageTiming, TrainSummary, VariantCount,
+    head_tail_means,
+};
 use crate::pipeline::detect::AurocCell;
 
 /// Two-sided 95% Student-t quantiles for 1..=30 degrees of freedom.
@@ -125,36 +128,6 @@ fn policy_result(eval: &EvalFile, cfg: &super::ExperimentConfig) -> PolicyResult
     }
 }
 
-/// Summary of a training run without its per-step losses.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct TrainBrief {
-    /// Frames trained on.
-    pub frames: usize,
-    /// Steps.
-    pub steps: usize,
-    /// Seconds.
-    pub seconds: f64,
-    /// Steps per second.
-    pub steps_per_second: f64,
-    /// Mean loss over the first 10% of steps.
-    pub loss_start: f64,
-    /// Mean loss over the last 10% of steps.
-    pub loss_end: f64,
-}
-
-impl From<&TrainSummary> for TrainBrief {
-    fn from(t: &TrainSummary) -> Self {
-        Self {
-            frames: t.frames,
-            steps: t.steps,
-            seconds: t.seconds,
-            steps_per_second: t.steps_per_second,
-            loss_start: t.loss_start,
-            loss_end: t.loss_end,
-        }
-    }
-}
-
 /// The labels of one method.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct LabelBrief {
@@ -189,7 +162,7 @@ pub struct Report {
     /// Demonstrations: frames.
     pub demo_frames: usize,
     /// Base behaviour cloning.
-    pub base_training: TrainBrief,
+    pub base_training: TrainSummary,
     /// Base success per deployment variant.
     pub deployment: Vec<VariantCount>,
     /// Base success on each clean task in deployment, and whether it lies in
@@ -204,7 +177,7 @@ pub struct Report {
     /// Labels of DistAL and RECAP.
     pub labels: BTreeMap<String, LabelBrief>,
     /// Fine-tune trainings.
-    pub finetunes: BTreeMap<String, TrainBrief>,
+    pub finetunes: BTreeMap<String, TrainSummary>,
     /// Table III.
     pub evaluation: BTreeMap<String, PolicyResult>,
 }
@@ -220,8 +193,6 @@ fn git_commit() -> Option<String> {
 }
 
 fn label_brief(f: &super::LabelFile, o: &RunOutputs) -> LabelBrief {
-    let n = f.losses.len();
-    let w = (n / 10).max(1).min(n.max(1));
     let mean = |s: &[f64]| s.iter().sum::<f64>() / s.len().max(1) as f64;
     let ep = o.deploy.layout.episode_of_frames();
     let mut r = [Vec::new(), Vec::new()];
@@ -240,10 +211,7 @@ fn label_brief(f: &super::LabelFile, o: &RunOutputs) -> LabelBrief {
         / f.values.len().max(1) as f64;
     LabelBrief {
         summary: f.summary.clone(),
-        value_loss: [
-            mean(&f.losses[..w.min(n)]),
-            mean(&f.losses[n.saturating_sub(w)..]),
-        ],
+        value_loss: head_tail_means(&f.losses).into(),
         value_mae: mae,
         mean_reward: [mean(&r[0]), mean(&r[1])],
         positive_fraction: [mean(&p[0]), mean(&p[1])],
@@ -305,7 +273,7 @@ pub fn build(o: &RunOutputs) -> Report {
             .filter(|t| !t.reused)
             .fold(0.0, |a, t| a + t.seconds),
         demo_frames: o.demo_frames,
-        base_training: (&o.base_train).into(),
+        base_training: o.base_train.without_losses(),
         deployment: o.deploy_counts.clone(),
         base_success_clean,
         failure_prediction: o.auroc.clone(),
@@ -315,7 +283,7 @@ pub fn build(o: &RunOutputs) -> Report {
         finetunes: o
             .finetunes
             .iter()
-            .map(|(n, t)| (n.clone(), t.into()))
+            .map(|(n, t)| (n.clone(), t.without_losses()))
             .collect(),
         evaluation: o
             .evals

@@ -27,6 +27,14 @@ pub struct FrameStore {
     pub layout: EpisodeLayout,
     /// Per episode: what the recorder knew (task, variant, success, hidden).
     pub episodes: Vec<EpisodeSummary>,
+    /// Ground-truth scene layouts `frames × LAYOUT_DIM` (see
+    /// [`distal_sim::Env::scene_layout`]) for the policy's perception loss,
+    /// when [`FrameStore::replay_layouts`] has added them.
+    pub layouts: Option<Vec<f32>>,
+    /// Whether the policy's state input carries the scene layout after the
+    /// proprioception (the benchmark's privileged observation mode; needs
+    /// `layouts`).
+    pub privileged: bool,
 }
 
 impl FrameStore {
@@ -136,7 +144,61 @@ impl FrameStore {
             action_dim: ad,
             layout: EpisodeLayout::from_lengths(&lengths)?,
             episodes,
+            layouts: None,
+            privileged: false,
         })
+    }
+
+    /// Replays every episode in the simulator (same variant and seed, the
+    /// recorded actions) and records the ground-truth scene layout before
+    /// each action. Errors if a replayed state differs from the recorded one
+    /// (the dataset is then not a benchmark recording of this build).
+    pub fn replay_layouts(&mut self) -> Result<()> {
+        let d = distal_sim::LAYOUT_DIM;
+        let sd = self.state_dim;
+        let mut out = Vec::with_capacity(self.len() * d);
+        let cfg = distal_sim::EnvConfig {
+            image_size: self.size as u32,
+            wrist_size: self.size as u32,
+            wrist_cameras: 0,
+        };
+        for (e, ep) in self.episodes.iter().enumerate() {
+            let variant: distal_sim::Variant = ep
+                .variant
+                .parse()
+                .map_err(|m: String| anyhow::anyhow!("episode {e}: variant: {m}"))?;
+            let mut env = distal_sim::Env::new(variant, ep.seed, cfg);
+            for t in self.layout.range(e) {
+                let s = env.state();
+                if s[..] != self.state[t * sd..(t + 1) * sd] {
+                    bail!(
+                        "episode {e} ({} seed {}): replayed state at step {} differs from the recording",
+                        ep.variant,
+                        ep.seed,
+                        t - self.layout.range(e).start
+                    );
+                }
+                out.extend(env.scene_layout());
+                let mut act = [0f32; distal_sim::ACTION_DIM];
+                act.copy_from_slice(&self.action[t * self.action_dim..(t + 1) * self.action_dim]);
+                env.step(&act);
+            }
+        }
+        self.layouts = Some(out);
+        Ok(())
+    }
+
+    /// Scene layouts of `frames`, `(B, LAYOUT_DIM)`.
+    pub fn layout_tensor(&self, frames: &[usize], device: &Device) -> Result<Tensor> {
+        let Some(l) = &self.layouts else {
+            bail!("the frames have no scene layouts (FrameStore::replay_layouts)");
+        };
+        let d = distal_sim::LAYOUT_DIM;
+        let v: Vec<f32> = frames
+            .iter()
+            .flat_map(|&f| l[f * d..(f + 1) * d].iter().copied())
+            .collect();
+        Ok(Tensor::from_vec(v, (frames.len(), d), device)?)
     }
 
     /// Number of frames.
@@ -169,13 +231,22 @@ impl FrameStore {
     }
 
     /// States of `frames`, `(B, state_dim)`.
+    /// The policy's state input, `(B, state_dim)`, or with
+    /// [`FrameStore::privileged`] `(B, state_dim + LAYOUT_DIM)`.
     pub fn state_tensor(&self, frames: &[usize], device: &Device) -> Result<Tensor> {
         let d = self.state_dim;
         let v: Vec<f32> = frames
             .iter()
             .flat_map(|&f| self.state[f * d..(f + 1) * d].iter().copied())
             .collect();
-        Ok(Tensor::from_vec(v, (frames.len(), d), device)?)
+        let state = Tensor::from_vec(v, (frames.len(), d), device)?;
+        if !self.privileged {
+            return Ok(state);
+        }
+        Ok(Tensor::cat(
+            &[&state, &self.layout_tensor(frames, device)?],
+            1,
+        )?)
     }
 
     /// Action chunks of length `h` starting at each of `frames`, `(B, h, A)`;

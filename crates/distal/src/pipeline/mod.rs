@@ -3,5 +3,6 @@
 pub mod detect;
 pub mod frames;
 pub mod labels;
+pub mod perception;
 pub mod policy_train;
 pub mod rollout;

@@ -130,6 +130,18 @@ pub fn train_policy(
             bail!("label dropout {dropout} is not a probability");
         }
     }
+    if !cfg.expert_only && policy_cfg.perception_dim > 0 {
+        if store.layouts.is_none() {
+            bail!("the policy has a perception head but the frames have no scene layouts");
+        }
+        if policy_cfg.perception_dim != distal_sim::LAYOUT_DIM {
+            bail!(
+                "perception_dim {} must be the scene layout's {}",
+                policy_cfg.perception_dim,
+                distal_sim::LAYOUT_DIM
+            );
+        }
+    }
     if cfg.expert_only && cache.is_none() {
         bail!("expert-only training needs the frozen tower's token cache");
     }
@@ -140,8 +152,18 @@ pub fn train_policy(
         copy_varmap(src, &varmap)?;
     }
     let freeze: Vec<&str> = if cfg.expert_only {
+        // The backbone prefixes this policy has (the perception head is
+        // optional).
+        let names: Vec<String> = varmap
+            .data()
+            .lock()
+            .expect("VarMap lock")
+            .keys()
+            .cloned()
+            .collect();
         BACKBONE_PREFIXES
             .iter()
+            .filter(|p| names.iter().any(|n| n.starts_with(*p)))
             .map(|p| p.trim_end_matches('.'))
             .collect()
     } else {
@@ -187,6 +209,9 @@ pub fn train_policy(
             if cfg.expert_only {
                 let prefix = policy.prefix(&obs)?.detach();
                 policy.loss_with_cache(&prefix, &actions, &noise, &t)
+            } else if policy_cfg.perception_dim > 0 {
+                let targets = store.layout_tensor(&idx, &dev).map_err(err)?;
+                policy.loss_with_perception(&obs, &actions, &noise, &t, Some(&targets))
             } else {
                 policy.loss(&obs, &actions, &noise, &t)
             }

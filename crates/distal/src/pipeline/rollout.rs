@@ -38,17 +38,24 @@ pub struct RolloutConfig {
     pub label: Option<AdvantageLabel>,
     /// Seed of the sampling noise.
     pub seed: u64,
+    /// Append the ground-truth scene layout to the state (the benchmark's
+    /// privileged observation mode; see `ExperimentConfig::privileged_layout`).
+    pub privileged_layout: bool,
 }
 
 impl Default for RolloutConfig {
     fn default() -> Self {
         Self {
             parallel: 32,
-            replan: 4,
+            // Executing 2 of each 8-step chunk beat 4 and 8 for the
+            // benchmark's BC policies (15/30 vs 6/30 on training seeds of
+            // pick_place; docs/EXPERIMENT.md).
+            replan: 2,
             euler_steps: 10,
             guidance: 1.0,
             label: None,
             seed: 0,
+            privileged_layout: false,
         }
     }
 }
@@ -182,12 +189,23 @@ pub fn run_episodes(
                 .collect();
             let cond_prompts: Vec<String> = instr.iter().map(|t| prompt(t, cfg.label)).collect();
             let cams = policy.config().cameras;
-            let cond = obs_batch(&sel, cams, &cond_prompts, tok, &device)?;
-            let uncond = if cfg.label.is_some() && cfg.guidance != 1.0 {
+            let mut cond = obs_batch(&sel, cams, &cond_prompts, tok, &device)?;
+            let mut uncond = if cfg.label.is_some() && cfg.guidance != 1.0 {
                 Some(obs_batch(&sel, cams, &instr, tok, &device)?)
             } else {
                 None
             };
+            if cfg.privileged_layout {
+                let lay: Vec<f32> = need
+                    .iter()
+                    .flat_map(|&i| slots[i].env.scene_layout())
+                    .collect();
+                let lay = Tensor::from_vec(lay, (need.len(), distal_sim::LAYOUT_DIM), &device)?;
+                cond.state = Tensor::cat(&[&cond.state, &lay], 1)?;
+                if let Some(u) = uncond.as_mut() {
+                    u.state = Tensor::cat(&[&u.state, &lay], 1)?;
+                }
+            }
             let mut noise = Vec::with_capacity(need.len() * h * a);
             for &i in &need {
                 let n = distal_nn::policy::sample_noise(&mut slots[i].rng, 1, h, a, &device)?;
