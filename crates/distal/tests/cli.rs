@@ -264,6 +264,8 @@ fn every_command_has_help_and_the_main_job_runs() {
         vec!["auroc", "--help"],
         vec!["bench", "knn", "--help"],
         vec!["experiment", "--help"],
+        vec!["sim", "--help"],
+        vec!["sim", "demos", "--help"],
     ] {
         let o = distal(&cmd);
         assert!(o.status.success(), "{cmd:?}: {}", stderr(&o));
@@ -272,8 +274,21 @@ fn every_command_has_help_and_the_main_job_runs() {
             "{cmd:?}"
         );
     }
-    let o = distal(&["experiment"]);
+    // The main job end to end on the seconds-long preset (the quick preset
+    // itself runs in CI through .ci/run).
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("run");
+    let o = distal(&["experiment", "--preset", "tiny", "--out", p(&out)]);
     assert!(o.status.success(), "{}", stderr(&o));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("report:"));
+    assert!(out.join("report.md").is_file());
+    // A second run without --resume refuses to overwrite it.
+    let o = distal(&["experiment", "--preset", "tiny", "--out", p(&out)]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("--resume"), "{}", stderr(&o));
+    let o = distal(&["experiment", "--preset", "nope"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("unknown preset"), "{}", stderr(&o));
 }
 
 #[test]

@@ -293,8 +293,8 @@ impl ExperimentConfig {
         c.perturbations = vec!["camera".into(), "light".into(), "language".into()];
         c.policy.cameras = 1;
         c.demos.per_task = 40;
-        c.bc.train.steps = 1000;
-        c.bc.train.warmup_steps = 50;
+        c.bc.train.steps = 1500;
+        c.bc.train.warmup_steps = 75;
         c.deploy.episodes_per_variant = 12;
         c.detect.variance.samples = 8;
         c.detect.variance_stride = 8;
@@ -355,7 +355,7 @@ impl ExperimentConfig {
         merge(&mut merged, &file);
         let cfg: Self = toml::Value::Table(merged)
             .try_into()
-            .with_context(|| format!("{}: a value has the wrong type", path.display()))?;
+            .with_context(|| format!("{}: invalid setting", path.display()))?;
         // Keys serde ignored are typos: every key of the file must survive
         // a round trip.
         let back = toml::Table::try_from(&cfg).context("serialising the configuration")?;
@@ -535,12 +535,12 @@ mod tests {
         let base = ExperimentConfig::quick();
         let c = ExperimentConfig::with_overrides(
             &base,
-            "seed = 7\n[bc.train]\nsteps = 12\n",
+            "seed = 7\n[bc.train]\nsteps = 120\n",
             Path::new("o.toml"),
         )
         .unwrap();
         assert_eq!(c.seed, 7);
-        assert_eq!(c.bc.train.steps, 12);
+        assert_eq!(c.bc.train.steps, 120);
         assert_eq!(c.bc.train.lr, base.bc.train.lr);
         let err = ExperimentConfig::with_overrides(
             &base,
@@ -548,7 +548,8 @@ mod tests {
             Path::new("o.toml"),
         )
         .unwrap_err();
-        assert!(format!("{err:#}").contains("bc.train.stepz"), "{err:#}");
+        let msg = format!("{err:#}");
+        assert!(msg.contains("stepz") && msg.contains("bc.train"), "{msg}");
         let err = ExperimentConfig::with_overrides(&base, "tasks = [\"fly\"]", Path::new("o.toml"))
             .unwrap_err();
         assert!(format!("{err:#}").contains("tasks"), "{err:#}");
