@@ -31,6 +31,7 @@
 mod arrowutil;
 mod error;
 mod feature;
+pub mod frametable;
 mod imagecodec;
 mod info;
 mod reader;
@@ -41,6 +42,7 @@ mod writer;
 
 pub use error::{Error, Result};
 pub use feature::{DEFAULT_FEATURES, Dtype, FeatureSpec};
+pub use frametable::{TableColumn, write_frame_table};
 pub use imagecodec::PngCompression;
 pub use info::{
     CODEBASE_VERSION, DEFAULT_CHUNKS_SIZE, DEFAULT_DATA_FILE_SIZE_IN_MB, DEFAULT_DATA_PATH,

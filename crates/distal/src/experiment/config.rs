@@ -436,6 +436,37 @@ impl ExperimentConfig {
         if let Some((name, _)) = positive.iter().find(|(_, v)| *v == 0) {
             bail!("config `{name}` must be positive");
         }
+        // Episode seeds are laid out in blocks (docs/EXPERIMENT.md); these
+        // limits keep the families from overlapping.
+        let variants = self.tasks.len() * (1 + self.perturbations.len());
+        for (name, v, max) in [
+            (
+                "deploy.episodes_per_variant",
+                self.deploy.episodes_per_variant,
+                1000,
+            ),
+            (
+                "eval.episodes_per_variant",
+                self.eval.episodes_per_variant,
+                1000,
+            ),
+            ("eval.seeds", self.eval.seeds, 9),
+            ("demos.per_task", self.demos.per_task, 20_000),
+            (
+                "perception.episodes_per_task",
+                self.perception.episodes_per_task,
+                100_000,
+            ),
+        ] {
+            if v > max {
+                bail!("config `{name}`: {v} is more than the {max} the seed layout allows");
+            }
+        }
+        if variants > 100 {
+            bail!(
+                "config: {variants} variants (tasks × (1 + perturbations)) is more than the 100 the seed layout allows"
+            );
+        }
         if self.eval.guidance.is_empty() || self.eval.guidance.iter().any(|w| !w.is_finite()) {
             bail!("config `eval.guidance`: give at least one finite CFG weight");
         }

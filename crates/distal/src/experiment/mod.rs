@@ -27,7 +27,9 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
-use distal_data::{Dataset, DatasetWriter, PngCompression, WriterOptions};
+use distal_data::{
+    Dataset, DatasetWriter, PngCompression, TableColumn, WriterOptions, write_frame_table,
+};
 use distal_nn::policy::{MiniPi05, PolicyConfig};
 use distal_nn::tokenizer::{AdvantageLabel, WordTokenizer};
 use distal_nn::train::{StepStats, Trainer, load_varmap, save_varmap};
@@ -1034,7 +1036,26 @@ pub fn run(cfg: &ExperimentConfig, out: &Path, resume: bool, log: Log<'_>) -> Re
             let pb = train_bar(vcfg.train.steps, &format!("value {method}"));
             let run = label_frames(&deploy, cache, &tok, &source, &vcfg, &mut on_step(&pb))?;
             pb.finish_and_clear();
-            write_json(&work.join("labels.json"), &LabelFile::from(run))
+            let file = LabelFile::from(run);
+            // The same per-frame arrays as a parquet table keyed by the
+            // deployment dataset's `index` (joinable by LeRobot scripts).
+            let mut cols = vec![
+                ("reward", TableColumn::F64(file.rewards.clone())),
+                ("return", TableColumn::F64(file.returns.clone())),
+                ("value", TableColumn::F64(file.values.clone())),
+                ("advantage", TableColumn::F64(file.advantages.clone())),
+                ("label", TableColumn::Bool(file.labels.clone())),
+            ];
+            if let RewardSource::Distance { distances, .. } = &source {
+                cols.insert(0, ("distance", TableColumn::F64(distances.clone())));
+            }
+            write_frame_table(
+                &work.join("labels.parquet"),
+                &deploy.layout.lengths(),
+                0,
+                &cols,
+            )?;
+            write_json(&work.join("labels.json"), &file)
         })?;
         label_keys.push(key);
     }
