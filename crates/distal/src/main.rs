@@ -30,6 +30,33 @@ struct Cli {
 #[derive(Subcommand, Debug)]
 enum Command {
     /// Run the paper's whole protocol on the embedded benchmark.
+    ///
+    /// Stages, each sealed in its own directory under --out with a manifest:
+    ///
+    ///   demos      scripted expert demonstrations per task (LeRobot dataset)
+    ///
+    ///   base       behaviour cloning of the base flow policy; its vision tower
+    ///              then plays "the VLA's SigLIP" and stays frozen
+    ///
+    ///   deploy     rollouts of the base policy on every clean and perturbed
+    ///              variant, with success labels (LeRobot dataset)
+    ///
+    ///   detect     five OOD detectors as failure predictors (kNN on encoder and
+    ///              on trunk features, Mahalanobis, VAE, action-chunk variance),
+    ///              AUROC per trajectory and per timestep (Tables I, II)
+    ///
+    ///   labels_*   DistAL (kNN reward) and RECAP (binary reward): returns, a
+    ///              201-bin value net, MC advantages, 30%-positive labels
+    ///
+    ///   finetune_* SFT (success-filtered), RECAP and DistAL fine-tunes of the
+    ///              action expert from the base policy
+    ///
+    ///   eval_*     success per task and perturbation over test seeds; the CFG
+    ///              weight is picked on a held-out seed (Table III)
+    ///
+    /// The report goes to <out>/report.md and <out>/report.json, with PNG
+    /// figures. See docs/EXPERIMENT.md.
+    #[command(verbatim_doc_comment)]
     Experiment(cmd::experiment::ExperimentArgs),
     /// kNN distance scores of query embeddings against an index (.npy in, .npy out).
     Knn(cmd::knn::KnnArgs),
