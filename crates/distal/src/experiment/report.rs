@@ -545,17 +545,60 @@ pub fn write(o: &RunOutputs, r: &Report) -> Result<()> {
     Ok(())
 }
 
+/// Up to `n` successful and `n` failed episodes, drawn in pairs from the
+/// same variants (round robin over the variants that have both outcomes), so
+/// that the two curves compare like with like; without such a variant, the
+/// first `n` of each.
+pub fn matched_episodes(
+    episodes: &[distal_sim::record::EpisodeSummary],
+    n: usize,
+) -> (Vec<usize>, Vec<usize>) {
+    let mut by_variant: BTreeMap<&str, (Vec<usize>, Vec<usize>)> = BTreeMap::new();
+    for (e, ep) in episodes.iter().enumerate() {
+        let slot = by_variant.entry(ep.variant.as_str()).or_default();
+        if ep.success {
+            slot.0.push(e);
+        } else {
+            slot.1.push(e);
+        }
+    }
+    let mixed: Vec<&(Vec<usize>, Vec<usize>)> = by_variant
+        .values()
+        .filter(|(s, f)| !s.is_empty() && !f.is_empty())
+        .collect();
+    let (mut succ, mut fail) = (Vec::new(), Vec::new());
+    let mut round = 0;
+    while succ.len() < n && !mixed.is_empty() {
+        let mut added = false;
+        for (s, f) in &mixed {
+            if succ.len() < n && round < s.len() && round < f.len() {
+                succ.push(s[round]);
+                fail.push(f[round]);
+                added = true;
+            }
+        }
+        if !added {
+            break;
+        }
+        round += 1;
+    }
+    if succ.is_empty() {
+        succ = (0..episodes.len())
+            .filter(|&e| episodes[e].success)
+            .take(n)
+            .collect();
+        fail = (0..episodes.len())
+            .filter(|&e| !episodes[e].success)
+            .take(n)
+            .collect();
+    }
+    (succ, fail)
+}
+
 fn figures(o: &RunOutputs, r: &Report) -> Result<()> {
     let root: &Path = &o.root;
     let layout = &o.deploy.layout;
-    let succ: Vec<usize> = (0..o.deploy.episodes.len())
-        .filter(|&e| o.deploy.episodes[e].success)
-        .take(10)
-        .collect();
-    let fail: Vec<usize> = (0..o.deploy.episodes.len())
-        .filter(|&e| !o.deploy.episodes[e].success)
-        .take(10)
-        .collect();
+    let (succ, fail) = matched_episodes(&o.deploy.episodes, 10);
     let mut panels = Vec::new();
     for det in DETECTORS {
         let s = o.scores.get(det)?;
@@ -572,7 +615,7 @@ fn figures(o: &RunOutputs, r: &Report) -> Result<()> {
         &root.join("detectors.png"),
         &panels,
         &format!(
-            "detector scores along deployment rollouts ({} successful, {} failed)",
+            "detector scores along deployment rollouts ({} successful, {} failed, matched by variant)",
             succ.len(),
             fail.len()
         ),
@@ -701,6 +744,38 @@ pub fn terminal_summary(r: &Report) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn matched_episodes_pair_within_variants() {
+        let ep = |variant: &str, success: bool| distal_sim::record::EpisodeSummary {
+            success,
+            variant: variant.into(),
+            task_kind: "push_block".into(),
+            visibility: distal_sim::tasks::FailureVisibility::Visual,
+            seed: 0,
+            steps: 1,
+            instruction: String::new(),
+            canonical_instruction: String::new(),
+            hidden: serde_json::Value::Null,
+        };
+        // `a` fails only, `b` and `c` have both outcomes.
+        let eps = vec![
+            ep("a", false),
+            ep("b", true),
+            ep("b", false),
+            ep("c", false),
+            ep("c", true),
+            ep("b", true),
+            ep("b", false),
+        ];
+        let (s, f) = matched_episodes(&eps, 10);
+        assert_eq!(s, vec![1, 4, 5]);
+        assert_eq!(f, vec![2, 3, 6]);
+        let (s, f) = matched_episodes(&eps, 1);
+        assert_eq!((s, f), (vec![1], vec![2]));
+        let (s, f) = matched_episodes(&eps[..1], 5);
+        assert_eq!((s, f), (vec![], vec![0]));
+    }
 
     #[test]
     fn t_interval_matches_closed_form() {
