@@ -105,6 +105,18 @@ fn grads_by_name(vm: &VarMap, loss: &Tensor) -> Result<Vec<(String, Option<f32>)
     Ok(out)
 }
 
+/// Target chunks, flow noise and times for `b` observations.
+fn chunk_inputs(
+    cfg: &PolicyConfig,
+    b: usize,
+    rng: &mut rand_chacha::ChaCha8Rng,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let (h, a) = (cfg.action_horizon, cfg.action_dim);
+    let actions = sample_noise(rng, b, h, a, &Device::Cpu)?;
+    let (noise, t) = flow_inputs(rng, b, h, a, &Device::Cpu)?;
+    Ok((actions, noise, t))
+}
+
 #[test]
 fn every_parameter_gets_a_gradient() -> Result<()> {
     every_parameter_gets_a_gradient_with(EncoderKind::Vit)?;
@@ -131,20 +143,7 @@ fn every_parameter_gets_a_gradient_with(encoder: EncoderKind) -> Result<()> {
         1,
     )?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
-    let actions = sample_noise(
-        &mut rng,
-        2,
-        cfg.action_horizon,
-        cfg.action_dim,
-        &Device::Cpu,
-    )?;
-    let (noise, t) = flow_inputs(
-        &mut rng,
-        2,
-        cfg.action_horizon,
-        cfg.action_dim,
-        &Device::Cpu,
-    )?;
+    let (actions, noise, t) = chunk_inputs(&cfg, 2, &mut rng)?;
     // The adaRMS modulations start at zero, so their own gradient is
     // non-zero but everything behind a zero gate gets none on step 0: take
     // one optimizer step first, as training does.
@@ -194,20 +193,7 @@ fn frozen_backbone_gets_no_gradient_with(encoder: EncoderKind) -> Result<()> {
         3,
     )?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
-    let actions = sample_noise(
-        &mut rng,
-        2,
-        cfg.action_horizon,
-        cfg.action_dim,
-        &Device::Cpu,
-    )?;
-    let (noise, t) = flow_inputs(
-        &mut rng,
-        2,
-        cfg.action_horizon,
-        cfg.action_dim,
-        &Device::Cpu,
-    )?;
+    let (actions, noise, t) = chunk_inputs(&cfg, 2, &mut rng)?;
     let mut opt = candle_nn::AdamW::new_lr(vm.all_vars(), 1e-2)?;
     opt.backward_step(&policy.loss(&obs, &actions, &noise, &t)?)?;
     let cache = policy.prefix(&obs)?.detach();

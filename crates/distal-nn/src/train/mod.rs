@@ -11,7 +11,9 @@
 //! # use candle_core::{Result, Tensor};
 //! # use candle_nn::VarMap;
 //! # use distal_nn::train::{TrainConfig, Trainer};
-//! # fn loss_of(_: &[usize], _: &mut rand_chacha::ChaCha8Rng) -> Result<Tensor> { todo!() }
+//! # fn loss_of(b: &[usize], _: &mut rand_chacha::ChaCha8Rng) -> Result<Tensor> {
+//! #     Tensor::new(b.len() as f32, &candle_core::Device::Cpu) // the model's loss
+//! # }
 //! # fn main() -> distal_nn::train::Result<()> {
 //! let varmap = VarMap::new(); // … built by the model
 //! let cfg = TrainConfig { steps: 5000, lr: 5e-5, warmup_steps: 1000, ..Default::default() };
