@@ -125,3 +125,34 @@ fn tiny_preset_runs_end_to_end_and_resumes_without_work() {
         "base weights differ"
     );
 }
+
+#[test]
+fn pixel_only_protocol_with_perception_pretraining_runs() {
+    // The faithful pixel-only mode, with the tower's perception pretraining.
+    let tmp = tempfile::tempdir().unwrap();
+    let mut cfg = ExperimentConfig::tiny();
+    cfg.privileged_layout = false;
+    cfg.policy.perception_dim = distal_sim::LAYOUT_DIM;
+    cfg.policy.perception_points = distal_sim::LAYOUT_POINTS;
+    cfg.perception.episodes_per_task = 2;
+    cfg.perception.stride = 10;
+    cfg.perception.train.steps = 3;
+    cfg.perception.train.warmup_steps = 1;
+    cfg.perception.train.batch_size = 4;
+    let o = experiment::run(&cfg, &tmp.path().join("run"), false, &|_| {}).unwrap();
+    let base = tmp.path().join("run/base");
+    let p: distal::experiment::TrainSummary =
+        serde_json::from_str(&std::fs::read_to_string(base.join("perception.json")).unwrap())
+            .unwrap();
+    assert_eq!(p.steps, 3);
+    let policy: distal_nn::policy::PolicyConfig =
+        serde_json::from_str(&std::fs::read_to_string(base.join("policy.json")).unwrap()).unwrap();
+    assert_eq!(
+        policy.state_dim,
+        distal_sim::STATE_DIM,
+        "no privileged state"
+    );
+    assert_eq!(policy.perception_dim, distal_sim::LAYOUT_DIM);
+    let r = report::build(&o);
+    assert_eq!(r.evaluation.len(), 4);
+}
