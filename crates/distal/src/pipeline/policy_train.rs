@@ -75,6 +75,24 @@ impl TokenCache {
     }
 }
 
+/// The training prompt of a frame with advantage label `positive`: the
+/// instruction plus "Advantage: positive/negative", or, with probability
+/// `dropout`, the bare instruction (the unconditional branch of CFG).
+pub fn advantage_prompt(
+    task: &str,
+    positive: bool,
+    dropout: f64,
+    rng: &mut impl rand::Rng,
+) -> String {
+    let keep = rng.random::<f64>() >= dropout;
+    let label = if positive {
+        AdvantageLabel::Positive
+    } else {
+        AdvantageLabel::Negative
+    };
+    prompt(task, keep.then_some(label))
+}
+
 /// An observation batch of `frames` of `store`, with the given prompts.
 pub fn frame_batch(
     store: &FrameStore,
@@ -183,13 +201,7 @@ pub fn train_policy(
                     match conditioning {
                         Conditioning::None => prompt(task, None),
                         Conditioning::Advantage { labels, dropout } => {
-                            let keep = rng.random::<f64>() >= *dropout;
-                            let label = if labels[f] {
-                                AdvantageLabel::Positive
-                            } else {
-                                AdvantageLabel::Negative
-                            };
-                            prompt(task, keep.then_some(label))
+                            advantage_prompt(task, labels[f], *dropout, rng)
                         }
                     }
                 })
@@ -239,4 +251,36 @@ pub fn copy_varmap(src: &VarMap, dst: &VarMap) -> Result<()> {
         var.set(v.as_tensor())?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    #[test]
+    fn label_dropout_rate_is_within_tolerance() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let n = 20_000;
+        let mut dropped = 0;
+        for i in 0..n {
+            let p = advantage_prompt("push the block", i % 2 == 0, 0.3, &mut rng);
+            if p == "push the block" {
+                dropped += 1;
+            } else if i % 2 == 0 {
+                assert_eq!(p, "push the block Advantage: positive");
+            } else {
+                assert_eq!(p, "push the block Advantage: negative");
+            }
+        }
+        // Binomial(20000, 0.3): sd = 65, so ±4 sd is ±0.013.
+        let rate = dropped as f64 / n as f64;
+        assert!((rate - 0.3).abs() < 0.013, "dropout rate {rate}");
+        for (p, want) in [(0.0, 0), (1.0, 100)] {
+            let d = (0..100)
+                .filter(|_| advantage_prompt("t", true, p, &mut rng) == "t")
+                .count();
+            assert_eq!(d, want, "dropout {p}");
+        }
+    }
 }
