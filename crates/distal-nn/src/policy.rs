@@ -96,10 +96,6 @@ pub struct PolicyConfig {
     pub perception_dim: usize,
     /// Weight of the perception loss.
     pub perception_weight: f64,
-    /// The first `2·perception_points` perception targets are `(x, y)`
-    /// positions, read out by spatial soft-argmax keypoints over the ViT's
-    /// patches (see [`PerceptionHead`]); the rest linearly.
-    pub perception_points: usize,
 }
 
 impl Default for PolicyConfig {
@@ -127,7 +123,6 @@ impl Default for PolicyConfig {
             hidden_act: Activation::QuickGelu,
             perception_dim: 0,
             perception_weight: 1.0,
-            perception_points: 0,
         }
     }
 }
@@ -257,104 +252,8 @@ pub struct MiniPi05 {
     time_mlp_in: Linear,
     time_mlp_out: Linear,
     aux_head: Linear,
-    perception_head: Option<PerceptionHead>,
+    perception_head: Option<Linear>,
     perception_proj: Option<Linear>,
-}
-
-/// The perception read-out of the first camera's tokens.
-///
-/// Positions come from spatial soft-argmax keypoints (Levine et al.): per
-/// point a softmax over the patches of a learned score, the expected patch
-/// centre plus the expected learned offset within the patch, then a learned
-/// 2-D map per point from image to table coordinates. Everything else is a
-/// linear map of the flattened tokens.
-#[derive(Debug, Clone)]
-pub struct PerceptionHead {
-    points: usize,
-    scores: Option<Linear>,
-    offsets: Option<Linear>,
-    to_table: Option<Linear>,
-    centres: Option<Tensor>,
-    rest: Option<Linear>,
-}
-
-impl PerceptionHead {
-    fn new(vb: &VarBuilder, cfg: &PolicyConfig, device: &Device) -> Result<Self> {
-        let d = cfg.vision_width();
-        let n = cfg.tokens_per_camera();
-        let points = if cfg.encoder == EncoderKind::Vit {
-            cfg.perception_points.min(cfg.perception_dim / 2)
-        } else {
-            0
-        };
-        let rest_dim = cfg.perception_dim - 2 * points;
-        let (scores, offsets, to_table, centres) = if points > 0 {
-            let g = (n as f64).sqrt().round() as usize;
-            let mut c = Vec::with_capacity(n * 2);
-            for k in 0..n {
-                let (r, col) = (k / g, k % g);
-                c.push(((col as f64 + 0.5) / g as f64 * 2.0 - 1.0) as f32);
-                c.push(((r as f64 + 0.5) / g as f64 * 2.0 - 1.0) as f32);
-            }
-            (
-                Some(Linear::new(&vb.pp("scores"), d, points, true)?),
-                Some(Linear::new(&vb.pp("offsets"), d, 2 * points, true)?),
-                Some(Linear::new(
-                    &vb.pp("to_table"),
-                    2 * points,
-                    2 * points,
-                    true,
-                )?),
-                Some(Tensor::from_vec(c, (n, 2), device)?),
-            )
-        } else {
-            (None, None, None, None)
-        };
-        let rest = (rest_dim > 0)
-            .then(|| Linear::new(&vb.pp("rest"), n * d, rest_dim, true))
-            .transpose()?;
-        Ok(Self {
-            points,
-            scores,
-            offsets,
-            to_table,
-            centres,
-            rest,
-        })
-    }
-
-    /// `(B, N, D)` tokens of one camera → `(B, perception_dim)`.
-    fn forward(&self, tokens: &Tensor) -> Result<Tensor> {
-        let (b, n, d) = tokens.dims3()?;
-        let mut parts = Vec::new();
-        if let (Some(sc), Some(of), Some(tt), Some(c)) =
-            (&self.scores, &self.offsets, &self.to_table, &self.centres)
-        {
-            let p = self.points;
-            // (B, P, N) patch weights of each point.
-            let w = sc.forward(tokens)?.transpose(1, 2)?.contiguous()?;
-            let w = if crate::fused::fusable(&w) {
-                crate::fused::softmax_last_dim(&w)?
-            } else {
-                candle_nn::ops::softmax(&w, D::Minus1)?
-            };
-            // Expected patch centre (B, P, 2).
-            let centre = w.matmul(&c.unsqueeze(0)?.broadcast_as((b, n, 2))?.contiguous()?)?;
-            // Expected offset: Σ_n w[b,p,n] · o[b,n,p,:].
-            let o = of
-                .forward(tokens)?
-                .reshape((b, n, p, 2))?
-                .permute((0, 2, 1, 3))?
-                .contiguous()?;
-            let off = o.broadcast_mul(&w.unsqueeze(D::Minus1)?)?.sum(2)?;
-            let xy = (centre + off)?.reshape((b, 2 * p))?;
-            parts.push(tt.forward(&xy)?);
-        }
-        if let Some(r) = &self.rest {
-            parts.push(r.forward(&tokens.reshape((b, n * d))?)?);
-        }
-        Tensor::cat(&parts, 1)
-    }
 }
 
 impl MiniPi05 {
@@ -504,7 +403,14 @@ impl MiniPi05 {
                 true,
             )?,
             perception_head: (cfg.perception_dim > 0)
-                .then(|| PerceptionHead::new(&vb.pp("perception_head"), cfg, vb.device()))
+                .then(|| {
+                    Linear::new(
+                        &vb.pp("perception_head"),
+                        cfg.tokens_per_camera() * cfg.vision_width(),
+                        cfg.perception_dim,
+                        true,
+                    )
+                })
                 .transpose()?,
             perception_proj: (cfg.perception_dim > 0)
                 .then(|| {
@@ -579,16 +485,20 @@ impl MiniPi05 {
         }
     }
 
-    /// The perception head's reading of the first camera's image tokens
-    /// `(B, perception_dim)`, or `None` without a head.
+    /// The perception head's reading (a linear map of the flattened tokens)
+    /// of the first camera's image tokens `(B, perception_dim)`, or `None`
+    /// without a head.
     pub fn perceive(&self, image_tokens: &Tensor) -> Result<Option<Tensor>> {
         let Some(head) = &self.perception_head else {
             return Ok(None);
         };
+        let b = image_tokens.dim(0)?;
         let n = self.cfg.tokens_per_camera();
-        Ok(Some(
-            head.forward(&image_tokens.narrow(1, 0, n)?.contiguous()?)?,
-        ))
+        let first = image_tokens
+            .narrow(1, 0, n)?
+            .contiguous()?
+            .reshape((b, n * self.cfg.vision_width()))?;
+        Ok(Some(head.forward(&first)?))
     }
 
     /// The perception loss alone, from single-camera images `(B, 3, H, W)`

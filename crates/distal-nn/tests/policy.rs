@@ -49,7 +49,6 @@ fn tiny() -> PolicyConfig {
         hidden_act: distal_nn::nn::Activation::QuickGelu,
         perception_dim: 0,
         perception_weight: 1.0,
-        perception_points: 0,
     }
 }
 
@@ -127,7 +126,6 @@ fn every_parameter_gets_a_gradient_with(encoder: EncoderKind) -> Result<()> {
     let cfg = PolicyConfig {
         encoder,
         perception_dim: 5,
-        perception_points: 2,
         ..tiny()
     };
     let vm = VarMap::new();
@@ -180,7 +178,6 @@ fn frozen_backbone_gets_no_gradient_with(encoder: EncoderKind) -> Result<()> {
     let cfg = PolicyConfig {
         encoder,
         perception_dim: 5,
-        perception_points: 2,
         ..tiny()
     };
     let vm = VarMap::new();

@@ -53,11 +53,6 @@ fn main() -> anyhow::Result<()> {
                 0
             },
             perception_weight: perception.unwrap_or(1.0),
-            perception_points: if std::env::var("KP").is_ok() {
-                distal_sim::LAYOUT_POINTS
-            } else {
-                0
-            },
             ..PolicyConfig::default()
         };
         let init = match std::env::var("PRETRAIN")

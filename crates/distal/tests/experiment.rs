@@ -133,7 +133,6 @@ fn pixel_only_protocol_with_perception_pretraining_runs() {
     let mut cfg = ExperimentConfig::tiny();
     cfg.privileged_layout = false;
     cfg.policy.perception_dim = distal_sim::LAYOUT_DIM;
-    cfg.policy.perception_points = distal_sim::LAYOUT_POINTS;
     cfg.perception.episodes_per_task = 2;
     cfg.perception.stride = 10;
     cfg.perception.train.steps = 3;
