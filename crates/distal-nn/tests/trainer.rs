@@ -315,9 +315,9 @@ fn clipping_caps_the_global_norm() {
 }
 
 #[test]
-fn grad_accumulation_equals_one_big_batch() {
+fn grad_accumulation_and_shards_equal_one_big_batch() {
     let d = data(N);
-    let run = |batch: usize, accum: usize| {
+    let run = |batch: usize, accum: usize, shards: usize| {
         let varmap = VarMap::new();
         let model = mlp(&varmap, 16, 5);
         // eps = 1 keeps AdamW's update Lipschitz in the gradient, so
@@ -325,6 +325,7 @@ fn grad_accumulation_equals_one_big_batch() {
         let cfg = TrainConfig {
             batch_size: batch,
             grad_accum: accum,
+            shards,
             steps: 4,
             warmup_steps: 0,
             lr: 0.5,
@@ -333,35 +334,46 @@ fn grad_accumulation_equals_one_big_batch() {
             ..Default::default()
         };
         let mut t = Trainer::new(&varmap, cfg, &[], N).unwrap();
-        let mut seen: Vec<usize> = Vec::new();
+        let seen = std::sync::Mutex::new(Vec::<usize>::new());
         let mut norms = Vec::new();
         t.run(
             4,
             |idx, _| {
-                seen.extend_from_slice(idx);
+                seen.lock().unwrap().extend_from_slice(idx);
                 mse(&model, &d, idx, None)
             },
             &mut |s| norms.push(s.grad_norm),
         )
         .unwrap();
+        let mut seen = seen.into_inner().unwrap();
+        // Shards may finish in any order; the cover is what matters.
+        seen.sort_unstable();
         let params: Vec<f32> = sorted(&varmap)
             .iter()
             .flat_map(|(_, v)| floats(v.as_tensor()))
             .collect();
         (params, t.losses().to_vec(), norms, seen)
     };
-    let (pa, la, na, sa) = run(4, 3);
-    let (pb, lb, nb, sb) = run(12, 1);
+    let (pa, la, na, sa) = run(4, 3, 1);
+    let (pb, lb, nb, sb) = run(12, 1, 1);
+    // Even shards (4 + 4 + 4) and uneven ones (2 + 2 + 1 + 1 in each of two
+    // accumulated micro-batches).
+    let (pc, lc, nc, sc) = run(12, 1, 3);
+    let (pd, ld, nd, sd) = run(6, 2, 4);
     assert_eq!(sa, sb, "the micro-batches cover the big batch");
+    assert_eq!(sc, sb, "the shards cover the big batch");
+    assert_eq!(sd, sb, "accumulated shards cover the big batch");
     let max_diff = |a: &[f32], b: &[f32]| {
         a.iter()
             .zip(b)
             .map(|(x, y)| (x - y).abs())
             .fold(0f32, f32::max)
     };
-    assert!(max_diff(&pa, &pb) <= 1e-6, "params {}", max_diff(&pa, &pb));
-    for (x, y) in la.iter().zip(&lb).chain(na.iter().zip(&nb)) {
-        assert!((x - y).abs() <= 1e-6, "{x} vs {y}");
+    for (p, l, n) in [(&pa, &la, &na), (&pc, &lc, &nc), (&pd, &ld, &nd)] {
+        assert!(max_diff(p, &pb) <= 1e-6, "params {}", max_diff(p, &pb));
+        for (x, y) in l.iter().zip(&lb).chain(n.iter().zip(&nb)) {
+            assert!((x - y).abs() <= 1e-6, "{x} vs {y}");
+        }
     }
     // And it is not vacuous: the parameters moved.
     let varmap = VarMap::new();
@@ -371,6 +383,42 @@ fn grad_accumulation_equals_one_big_batch() {
         .flat_map(|(_, v)| floats(v.as_tensor()))
         .collect();
     assert!(max_diff(&p0, &pa) > 1e-2);
+}
+
+/// Sharded steps give bitwise the same weights on one thread as on four:
+/// each shard's noise stream comes from the trainer's RNG, not the pool.
+#[test]
+fn shards_do_not_depend_on_the_thread_pool() {
+    let d = data(N);
+    let run = |threads: usize, shards: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let varmap = VarMap::new();
+            let model = mlp(&varmap, 16, 5);
+            let cfg = TrainConfig {
+                batch_size: 10,
+                shards,
+                steps: 6,
+                warmup_steps: 0,
+                ..Default::default()
+            };
+            let mut t = Trainer::new(&varmap, cfg, &[], N).unwrap();
+            t.run(6, |i, r| mse(&model, &d, i, Some(r)), &mut |_| {})
+                .unwrap();
+            sorted(&varmap)
+                .iter()
+                .flat_map(|(_, v)| bits(v.as_tensor()))
+                .collect::<Vec<u32>>()
+        })
+    };
+    let one = run(1, 3);
+    assert_eq!(one, run(4, 3));
+    // Not vacuous: the shards' own noise streams differ from the unsplit
+    // stream, so the weights differ from the unsharded run's.
+    assert_ne!(one, run(1, 1));
 }
 
 #[test]

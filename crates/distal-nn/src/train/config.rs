@@ -22,6 +22,13 @@ pub struct TrainConfig {
     /// Micro-batches per optimizer step; their gradients are averaged, so the
     /// effective batch is `batch_size * grad_accum`.
     pub grad_accum: usize,
+    /// Splits each micro-batch into this many shards whose forward and
+    /// backward passes run in parallel on the current rayon pool (candle's
+    /// CPU kernels use one thread each); their gradients are combined
+    /// weighted by shard size. Each shard gets its own noise stream drawn
+    /// from the trainer's, so the result depends on `shards` but not on how
+    /// many threads run them. 1 = no split (the noise RNG is passed as is).
+    pub shards: usize,
     /// Peak learning rate, reached at the end of the warmup.
     pub lr: f64,
     /// Linear warmup steps from `lr / warmup_steps` to `lr`.
@@ -59,6 +66,7 @@ impl Default for TrainConfig {
             steps: 1000,
             batch_size: 32,
             grad_accum: 1,
+            shards: 1,
             lr: 3e-4,
             warmup_steps: 100,
             min_lr_ratio: 0.1,
@@ -88,6 +96,12 @@ impl TrainConfig {
         }
         if self.grad_accum == 0 {
             return bad("grad_accum", "must be at least 1");
+        }
+        if self.shards == 0 {
+            return bad("shards", "must be at least 1");
+        }
+        if self.shards > self.batch_size {
+            return bad("shards", "must not exceed `batch_size`");
         }
         if !(self.lr.is_finite() && self.lr >= 0.0) {
             return bad("lr", "must be finite and non-negative");

@@ -6,7 +6,11 @@ use std::time::Instant;
 
 use candle_core::{Device, Tensor, Var};
 use candle_nn::VarMap;
+use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+type GradStoreOf = candle_core::backprop::GradStore;
 
 use super::adamw::{AdamW, AdamWParams};
 use super::checkpoint::{
@@ -254,9 +258,9 @@ impl Trainer {
     /// On an error before the update (in the closure, a non-scalar or
     /// non-finite loss, a non-finite gradient norm) the trainer is left as it
     /// was.
-    pub fn step<F>(&mut self, mut loss_fn: F) -> Result<StepStats>
+    pub fn step<F>(&mut self, loss_fn: F) -> Result<StepStats>
     where
-        F: FnMut(&[usize], &mut ChaCha8Rng) -> candle_core::Result<Tensor>,
+        F: Fn(&[usize], &mut ChaCha8Rng) -> candle_core::Result<Tensor> + Sync,
     {
         if self.ema_swapped {
             return Err(config_err(
@@ -266,7 +270,7 @@ impl Trainer {
         let t0 = Instant::now();
         let (epoch, position, noise) =
             (self.data.epoch(), self.data.position(), self.noise.clone());
-        match self.accumulate(&mut loss_fn) {
+        match self.accumulate(&loss_fn) {
             Ok((loss, grad_norm, grads)) => {
                 let t = self.step + 1;
                 let lr = self.cfg.lr_at(t);
@@ -296,33 +300,29 @@ impl Trainer {
 
     /// The averaged, clipped gradients of one step: (mean loss, norm before
     /// clipping, gradients aligned with `trainable`).
-    fn accumulate<F>(&mut self, loss_fn: &mut F) -> Result<(f64, f64, Vec<Option<Tensor>>)>
+    fn accumulate<F>(&mut self, loss_fn: &F) -> Result<(f64, f64, Vec<Option<Tensor>>)>
     where
-        F: FnMut(&[usize], &mut ChaCha8Rng) -> candle_core::Result<Tensor>,
+        F: Fn(&[usize], &mut ChaCha8Rng) -> candle_core::Result<Tensor> + Sync,
     {
-        let t = self.step + 1;
         let k = self.cfg.grad_accum;
         let mut acc: Vec<Option<Tensor>> = vec![None; self.trainable.len()];
         let mut loss_sum = 0f64;
         for _ in 0..k {
             let batch = self.data.next_batch(self.cfg.batch_size);
-            let loss = loss_fn(&batch, &mut self.noise)?;
-            let value = scalar_value(&loss)?;
-            if !value.is_finite() {
-                return Err(Error::NonFinite {
-                    what: "loss",
-                    step: t,
-                    value,
-                });
-            }
-            loss_sum += value;
-            let grads = loss.backward()?;
-            for ((_, var), a) in self.trainable.iter().zip(acc.iter_mut()) {
-                if let Some(g) = grads.get(var.as_tensor()) {
-                    *a = Some(match a.take() {
-                        None => g.clone(),
-                        Some(prev) => (prev + g)?,
-                    });
+            for (weight, value, grads) in self.micro_batch(&batch, loss_fn)? {
+                loss_sum += weight * value;
+                for ((_, var), a) in self.trainable.iter().zip(acc.iter_mut()) {
+                    if let Some(g) = grads.get(var.as_tensor()) {
+                        let g = if weight == 1.0 {
+                            g.clone()
+                        } else {
+                            (g * weight)?
+                        };
+                        *a = Some(match a.take() {
+                            None => g,
+                            Some(prev) => (prev + g)?,
+                        });
+                    }
                 }
             }
         }
@@ -339,11 +339,60 @@ impl Trainer {
         if !norm.is_finite() {
             return Err(Error::NonFinite {
                 what: "gradient norm",
-                step: t,
+                step: self.step + 1,
                 value: norm,
             });
         }
         Ok((loss_sum / k as f64, norm, acc))
+    }
+
+    /// The losses and gradients of one micro-batch, as (weight, mean loss,
+    /// gradients) per shard; the weights (shard share of the micro-batch)
+    /// sum to 1. Shards run in parallel on the current rayon pool and are
+    /// combined in shard order, so the result does not depend on the pool.
+    fn micro_batch<F>(
+        &mut self,
+        batch: &[usize],
+        loss_fn: &F,
+    ) -> Result<Vec<(f64, f64, GradStoreOf)>>
+    where
+        F: Fn(&[usize], &mut ChaCha8Rng) -> candle_core::Result<Tensor> + Sync,
+    {
+        let t = self.step + 1;
+        let one = |piece: &[usize], rng: &mut ChaCha8Rng| -> Result<(f64, GradStoreOf)> {
+            let loss = loss_fn(piece, rng)?;
+            let value = scalar_value(&loss)?;
+            if !value.is_finite() {
+                return Err(Error::NonFinite {
+                    what: "loss",
+                    step: t,
+                    value,
+                });
+            }
+            Ok((value, loss.backward()?))
+        };
+        let shards = self.cfg.shards.clamp(1, batch.len().max(1));
+        if shards == 1 {
+            let (value, grads) = one(batch, &mut self.noise)?;
+            return Ok(vec![(1.0, value, grads)]);
+        }
+        let seeds: Vec<u64> = (0..shards).map(|_| self.noise.random()).collect();
+        let n = batch.len();
+        let mut pieces = Vec::with_capacity(shards);
+        let mut start = 0;
+        for i in 0..shards {
+            let len = n / shards + usize::from(i < n % shards);
+            pieces.push(&batch[start..start + len]);
+            start += len;
+        }
+        pieces
+            .into_par_iter()
+            .zip(seeds)
+            .map(|(piece, seed)| {
+                let (value, grads) = one(piece, &mut ChaCha8Rng::seed_from_u64(seed))?;
+                Ok((piece.len() as f64 / n as f64, value, grads))
+            })
+            .collect()
     }
 
     /// Steps until `until_step` steps are done (normally
@@ -355,14 +404,14 @@ impl Trainer {
     pub fn run<F>(
         &mut self,
         until_step: usize,
-        mut loss_fn: F,
+        loss_fn: F,
         on_step: &mut dyn FnMut(&StepStats),
     ) -> Result<()>
     where
-        F: FnMut(&[usize], &mut ChaCha8Rng) -> candle_core::Result<Tensor>,
+        F: Fn(&[usize], &mut ChaCha8Rng) -> candle_core::Result<Tensor> + Sync,
     {
         while self.step < until_step {
-            let stats = self.step(&mut loss_fn)?;
+            let stats = self.step(&loss_fn)?;
             on_step(&stats);
             if let (Some(every), Some(root)) = (self.cfg.checkpoint_every, &self.checkpoint_root)
                 && (self.step.is_multiple_of(every) || self.step == until_step)

@@ -252,7 +252,7 @@ impl ExperimentConfig {
             cameras: 2,
             ..PolicyConfig::default()
         };
-        Self {
+        let mut c = Self {
             preset: "paper".into(),
             seed: 0,
             tasks: TaskKind::ALL.iter().map(|t| t.name().to_string()).collect(),
@@ -280,7 +280,15 @@ impl ExperimentConfig {
             value: ValueStageConfig::default(),
             finetune: FinetuneConfig::default(),
             eval: EvalConfig::default(),
+        };
+        // Two gradient shards per batch: the trainings use both cores of a
+        // 2-core machine (candle's kernels run on one thread each). The
+        // weights depend on the shard count, not on `--threads`; raise it
+        // on machines with more cores.
+        for t in [&mut c.bc.train, &mut c.value.train, &mut c.finetune.train] {
+            t.shards = 2;
         }
+        c
     }
 
     /// A few minutes on two cores: one visual-failure and one

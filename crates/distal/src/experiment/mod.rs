@@ -428,32 +428,27 @@ fn features(
     let prompts = prompts_of(store);
     let cams = policy.config().cameras;
     let n = store.len();
-    let (mut pre, mut post) = (Vec::new(), Vec::new());
     let pb = progress::bar(n as u64, what);
-    for start in (0..n).step_by(64) {
-        let idx: Vec<usize> = (start..(start + 64).min(n)).collect();
-        let p: Vec<String> = idx.iter().map(|&f| prompts[f].clone()).collect();
-        let obs = frame_batch(store, &idx, cams, &p, tok, None)?;
-        let images = obs
-            .images
-            .as_ref()
-            .expect("frame_batch gives images without a cache");
-        pre.extend(
-            policy
-                .encoder_features(images)?
-                .flatten_all()?
-                .to_vec1::<f32>()?,
-        );
-        post.extend(
-            policy
-                .post_lm_features(&obs)?
-                .flatten_all()?
-                .to_vec1::<f32>()?,
-        );
-        pb.set_position((start + idx.len()) as u64);
-    }
+    let parts = crate::pipeline::par::map_chunks(
+        n,
+        64,
+        |r| {
+            let idx: Vec<usize> = r.collect();
+            let p: Vec<String> = idx.iter().map(|&f| prompts[f].clone()).collect();
+            let obs = frame_batch(store, &idx, cams, &p, tok, None)?;
+            let images = obs
+                .images
+                .as_ref()
+                .expect("frame_batch gives images without a cache");
+            let pre = policy.encoder_features(images)?.flatten_all()?;
+            let post = policy.post_lm_features(&obs)?.flatten_all()?;
+            Ok((pre.to_vec1::<f32>()?, post.to_vec1::<f32>()?))
+        },
+        &|d| pb.set_position(d as u64),
+    )?;
     pb.finish_and_clear();
-    Ok((pre, post))
+    let (pre, post): (Vec<Vec<f32>>, Vec<Vec<f32>>) = parts.into_iter().unzip();
+    Ok((pre.concat(), post.concat()))
 }
 
 fn task_ids(store: &FrameStore) -> Vec<i64> {
@@ -480,7 +475,7 @@ fn train_vae(cfg: &ExperimentConfig, train: &[f32], d: usize) -> Result<Vae> {
     let x = Tensor::from_slice(train, (n, d), &Device::Cpu)?;
     let mut trainer = Trainer::new(&varmap, cfg.detect.vae_train.clone(), &[], n)?;
     let pb = train_bar(cfg.detect.vae_train.steps, "vae");
-    let mut loss = |batch: &[usize], rng: &mut rand_chacha::ChaCha8Rng| {
+    let loss = |batch: &[usize], rng: &mut rand_chacha::ChaCha8Rng| {
         let idx = Tensor::from_vec(
             batch.iter().map(|&i| i as u32).collect::<Vec<_>>(),
             batch.len(),
@@ -488,7 +483,7 @@ fn train_vae(cfg: &ExperimentConfig, train: &[f32], d: usize) -> Result<Vae> {
         )?;
         vae.loss(&x.index_select(&idx, 0)?, rng)
     };
-    trainer.run(cfg.detect.vae_train.steps, &mut loss, &mut on_step(&pb))?;
+    trainer.run(cfg.detect.vae_train.steps, loss, &mut on_step(&pb))?;
     pb.finish_and_clear();
     if trainer.ema().is_some() {
         trainer.swap_ema()?;
@@ -516,18 +511,24 @@ fn variance_scores(
         })
         .collect();
     let prompts = prompts_of(store);
-    let mut out = vec![None; store.len()];
     let pb = progress::bar(sel.len() as u64, "variance");
     let group = (cfg.detect.variance.max_batch / cfg.detect.variance.samples.max(1)).max(1);
-    for chunk in sel.chunks(group) {
-        let p: Vec<String> = chunk.iter().map(|&f| prompts[f].clone()).collect();
-        let obs = frame_batch(store, chunk, policy.config().cameras, &p, tok, None)?;
-        for (&f, s) in chunk.iter().zip(det.score(policy, &obs, None)?) {
-            out[f] = Some(s);
-        }
-        pb.inc(chunk.len() as u64);
-    }
+    let scores = crate::pipeline::par::map_chunks(
+        sel.len(),
+        group,
+        |r| {
+            let chunk = &sel[r];
+            let p: Vec<String> = chunk.iter().map(|&f| prompts[f].clone()).collect();
+            let obs = frame_batch(store, chunk, policy.config().cameras, &p, tok, None)?;
+            Ok(det.score(policy, &obs, None)?)
+        },
+        &|d| pb.set_position(d as u64),
+    )?;
     pb.finish_and_clear();
+    let mut out = vec![None; store.len()];
+    for (&f, s) in sel.iter().zip(scores.into_iter().flatten()) {
+        out[f] = Some(s);
+    }
     Ok(out)
 }
 

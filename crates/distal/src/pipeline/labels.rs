@@ -133,7 +133,7 @@ pub fn label_frames(
         .map(|&e| store.episodes[e].instruction.clone())
         .collect();
     let mut trainer = Trainer::new(&varmap, cfg.train.clone(), &[], n)?;
-    let mut loss_fn =
+    let loss_fn =
         |batch: &[usize], _rng: &mut rand_chacha::ChaCha8Rng| -> candle_core::Result<Tensor> {
             let err = |e: anyhow::Error| candle_core::Error::Msg(format!("{e:#}"));
             let p: Vec<String> = batch.iter().map(|&f| prompts[f].clone()).collect();
@@ -145,18 +145,26 @@ pub fn label_frames(
             )?;
             net.loss(&obs, &targets.index_select(&idx, 0)?)
         };
-    trainer.run(cfg.train.steps, &mut loss_fn, on_step)?;
+    trainer.run(cfg.train.steps, loss_fn, on_step)?;
     let losses = trainer.losses().to_vec();
     if trainer.ema().is_some() {
         trainer.swap_ema()?;
     }
-    let mut values = Vec::with_capacity(n);
-    for start in (0..n).step_by(256) {
-        let batch: Vec<usize> = (start..(start + 256).min(n)).collect();
-        let p: Vec<String> = batch.iter().map(|&f| prompts[f].clone()).collect();
-        let obs = frame_batch(store, &batch, 1, &p, tok, Some(cache))?;
-        values.extend(net.expected_values(&obs)?.into_iter().map(f64::from));
-    }
+    let values: Vec<f64> = super::par::map_chunks(
+        n,
+        256,
+        |r| {
+            let batch: Vec<usize> = r.collect();
+            let p: Vec<String> = batch.iter().map(|&f| prompts[f].clone()).collect();
+            let obs = frame_batch(store, &batch, 1, &p, tok, Some(cache))?;
+            Ok(net.expected_values(&obs)?)
+        },
+        &|_| {},
+    )?
+    .into_iter()
+    .flatten()
+    .map(f64::from)
+    .collect();
     let adv = advantages(cfg.advantage, &returns, &values, layout)?;
     let labels = label_advantages(&adv, layout, &tasks, cfg.percentile)?;
     Ok(LabelRun {

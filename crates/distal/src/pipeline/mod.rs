@@ -3,6 +3,7 @@
 pub mod detect;
 pub mod frames;
 pub mod labels;
+pub mod par;
 pub mod perception;
 pub mod policy_train;
 pub mod rollout;

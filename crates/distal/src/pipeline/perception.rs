@@ -156,7 +156,7 @@ pub fn pretrain_tower(
     let images = Tensor::from_slice(&data.images, (n, 3, s, s), &dev)?;
     let layouts = Tensor::from_slice(&data.layouts, (n, LAYOUT_DIM), &dev)?;
     let mut trainer = Trainer::new(&varmap, cfg.train.clone(), &freeze, n)?;
-    let mut loss = |batch: &[usize], _rng: &mut rand_chacha::ChaCha8Rng| {
+    let loss = |batch: &[usize], _rng: &mut rand_chacha::ChaCha8Rng| {
         let idx = Tensor::from_vec(
             batch.iter().map(|&i| i as u32).collect::<Vec<_>>(),
             batch.len(),
@@ -167,7 +167,7 @@ pub fn pretrain_tower(
             &layouts.index_select(&idx, 0)?,
         )
     };
-    trainer.run(cfg.train.steps, &mut loss, on_step)?;
+    trainer.run(cfg.train.steps, loss, on_step)?;
     let losses = trainer.losses().to_vec();
     if trainer.ema().is_some() {
         trainer.swap_ema()?;

@@ -44,16 +44,16 @@ impl TokenCache {
     /// Embeds every frame of `store` with the policy's (frozen) tower.
     pub fn build(policy: &MiniPi05, store: &FrameStore, progress: &dyn Fn(usize)) -> Result<Self> {
         let dev = Device::Cpu;
-        let mut parts = Vec::new();
-        let n = store.len();
-        let mut done = 0;
-        for start in (0..n).step_by(64) {
-            let idx: Vec<usize> = (start..(start + 64).min(n)).collect();
-            let images = store.images_tensor(&idx, policy.config().cameras, &dev)?;
-            parts.push(policy.image_tokens(&images)?.detach());
-            done += idx.len();
-            progress(done);
-        }
+        let parts = super::par::map_chunks(
+            store.len(),
+            64,
+            |r| {
+                let idx: Vec<usize> = r.collect();
+                let images = store.images_tensor(&idx, policy.config().cameras, &dev)?;
+                Ok(policy.image_tokens(&images)?.detach())
+            },
+            progress,
+        )?;
         Ok(Self {
             tokens: Tensor::cat(&parts, 0)?,
         })
@@ -191,7 +191,7 @@ pub fn train_policy(
     let h = policy_cfg.action_horizon;
     let a = policy_cfg.action_dim;
     let task_of: Vec<usize> = store.layout.episode_of_frames();
-    let mut loss_fn =
+    let loss_fn =
         |batch: &[usize], rng: &mut rand_chacha::ChaCha8Rng| -> candle_core::Result<Tensor> {
             let idx: Vec<usize> = batch.iter().map(|&i| frames[i]).collect();
             let prompts: Vec<String> = idx
@@ -229,7 +229,7 @@ pub fn train_policy(
             }
         };
     let steps = cfg.train.steps;
-    trainer.run(steps, &mut loss_fn, on_step)?;
+    trainer.run(steps, loss_fn, on_step)?;
     let losses = trainer.losses().to_vec();
     if trainer.ema().is_some() {
         trainer.swap_ema()?;

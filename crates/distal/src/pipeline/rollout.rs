@@ -18,6 +18,7 @@ use distal_sim::record::{self, EpisodeSummary};
 use distal_sim::{ACTION_DIM, Env, EnvConfig, Observation, Variant};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::frames::chw;
@@ -140,6 +141,42 @@ fn episode_rng(seed: u64, variant: &Variant, episode_seed: u64) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(h)
 }
 
+/// Environments per policy call within one lockstep step: the batch is cut
+/// into pieces of this size that run in parallel. A fixed size (not the
+/// thread count) keeps the results independent of `--threads`.
+const POLICY_CHUNK: usize = 16;
+
+/// Chunks `(B, H, A)` for the observations `sel`, their instructions and,
+/// in the privileged mode, their scene layouts (`B × LAYOUT_DIM`).
+fn sample_chunks(
+    policy: &MiniPi05,
+    tok: &WordTokenizer,
+    cfg: &RolloutConfig,
+    sel: &[&Observation],
+    instr: &[String],
+    layouts: Option<&[f32]>,
+    noise: &Tensor,
+) -> Result<Vec<Vec<Vec<f32>>>> {
+    let device = Device::Cpu;
+    let cond_prompts: Vec<String> = instr.iter().map(|t| prompt(t, cfg.label)).collect();
+    let cams = policy.config().cameras;
+    let mut cond = obs_batch(sel, cams, &cond_prompts, tok, &device)?;
+    let mut uncond = if cfg.label.is_some() && cfg.guidance != 1.0 {
+        Some(obs_batch(sel, cams, instr, tok, &device)?)
+    } else {
+        None
+    };
+    if let Some(lay) = layouts {
+        let lay = Tensor::from_slice(lay, (sel.len(), distal_sim::LAYOUT_DIM), &device)?;
+        cond.state = Tensor::cat(&[&cond.state, &lay], 1)?;
+        if let Some(u) = uncond.as_mut() {
+            u.state = Tensor::cat(&[&u.state, &lay], 1)?;
+        }
+    }
+    let chunks = policy.sample(&cond, uncond.as_ref(), cfg.guidance, noise, cfg.euler_steps)?;
+    Ok(chunks.to_vec3::<f32>()?)
+}
+
 /// Runs every `(variant, seed)` episode to its end with `policy`, calling
 /// `on_done` for each finished one (in completion order) and `progress` with
 /// the number finished so far. With `record`, each rollout carries its frames.
@@ -177,51 +214,49 @@ pub fn run_episodes(
         if slots.is_empty() {
             break;
         }
-        let obs: Vec<Observation> = slots.iter_mut().map(|s| s.env.observe()).collect();
+        // Rendering, policy calls and physics run in parallel over the
+        // current rayon pool; each piece is computed as it would be alone.
+        let obs: Vec<Observation> = slots.par_iter_mut().map(|s| s.env.observe()).collect();
         let need: Vec<usize> = (0..slots.len())
             .filter(|&i| slots[i].queue.is_empty())
             .collect();
         if !need.is_empty() {
-            let sel: Vec<&Observation> = need.iter().map(|&i| &obs[i]).collect();
-            let instr: Vec<String> = need
-                .iter()
-                .map(|&i| slots[i].env.instruction().to_string())
-                .collect();
-            let cond_prompts: Vec<String> = instr.iter().map(|t| prompt(t, cfg.label)).collect();
-            let cams = policy.config().cameras;
-            let mut cond = obs_batch(&sel, cams, &cond_prompts, tok, &device)?;
-            let mut uncond = if cfg.label.is_some() && cfg.guidance != 1.0 {
-                Some(obs_batch(&sel, cams, &instr, tok, &device)?)
-            } else {
-                None
-            };
-            if cfg.privileged_layout {
-                let lay: Vec<f32> = need
-                    .iter()
-                    .flat_map(|&i| slots[i].env.scene_layout())
-                    .collect();
-                let lay = Tensor::from_vec(lay, (need.len(), distal_sim::LAYOUT_DIM), &device)?;
-                cond.state = Tensor::cat(&[&cond.state, &lay], 1)?;
-                if let Some(u) = uncond.as_mut() {
-                    u.state = Tensor::cat(&[&u.state, &lay], 1)?;
-                }
-            }
             let mut noise = Vec::with_capacity(need.len() * h * a);
             for &i in &need {
                 let n = distal_nn::policy::sample_noise(&mut slots[i].rng, 1, h, a, &device)?;
                 noise.extend(n.flatten_all()?.to_vec1::<f32>()?);
             }
-            let noise = Tensor::from_vec(noise, (need.len(), h, a), &device)?;
-            let chunks = policy.sample(
-                &cond,
-                uncond.as_ref(),
-                cfg.guidance,
-                &noise,
-                cfg.euler_steps,
+            let instr: Vec<String> = need
+                .iter()
+                .map(|&i| slots[i].env.instruction().to_string())
+                .collect();
+            let layouts: Vec<f32> = if cfg.privileged_layout {
+                need.iter()
+                    .flat_map(|&i| slots[i].env.scene_layout())
+                    .collect()
+            } else {
+                Vec::new()
+            };
+            let chunks = super::par::map_chunks(
+                need.len(),
+                POLICY_CHUNK,
+                |r| {
+                    let ids = &need[r.clone()];
+                    let sel: Vec<&Observation> = ids.iter().map(|&i| &obs[i]).collect();
+                    let noise = Tensor::from_slice(
+                        &noise[r.start * h * a..r.end * h * a],
+                        (ids.len(), h, a),
+                        &device,
+                    )?;
+                    let lay = cfg.privileged_layout.then(|| {
+                        &layouts[r.start * distal_sim::LAYOUT_DIM..r.end * distal_sim::LAYOUT_DIM]
+                    });
+                    sample_chunks(policy, tok, cfg, &sel, &instr[r], lay, &noise)
+                },
+                &|_| {},
             )?;
-            let chunks = chunks.to_vec3::<f32>()?;
-            for (k, &i) in need.iter().enumerate() {
-                for step in chunks[k].iter().take(replan) {
+            for (&i, chunk) in need.iter().zip(chunks.into_iter().flatten()) {
+                for step in chunk.iter().take(replan) {
                     let mut act = [0f32; ACTION_DIM];
                     for (d, v) in act.iter_mut().zip(step) {
                         *d = *v;
@@ -230,14 +265,21 @@ pub fn run_episodes(
                 }
             }
         }
+        let stepped: Vec<Result<bool>> = slots
+            .par_iter_mut()
+            .zip(obs)
+            .map(|(slot, o)| {
+                let act = slot.queue.pop_front().expect("every slot has a chunk");
+                let info = slot.env.step(&act);
+                if record {
+                    slot.frames.push(record::frame(o, &act, &info)?);
+                }
+                Ok(info.done)
+            })
+            .collect();
         let mut done = Vec::new();
-        for (i, (slot, o)) in slots.iter_mut().zip(obs).enumerate() {
-            let act = slot.queue.pop_front().expect("every slot has a chunk");
-            let info = slot.env.step(&act);
-            if record {
-                slot.frames.push(record::frame(o, &act, &info)?);
-            }
-            if info.done {
+        for (i, d) in stepped.into_iter().enumerate() {
+            if d? {
                 done.push(i);
             }
         }
@@ -254,4 +296,91 @@ pub fn run_episodes(
         }
     }
     Ok(summaries)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_nn::VarMap;
+    use distal_nn::policy::PolicyConfig;
+    use distal_sim::TaskKind;
+
+    /// Recorded rollouts of a random tiny policy on a pool of `threads`.
+    fn rollouts(threads: usize, cfg: &RolloutConfig) -> Vec<(EpisodeSummary, Vec<Frame>)> {
+        let episodes: Vec<(Variant, u64)> = [TaskKind::PushBlock, TaskKind::PickPlace]
+            .iter()
+            .flat_map(|&t| (0..10).map(move |s| (Variant::clean(t), s)))
+            .collect();
+        let env_cfg = EnvConfig {
+            image_size: 32,
+            ..EnvConfig::default()
+        };
+        let instructions: Vec<String> = episodes
+            .iter()
+            .map(|(v, s)| Env::new(*v, *s, env_cfg).instruction().to_string())
+            .collect();
+        let tok = WordTokenizer::build(instructions.iter().map(String::as_str), 16);
+        let mut pcfg = PolicyConfig {
+            vocab_size: tok.len(),
+            layers: 1,
+            ..PolicyConfig::default()
+        };
+        pcfg.vision.image_size = 32;
+        pcfg.vision.patch_size = 16;
+        pcfg.vision.num_hidden_layers = 1;
+        if cfg.privileged_layout {
+            pcfg.state_dim = distal_sim::STATE_DIM + distal_sim::LAYOUT_DIM;
+        }
+        let policy = MiniPi05::new(&VarMap::new(), &pcfg, 3, &Device::Cpu).unwrap();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        let mut out = Vec::new();
+        pool.install(|| {
+            run_episodes(
+                &policy,
+                &tok,
+                &episodes,
+                env_cfg,
+                cfg,
+                true,
+                |r| {
+                    out.push((r.summary, r.frames));
+                    Ok(())
+                },
+                &|_| {},
+            )
+        })
+        .unwrap();
+        // Completion order may tie-break differently; compare by episode.
+        out.sort_by(|a, b| (&a.0.variant, a.0.seed).cmp(&(&b.0.variant, b.0.seed)));
+        out
+    }
+
+    #[test]
+    fn rollouts_do_not_depend_on_the_thread_count() {
+        // 20 environments in lockstep: policy calls in pieces of
+        // POLICY_CHUNK = 16 side by side, rendering and physics in parallel.
+        for cfg in [
+            RolloutConfig {
+                parallel: 20,
+                euler_steps: 2,
+                ..RolloutConfig::default()
+            },
+            RolloutConfig {
+                parallel: 4,
+                euler_steps: 2,
+                guidance: 2.0,
+                label: Some(AdvantageLabel::Positive),
+                privileged_layout: true,
+                ..RolloutConfig::default()
+            },
+        ] {
+            let one = rollouts(1, &cfg);
+            assert_eq!(one.len(), 20);
+            assert!(one.iter().all(|(s, f)| s.steps == f.len() && s.steps > 0));
+            assert!(one == rollouts(3, &cfg), "{cfg:?}");
+        }
+    }
 }
