@@ -54,6 +54,20 @@ enum Command {
     ///   eval_*     success per task and perturbation over test seeds; the CFG
     ///              weight is picked on a held-out seed (Table III)
     ///
+    /// Studies beyond the paper, each off unless asked for (flags below or
+    /// [studies] in the config), each adding stages and a report section:
+    ///
+    ///   --ablations     one DistAL arm per reward change (labels_abl_*,
+    ///                   finetune_abl_*, eval_abl_*): terminal penalty off,
+    ///                   min-max normalisation, no rescale, other detectors as
+    ///                   the reward, k in {1, 5, 50}
+    ///
+    ///   --rounds N      rounds 2..N of advantage conditioning (deploy_rN,
+    ///                   labels_rN, finetune_rN, eval_rN)
+    ///
+    ///   --sweep-demos   the whole protocol per demonstration count, under
+    ///                   sweep/demos_<n>/, to relate base success to the gain
+    ///
     /// The report goes to <out>/report.md and <out>/report.json, with PNG
     /// figures. See docs/EXPERIMENT.md.
     #[command(verbatim_doc_comment)]

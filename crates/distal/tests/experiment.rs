@@ -155,3 +155,75 @@ fn pixel_only_protocol_with_perception_pretraining_runs() {
     let r = report::build(&o);
     assert_eq!(r.evaluation.len(), 4);
 }
+
+#[test]
+fn studies_add_only_their_stages_and_resume_without_work() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("run");
+    let mut cfg = ExperimentConfig::tiny();
+    experiment::run(&cfg, &out, false, &|_| {}).unwrap();
+
+    // Adding the studies to the finished run computes only their stages.
+    cfg.studies.ablations = vec!["minmax".into(), "k=1".into(), "reward=vae".into()];
+    cfg.studies.rounds = 2;
+    cfg.studies.sweep_demos = vec![1, cfg.demos.per_task];
+    let log = std::sync::Mutex::new(Vec::<String>::new());
+    let o = experiment::run(&cfg, &out, true, &|m| {
+        log.lock().unwrap().push(m.to_string())
+    })
+    .unwrap();
+    let ran: Vec<&str> = o
+        .timings
+        .iter()
+        .filter(|t| !t.reused)
+        .map(|t| t.stage.as_str())
+        .collect();
+    let study = |s: &str| s.contains("_abl_") || s.ends_with("_r2");
+    assert!(ran.iter().all(|s| study(s)), "{ran:?}");
+    assert_eq!(ran.len(), 3 * 3 + 4, "{ran:?}");
+    let r = report::build(&o);
+    report::write(&o, &r).unwrap();
+    assert_eq!(r.ablations.len(), 4);
+    assert_eq!(r.ablations[0].arm, "distal");
+    assert_eq!(r.rounds.len(), 2);
+    assert_eq!(r.rounds[1].episodes, 2 * r.rounds[0].episodes);
+    assert_eq!(r.sweep.len(), 2);
+    assert_eq!(r.sweep[0].demos, 1);
+    assert_eq!(r.sweep[1].dir, ".");
+    assert!(out.join("sweep/demos_1/report.json").is_file());
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    finite(&json, "report");
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    for section in [
+        "reward ablations",
+        "rounds of advantage",
+        "base success sweep",
+    ] {
+        assert!(md.contains(section), "report.md lacks `{section}`");
+    }
+    // The arms really change the reward: k = 1 and the VAE give other
+    // rewards than k = 10 (in the tiny preset every episode fails, so the
+    // clipped returns, and with them the advantages, can coincide).
+    let rewards = |stage: &str| {
+        let v: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(out.join(stage).join("labels.json")).unwrap(),
+        )
+        .unwrap();
+        v["rewards"].clone()
+    };
+    for arm in ["labels_abl_k1", "labels_abl_reward_vae"] {
+        assert!(rewards(arm) != rewards("labels_distal"), "{arm}");
+    }
+
+    // Once more with --resume: nothing runs, the sweep's run included.
+    log.lock().unwrap().clear();
+    let again = experiment::run(&cfg, &out, true, &|m| {
+        log.lock().unwrap().push(m.to_string())
+    })
+    .unwrap();
+    assert!(again.timings.iter().all(|t| t.reused));
+    let log = log.into_inner().unwrap();
+    assert!(!log.iter().any(|m| m.ends_with("running")), "{log:?}");
+    assert_eq!(report::build(&again).ablations, r.ablations);
+}

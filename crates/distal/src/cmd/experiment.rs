@@ -14,7 +14,9 @@ use distal::experiment::{self, ExperimentConfig, report};
     distal experiment --preset paper --out runs/paper\n  \
     distal experiment --print-config > my.toml      # every knob, to edit\n  \
     distal experiment --config my.toml --out runs/mine\n  \
-    distal experiment --out runs/mine --config my.toml --resume   # redo only what changed")]
+    distal experiment --out runs/mine --config my.toml --resume   # redo only what changed\n  \
+    distal experiment --resume --ablations --rounds 3   # add studies to a finished run\n  \
+    distal experiment --sweep-demos 10,20,40            # base success vs the gain")]
 pub struct ExperimentArgs {
     /// Preset to start from: quick (minutes), paper (the paper's counts),
     /// tiny (a seconds-long smoke test whose numbers mean nothing).
@@ -33,10 +35,32 @@ pub struct ExperimentArgs {
     /// Print the resolved configuration as TOML and exit.
     #[arg(long)]
     pub print_config: bool,
+    /// Beyond the paper: reward ablations, comma-separated, each a DistAL
+    /// arm (no_terminal_penalty, minmax, no_rescale, relative,
+    /// reward=<detector>, k=<K>); with no value, the standard set.
+    #[arg(long, num_args = 0..=1, default_missing_value = "standard", value_delimiter = ',')]
+    pub ablations: Option<Vec<String>>,
+    /// Beyond the paper: rounds of advantage conditioning (1 = the paper's).
+    #[arg(long)]
+    pub rounds: Option<usize>,
+    /// Beyond the paper: demonstration counts per task to sweep the base
+    /// success rate over, comma-separated (e.g. 10,20,40).
+    #[arg(long, value_delimiter = ',')]
+    pub sweep_demos: Option<Vec<usize>>,
 }
 
 pub fn run(args: &ExperimentArgs) -> Result<()> {
-    let cfg = ExperimentConfig::load(&args.preset, args.config.as_deref())?;
+    let mut cfg = ExperimentConfig::load(&args.preset, args.config.as_deref())?;
+    if let Some(a) = &args.ablations {
+        cfg.studies.ablations = a.clone();
+    }
+    if let Some(r) = args.rounds {
+        cfg.studies.rounds = r;
+    }
+    if let Some(d) = &args.sweep_demos {
+        cfg.studies.sweep_demos = d.clone();
+    }
+    cfg.validate()?;
     if args.print_config {
         print!("{}", cfg.to_toml());
         return Ok(());

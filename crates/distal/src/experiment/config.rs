@@ -87,6 +87,10 @@ pub struct DetectConfig {
     /// Balanced sampling: at most this many failed and as many successful
     /// episodes per variant.
     pub per_class: usize,
+    /// More neighbour counts for the pre-LM kNN score, each saved as
+    /// `knn_pre_lm_k{K}` (one search at the largest k serves all; the
+    /// `k=K` ablations read them).
+    pub extra_k: Vec<usize>,
 }
 
 impl Default for DetectConfig {
@@ -106,6 +110,7 @@ impl Default for DetectConfig {
             variance_stride: 1,
             bootstrap: 1000,
             per_class: 25,
+            extra_k: vec![1, 5, 50],
         }
     }
 }
@@ -164,6 +169,38 @@ impl Default for EvalConfig {
     }
 }
 
+/// Studies beyond the paper's protocol. Each is off by default, adds its
+/// own stages and a report section, and leaves the paper's stages as they
+/// are (so `--resume` reuses them).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct StudiesConfig {
+    /// Ablations of DistAL's reward, one extra DistAL arm (labels,
+    /// fine-tune, evaluation) each: `no_terminal_penalty`, `minmax`,
+    /// `no_rescale`, `relative`, `reward=<detector>` (`mahalanobis`, `vae`,
+    /// `knn_post_lm`, `variance`), `k=<K>` (K in `detect.extra_k`).
+    /// `["standard"]` is the paper's list of missing ablations.
+    pub ablations: Vec<String>,
+    /// Rounds of advantage conditioning: round r ≥ 2 deploys round r − 1's
+    /// DistAL policy, scores the new episodes, relabels every deployment
+    /// episode so far and fine-tunes the base policy on all of them
+    /// (1 = the paper's single round).
+    pub rounds: usize,
+    /// Demonstrations per task for the minimum-base-success sweep: the whole
+    /// protocol once per count, in `sweep/demos_<n>/` (empty = off).
+    pub sweep_demos: Vec<usize>,
+}
+
+impl Default for StudiesConfig {
+    fn default() -> Self {
+        Self {
+            ablations: Vec::new(),
+            rounds: 1,
+            sweep_demos: Vec::new(),
+        }
+    }
+}
+
 /// Every knob of `distal experiment`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
@@ -211,6 +248,8 @@ pub struct ExperimentConfig {
     pub finetune: FinetuneConfig,
     /// Stage 6.
     pub eval: EvalConfig,
+    /// Studies beyond the paper (ablations, rounds, the demo sweep).
+    pub studies: StudiesConfig,
 }
 
 impl Default for ExperimentConfig {
@@ -280,6 +319,7 @@ impl ExperimentConfig {
             value: ValueStageConfig::default(),
             finetune: FinetuneConfig::default(),
             eval: EvalConfig::default(),
+            studies: StudiesConfig::default(),
         };
         // Two gradient shards per batch: the trainings use both cores of a
         // 2-core machine (candle's kernels run on one thread each). The
@@ -474,6 +514,42 @@ impl ExperimentConfig {
             bail!(
                 "config: {variants} variants (tasks × (1 + perturbations)) is more than the 100 the seed layout allows"
             );
+        }
+        if !(1..=9).contains(&self.studies.rounds) {
+            bail!(
+                "config `studies.rounds`: {} is not in 1..=9 (the seed layout's limit)",
+                self.studies.rounds
+            );
+        }
+        for a in &self.studies.ablations {
+            for arm in super::studies::expand(a) {
+                let arm: super::studies::Ablation = arm
+                    .parse()
+                    .with_context(|| format!("config `studies.ablations`: `{a}`"))?;
+                if let super::studies::Ablation::Reward(d) = &arm
+                    && d == "variance"
+                    && self.detect.variance_stride > 1
+                {
+                    bail!(
+                        "config `studies.ablations`: `reward=variance` needs a score on every frame; set `detect.variance_stride = 1` (it is {})",
+                        self.detect.variance_stride
+                    );
+                }
+                if let super::studies::Ablation::K(k) = arm
+                    && !self.detect.extra_k.contains(&k)
+                {
+                    bail!(
+                        "config `studies.ablations`: `k={k}` needs {k} in `detect.extra_k` ({:?})",
+                        self.detect.extra_k
+                    );
+                }
+            }
+        }
+        if self.studies.sweep_demos.contains(&0) {
+            bail!("config `studies.sweep_demos`: demonstration counts must be positive");
+        }
+        if self.detect.extra_k.contains(&0) {
+            bail!("config `detect.extra_k`: neighbour counts must be positive");
         }
         if self.eval.guidance.is_empty() || self.eval.guidance.iter().any(|w| !w.is_finite()) {
             bail!("config `eval.guidance`: give at least one finite CFG weight");

@@ -20,6 +20,7 @@ pub mod config;
 pub mod manifest;
 pub mod plots;
 pub mod report;
+pub mod studies;
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -40,7 +41,9 @@ use distal_sim::tasks::FailureVisibility;
 use distal_sim::{Env, EnvConfig, TaskKind, Variant};
 use serde::{Deserialize, Serialize};
 
-use crate::pipeline::detect::{AurocCell, Column, auroc_table, knn_scores, mahalanobis_scores};
+use crate::pipeline::detect::{
+    AurocCell, Column, auroc_table, knn_scores, knn_scores_multi, mahalanobis_scores,
+};
 use crate::pipeline::frames::FrameStore;
 use crate::pipeline::labels::{LabelRun, RewardSource, episode_tasks, label_frames};
 use crate::pipeline::policy_train::{
@@ -346,14 +349,35 @@ pub fn record_deployment(
     base: &Path,
     out: &Path,
 ) -> Result<Vec<VariantCount>> {
-    let (_, policy, tok) = PolicyFiles::load(base)?;
+    record_rollouts(
+        cfg,
+        base,
+        out,
+        None,
+        cfg.deploy.rollout.guidance,
+        DEPLOY_SEEDS,
+    )
+}
+
+/// Rolls the policy in `policy_dir` out `deploy.episodes_per_variant`
+/// times on every variant (prompted with `label` and CFG weight
+/// `guidance`) from the episode-seed block `block`, and records them.
+pub fn record_rollouts(
+    cfg: &ExperimentConfig,
+    policy_dir: &Path,
+    out: &Path,
+    label: Option<AdvantageLabel>,
+    guidance: f64,
+    block: u64,
+) -> Result<Vec<VariantCount>> {
+    let (_, policy, tok) = PolicyFiles::load(policy_dir)?;
     let vars = variants(cfg, true)?;
     let mut eps = Vec::new();
     for (vi, v) in vars.iter().enumerate() {
         for i in 0..cfg.deploy.episodes_per_variant {
             eps.push((
                 *v,
-                cfg.seed * 10_000_000 + DEPLOY_SEEDS + vi as u64 * 1000 + i as u64,
+                cfg.seed * 10_000_000 + block + vi as u64 * 1000 + i as u64,
             ));
         }
     }
@@ -363,6 +387,8 @@ pub fn record_deployment(
     let rollout = RolloutConfig {
         seed: cfg.seed,
         privileged_layout: cfg.privileged_layout,
+        label,
+        guidance,
         ..cfg.deploy.rollout.clone()
     };
     let summaries = run_episodes(
@@ -560,10 +586,15 @@ pub fn score_detectors(
     };
     let k = cfg.detect.k;
     let max = cfg.detect.max_index_frames;
+    // The paper's k and the ablations' extra ones, from one search.
+    let ks: Vec<usize> = std::iter::once(k)
+        .chain(cfg.detect.extra_k.iter().copied())
+        .collect();
+    let mut extra = Vec::new();
     timed("knn_pre_lm", &mut || {
-        Ok(wrap(knn_scores(
-            &train_pre, &q_pre, d_pre, k, max, cfg.seed,
-        )?))
+        let mut all = knn_scores_multi(&train_pre, &q_pre, d_pre, &ks, max, cfg.seed)?;
+        extra = all.split_off(1);
+        Ok(wrap(all.remove(0)))
     })?;
     timed("knn_post_lm", &mut || {
         Ok(wrap(knn_scores(
@@ -592,6 +623,9 @@ pub fn score_detectors(
     timed("variance", &mut || {
         variance_scores(cfg, policy, tok, deploy)
     })?;
+    for (k, s) in cfg.detect.extra_k.iter().zip(extra) {
+        scores.insert(format!("knn_pre_lm_k{k}"), wrap(s));
+    }
     seconds.insert("features".into(), feat_s);
     Ok(DetectorScores { scores, seconds })
 }
@@ -860,6 +894,12 @@ pub struct RunOutputs {
     pub finetunes: Vec<(String, TrainSummary)>,
     /// Evaluations in [`POLICIES`] order.
     pub evals: Vec<EvalFile>,
+    /// The ablation study (empty when off; the first row is DistAL).
+    pub ablations: Vec<studies::ArmResult>,
+    /// The rounds study (empty when off; the first row is round 1).
+    pub rounds: Vec<studies::RoundResult>,
+    /// The demonstration-count sweep (empty when off).
+    pub sweep: Vec<studies::SweepPoint>,
 }
 
 /// Runs (or resumes) every stage into `out` and returns their outputs.
@@ -986,12 +1026,7 @@ pub fn run(cfg: &ExperimentConfig, out: &Path, resume: bool, log: Log<'_>) -> Re
         write_json(&work.join("counts.json"), &counts)
     })?;
     let deploy_counts: Vec<VariantCount> = read_json(&deploy_dir.join("counts.json"))?;
-    let mut deploy =
-        FrameStore::load_cameras(&Dataset::open(deploy_dir.join("data"))?, cfg.policy.cameras)?;
-    if cfg.privileged_layout {
-        deploy.replay_layouts()?;
-        deploy.privileged = true;
-    }
+    let deploy = load_store(cfg, &deploy_dir.join("data"))?;
     let (base_vm, base_policy, tok) = PolicyFiles::load(&base_dir)?;
 
     // 3. Detectors.
@@ -1022,41 +1057,18 @@ pub fn run(cfg: &ExperimentConfig, out: &Path, resume: bool, log: Log<'_>) -> Re
                     c_fail: c.cfg.recap_c_fail,
                 },
             };
-            let mut vcfg = c.cfg.value.clone();
-            vcfg.net = distal_nn::value::ValueConfig {
-                layers: c.cfg.value.net.layers,
-                width: c.cfg.value.net.width,
-                heads: c.cfg.value.net.heads,
-                mlp: c.cfg.value.net.mlp,
-                head_hidden: c.cfg.value.net.head_hidden,
-                num_bins: c.cfg.value.net.num_bins,
-                ..distal_nn::value::ValueConfig::for_policy(base_policy.config())
-            };
-            vcfg.train.seed = c.cfg.seed;
+            let cfg = c.cfg;
             let cache = deploy_cache(c, &base_policy, &deploy)?;
-            let pb = train_bar(vcfg.train.steps, &format!("value {method}"));
-            let run = label_frames(&deploy, cache, &tok, &source, &vcfg, &mut on_step(&pb))?;
-            pb.finish_and_clear();
-            let file = LabelFile::from(run);
-            // The same per-frame arrays as a parquet table keyed by the
-            // deployment dataset's `index` (joinable by LeRobot scripts).
-            let mut cols = vec![
-                ("reward", TableColumn::F64(file.rewards.clone())),
-                ("return", TableColumn::F64(file.returns.clone())),
-                ("value", TableColumn::F64(file.values.clone())),
-                ("advantage", TableColumn::F64(file.advantages.clone())),
-                ("label", TableColumn::Bool(file.labels.clone())),
-            ];
-            if let RewardSource::Distance { distances, .. } = &source {
-                cols.insert(0, ("distance", TableColumn::F64(distances.clone())));
-            }
-            write_frame_table(
-                &work.join("labels.parquet"),
-                &deploy.layout.lengths(),
-                0,
-                &cols,
-            )?;
-            write_json(&work.join("labels.json"), &file)
+            label_stage(
+                cfg,
+                work,
+                &deploy,
+                cache,
+                &tok,
+                &base_policy,
+                &source,
+                method,
+            )
         })?;
         label_keys.push(key);
     }
@@ -1064,13 +1076,6 @@ pub fn run(cfg: &ExperimentConfig, out: &Path, resume: bool, log: Log<'_>) -> Re
     let recap: LabelFile = read_json(&ctx.run.dir("labels_recap").join("labels.json"))?;
 
     // 5. Fine-tunes of the action expert from the base policy.
-    let ft_train = PolicyTrainConfig {
-        train: distal_nn::train::TrainConfig {
-            seed: cfg.seed,
-            ..cfg.finetune.train.clone()
-        },
-        expert_only: true,
-    };
     let mut ft_keys = Vec::new();
     let mut finetunes = Vec::new();
     for method in ["sft", "recap", "distal"] {
@@ -1082,48 +1087,23 @@ pub fn run(cfg: &ExperimentConfig, out: &Path, resume: bool, log: Log<'_>) -> Re
         };
         let key = StageKey::new(&stage, &cfg.finetune, &upstream);
         let dir = ctx.stage(&stage, &key, |c, work| {
-            let ep = deploy.layout.episode_of_frames();
-            let (frames, cond) = match method {
-                "sft" => (
-                    (0..deploy.len())
-                        .filter(|&f| deploy.episodes[ep[f]].success)
-                        .collect::<Vec<_>>(),
-                    Conditioning::None,
-                ),
-                m => (
-                    (0..deploy.len()).collect(),
-                    Conditioning::Advantage {
-                        labels: if m == "recap" {
-                            recap.labels.clone()
-                        } else {
-                            distal.labels.clone()
-                        },
-                        dropout: c.cfg.finetune.label_dropout,
-                    },
-                ),
+            let labels = match method {
+                "sft" => None,
+                "recap" => Some(&recap.labels),
+                _ => Some(&distal.labels),
             };
-            let pcfg = base_policy.config().clone();
-            if frames.is_empty() {
-                // Nothing to imitate: success-filtered SFT is the base policy.
-                (c.log)("finetune_sft: no successful deployment episode; SFT = the base policy");
-                PolicyFiles::save(work, &base_vm, &pcfg, &tok)?;
-                return write_json(
-                    &work.join("train.json"),
-                    &TrainSummary::new(0, Vec::new(), 0.0),
-                );
-            }
+            let cfg = c.cfg;
+            let log = c.log;
             let cache = deploy_cache(c, &base_policy, &deploy)?;
-            train_and_save(
-                &deploy,
-                &frames,
-                &tok,
-                &pcfg,
-                &ft_train,
-                Some(&base_vm),
-                &cond,
-                Some(cache),
+            finetune_stage(
+                cfg,
+                log,
                 work,
-                &format!("finetune {method}"),
+                &deploy,
+                cache,
+                labels,
+                (&base_vm, &base_policy, &tok),
+                method,
             )
         })?;
         finetunes.push((method.to_string(), read_json(&dir.join("train.json"))?));
@@ -1132,6 +1112,7 @@ pub fn run(cfg: &ExperimentConfig, out: &Path, resume: bool, log: Log<'_>) -> Re
 
     // 6. Evaluation.
     let mut evals = Vec::new();
+    let mut eval_keys = Vec::new();
     for (i, name) in POLICIES.iter().enumerate() {
         let stage = format!("eval_{name}");
         let (src, upstream) = if i == 0 {
@@ -1140,31 +1121,30 @@ pub fn run(cfg: &ExperimentConfig, out: &Path, resume: bool, log: Log<'_>) -> Re
             (ctx.run.dir(&format!("finetune_{name}")), &ft_keys[i - 1])
         };
         let conditioned = matches!(*name, "recap" | "distal");
-        // The CFG sweep matters only to the conditioned policies.
-        let mut eval_cfg = cfg.eval.clone();
-        if !conditioned {
-            eval_cfg.guidance.clear();
-        }
-        let key = StageKey::new(
-            &stage,
-            &(
-                &eval_cfg,
-                &cfg.perturbations,
-                &cfg.perturbation_level,
-                &cfg.seed,
-            ),
-            &[upstream],
-        );
-        let dir = ctx.stage(&stage, &key, |c, work| {
-            write_json(
-                &work.join("eval.json"),
-                &evaluate(c.cfg, name, &src, conditioned)?,
-            )
-        })?;
-        evals.push(read_json(&dir.join("eval.json"))?);
+        let (eval, key) = eval_stage(&mut ctx, &stage, name, &src, conditioned, upstream)?;
+        evals.push(eval);
+        eval_keys.push(key);
     }
 
-    Ok(RunOutputs {
+    // 7. Studies beyond the paper (each off unless configured).
+    let main = studies::Main {
+        demos: &demos,
+        deploy: &deploy,
+        deploy_counts: &deploy_counts,
+        scores: &scores,
+        base: (&base_vm, &base_policy, &tok),
+        k_deploy: &k_deploy,
+        k_detect: &k_detect,
+        distal: &distal,
+        distal_dir: ctx.run.dir("finetune_distal"),
+        k_distal_ft: &ft_keys[2],
+        distal_eval: &evals[3],
+        k_distal_eval: &eval_keys[3],
+    };
+    let ablations = studies::run_ablations(&mut ctx, &main)?;
+    let rounds = studies::run_rounds(&mut ctx, &main)?;
+
+    let mut outputs = RunOutputs {
         cfg: cfg.clone(),
         root: out.to_path_buf(),
         timings: ctx.timings,
@@ -1178,7 +1158,173 @@ pub fn run(cfg: &ExperimentConfig, out: &Path, resume: bool, log: Log<'_>) -> Re
         recap,
         finetunes,
         evals,
-    })
+        ablations,
+        rounds,
+        sweep: Vec::new(),
+    };
+    outputs.sweep = studies::run_sweep(cfg, out, &outputs, resume, log)?;
+    Ok(outputs)
+}
+
+/// A benchmark dataset of this run as a frame store with the policy's
+/// cameras, with scene layouts replayed when the policy needs them.
+fn load_store(cfg: &ExperimentConfig, data: &Path) -> Result<FrameStore> {
+    let mut s = FrameStore::load_cameras(&Dataset::open(data)?, cfg.policy.cameras)?;
+    if cfg.privileged_layout {
+        s.replay_layouts()?;
+        s.privileged = true;
+    }
+    Ok(s)
+}
+
+/// A labels stage's body: rewards from `source` → returns → value net on
+/// the frozen tower's tokens → advantages → labels, written to `work` as
+/// `labels.json` and `labels.parquet` (keyed by the dataset's `index`).
+#[allow(clippy::too_many_arguments)]
+fn label_stage(
+    cfg: &ExperimentConfig,
+    work: &Path,
+    store: &FrameStore,
+    cache: &TokenCache,
+    tok: &WordTokenizer,
+    base_policy: &MiniPi05,
+    source: &RewardSource,
+    what: &str,
+) -> Result<()> {
+    let mut vcfg = cfg.value.clone();
+    vcfg.net = distal_nn::value::ValueConfig {
+        layers: cfg.value.net.layers,
+        width: cfg.value.net.width,
+        heads: cfg.value.net.heads,
+        mlp: cfg.value.net.mlp,
+        head_hidden: cfg.value.net.head_hidden,
+        num_bins: cfg.value.net.num_bins,
+        ..distal_nn::value::ValueConfig::for_policy(base_policy.config())
+    };
+    vcfg.train.seed = cfg.seed;
+    let pb = train_bar(vcfg.train.steps, &format!("value {what}"));
+    let run = label_frames(store, cache, tok, source, &vcfg, &mut on_step(&pb))?;
+    pb.finish_and_clear();
+    let file = LabelFile::from(run);
+    // The same per-frame arrays as a parquet table keyed by the deployment
+    // dataset's `index` (joinable by LeRobot scripts).
+    let mut cols = vec![
+        ("reward", TableColumn::F64(file.rewards.clone())),
+        ("return", TableColumn::F64(file.returns.clone())),
+        ("value", TableColumn::F64(file.values.clone())),
+        ("advantage", TableColumn::F64(file.advantages.clone())),
+        ("label", TableColumn::Bool(file.labels.clone())),
+    ];
+    if let RewardSource::Distance { distances, .. } = source {
+        cols.insert(0, ("distance", TableColumn::F64(distances.clone())));
+    }
+    write_frame_table(
+        &work.join("labels.parquet"),
+        &store.layout.lengths(),
+        0,
+        &cols,
+    )?;
+    write_json(&work.join("labels.json"), &file)
+}
+
+/// A fine-tune stage's body: the action expert from the base policy on
+/// `store`, success-filtered without conditioning (`labels` = None, SFT) or
+/// on every frame with its advantage label (RECAP, DistAL).
+#[allow(clippy::too_many_arguments)]
+fn finetune_stage(
+    cfg: &ExperimentConfig,
+    log: Log<'_>,
+    work: &Path,
+    store: &FrameStore,
+    cache: &TokenCache,
+    labels: Option<&Vec<bool>>,
+    (base_vm, base_policy, tok): (&VarMap, &MiniPi05, &WordTokenizer),
+    what: &str,
+) -> Result<()> {
+    let train = PolicyTrainConfig {
+        train: distal_nn::train::TrainConfig {
+            seed: cfg.seed,
+            ..cfg.finetune.train.clone()
+        },
+        expert_only: true,
+    };
+    let (frames, cond) = match labels {
+        None => {
+            let ep = store.layout.episode_of_frames();
+            (
+                (0..store.len())
+                    .filter(|&f| store.episodes[ep[f]].success)
+                    .collect::<Vec<_>>(),
+                Conditioning::None,
+            )
+        }
+        Some(l) => (
+            (0..store.len()).collect(),
+            Conditioning::Advantage {
+                labels: l.clone(),
+                dropout: cfg.finetune.label_dropout,
+            },
+        ),
+    };
+    let pcfg = base_policy.config().clone();
+    if frames.is_empty() {
+        // Nothing to imitate: success-filtered SFT is the base policy.
+        log(&format!(
+            "finetune {what}: no successful deployment episode; it is the base policy"
+        ));
+        PolicyFiles::save(work, base_vm, &pcfg, tok)?;
+        return write_json(
+            &work.join("train.json"),
+            &TrainSummary::new(0, Vec::new(), 0.0),
+        );
+    }
+    train_and_save(
+        store,
+        &frames,
+        tok,
+        &pcfg,
+        &train,
+        Some(base_vm),
+        &cond,
+        Some(cache),
+        work,
+        &format!("finetune {what}"),
+    )
+}
+
+/// An evaluation stage of the policy in `src` (a stage directory), keyed
+/// on the evaluation settings and `upstream`; returns its file and key.
+fn eval_stage(
+    ctx: &mut Ctx<'_>,
+    stage: &str,
+    name: &str,
+    src: &Path,
+    conditioned: bool,
+    upstream: &StageKey,
+) -> Result<(EvalFile, StageKey)> {
+    let cfg = ctx.cfg;
+    // The CFG sweep matters only to the conditioned policies.
+    let mut eval_cfg = cfg.eval.clone();
+    if !conditioned {
+        eval_cfg.guidance.clear();
+    }
+    let key = StageKey::new(
+        stage,
+        &(
+            &eval_cfg,
+            &cfg.perturbations,
+            &cfg.perturbation_level,
+            &cfg.seed,
+        ),
+        &[upstream],
+    );
+    let dir = ctx.stage(stage, &key, |c, work| {
+        write_json(
+            &work.join("eval.json"),
+            &evaluate(c.cfg, name, src, conditioned)?,
+        )
+    })?;
+    Ok((read_json(&dir.join("eval.json"))?, key))
 }
 
 fn deploy_cache<'c>(

@@ -96,7 +96,8 @@ pub struct PolicyResult {
     pub all: SuccessStat,
 }
 
-fn policy_result(eval: &EvalFile, cfg: &super::ExperimentConfig) -> PolicyResult {
+/// One policy's row of Table III from its evaluation.
+pub fn policy_result(eval: &EvalFile, cfg: &super::ExperimentConfig) -> PolicyResult {
     let seeds = cfg.eval.seeds;
     let per_task = cfg
         .tasks
@@ -180,6 +181,16 @@ pub struct Report {
     pub finetunes: BTreeMap<String, TrainSummary>,
     /// Table III.
     pub evaluation: BTreeMap<String, PolicyResult>,
+    /// Beyond the paper: the reward ablations (first row: DistAL).
+    #[serde(default)]
+    pub ablations: Vec<super::studies::ArmResult>,
+    /// Beyond the paper: rounds of advantage conditioning (first row:
+    /// round 1).
+    #[serde(default)]
+    pub rounds: Vec<super::studies::RoundResult>,
+    /// Beyond the paper: the demonstration-count sweep.
+    #[serde(default)]
+    pub sweep: Vec<super::studies::SweepPoint>,
 }
 
 fn git_commit() -> Option<String> {
@@ -192,13 +203,24 @@ fn git_commit() -> Option<String> {
         .then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
 }
 
-fn label_brief(f: &super::LabelFile, o: &RunOutputs) -> LabelBrief {
-    let mean = |s: &[f64]| s.iter().sum::<f64>() / s.len().max(1) as f64;
-    let ep = o.deploy.layout.episode_of_frames();
+/// The summary of labels `f` of the frames of `store`.
+pub fn label_brief(
+    f: &super::LabelFile,
+    store: &crate::pipeline::frames::FrameStore,
+) -> LabelBrief {
+    // 0 for no frames (a float sum of nothing is -0).
+    let mean = |s: &[f64]| {
+        if s.is_empty() {
+            0.0
+        } else {
+            s.iter().sum::<f64>() / s.len() as f64
+        }
+    };
+    let ep = store.layout.episode_of_frames();
     let mut r = [Vec::new(), Vec::new()];
     let mut p = [Vec::new(), Vec::new()];
     for (t, &e) in ep.iter().enumerate() {
-        let k = usize::from(!o.deploy.episodes[e].success);
+        let k = usize::from(!store.episodes[e].success);
         r[k].push(f.rewards[t]);
         p[k].push(if f.labels[t] { 1.0 } else { 0.0 });
     }
@@ -259,8 +281,8 @@ pub fn build(o: &RunOutputs) -> Report {
         })
         .collect();
     let mut labels = BTreeMap::new();
-    labels.insert("distal".into(), label_brief(&o.distal, o));
-    labels.insert("recap".into(), label_brief(&o.recap, o));
+    labels.insert("distal".into(), label_brief(&o.distal, &o.deploy));
+    labels.insert("recap".into(), label_brief(&o.recap, &o.deploy));
     Report {
         version: env!("CARGO_PKG_VERSION").into(),
         git_commit: git_commit(),
@@ -290,7 +312,118 @@ pub fn build(o: &RunOutputs) -> Report {
             .iter()
             .map(|e| (e.policy.clone(), policy_result(e, cfg)))
             .collect(),
+        ablations: o.ablations.clone(),
+        rounds: o.rounds.clone(),
+        sweep: o.sweep.clone(),
     }
+}
+
+fn opt_pct(s: Option<&SuccessStat>) -> String {
+    s.map_or("–".into(), pct)
+}
+
+/// The studies beyond the paper, as markdown sections (empty when none ran).
+pub fn studies_markdown(r: &Report) -> String {
+    let mut md = String::new();
+    if !r.ablations.is_empty() {
+        let _ = writeln!(
+            md,
+            "## Beyond the paper: reward ablations
+"
+        );
+        let _ = writeln!(
+            md,
+            "Each arm changes one thing in DistAL's reward; labels, value net, fine-tune and evaluation are as in the DistAL row (same deployment set, same seeds). Success on the test seeds, mean with a 95% CI, in %.
+"
+        );
+        let _ = writeln!(
+            md,
+            "| arm | change | positive in successes / failures | w | clean | perturbed |
+|---|---|---|---|---|---|"
+        );
+        for a in &r.ablations {
+            let _ = writeln!(
+                md,
+                "| {} | {} | {:.1}% / {:.1}% | {} | {} | {} |",
+                a.arm,
+                a.change,
+                100.0 * a.labels.positive_fraction[0],
+                100.0 * a.labels.positive_fraction[1],
+                a.guidance,
+                pct(&a.clean),
+                opt_pct(a.perturbed.as_ref())
+            );
+        }
+        md.push('\n');
+    }
+    if !r.rounds.is_empty() {
+        let _ = writeln!(
+            md,
+            "## Beyond the paper: rounds of advantage conditioning
+"
+        );
+        let _ = writeln!(
+            md,
+            "Round r ≥ 2 deploys round r − 1's DistAL policy (\"Advantage: positive\", its chosen w), scores the new frames against the demonstrations, relabels every deployment episode so far with one value net and fine-tunes the base policy's action expert on all of them.\n"
+        );
+        let _ = writeln!(
+            md,
+            "| round | deployment success | episodes labelled | positive in successes / failures | w | clean | perturbed |
+|---|---|---|---|---|---|---|"
+        );
+        for x in &r.rounds {
+            let _ = writeln!(
+                md,
+                "| {} | {:.0}% | {} | {:.1}% / {:.1}% | {} | {} | {} |",
+                x.round,
+                100.0 * x.deploy_success,
+                x.episodes,
+                100.0 * x.labels.positive_fraction[0],
+                100.0 * x.labels.positive_fraction[1],
+                x.guidance,
+                pct(&x.clean),
+                opt_pct(x.perturbed.as_ref())
+            );
+        }
+        md.push('\n');
+    }
+    if !r.sweep.is_empty() {
+        let _ = writeln!(
+            md,
+            "## Beyond the paper: base success sweep
+"
+        );
+        let _ = writeln!(
+            md,
+            "The whole protocol once per demonstration count (each run's own report is in its directory). Clean-task success on the test seeds, in %; the gain is DistAL's mean minus the base policy's.\n"
+        );
+        let _ = writeln!(
+            md,
+            "| demos per task | base in deployment | base | SFT | RECAP | DistAL | DistAL − base | run |
+|---|---|---|---|---|---|---|---|"
+        );
+        for p in &r.sweep {
+            let g = |k: &str| p.clean.get(k);
+            let gain = match (g("distal"), g("base")) {
+                (Some(d), Some(b)) => format!("{:+.0} pts", 100.0 * (d.mean - b.mean)),
+                _ => "–".into(),
+            };
+            let _ = writeln!(
+                md,
+                "| {} | {:.0}% | {} | {} | {} | {} | {} | `{}` |",
+                p.demos,
+                100.0 * p.base_deploy_clean,
+                opt_pct(g("base")),
+                opt_pct(g("sft")),
+                opt_pct(g("recap")),
+                opt_pct(g("distal")),
+                gain,
+                p.dir
+            );
+        }
+        md.push('\n');
+    }
+    md
 }
 
 fn pct(s: &SuccessStat) -> String {
@@ -528,6 +661,7 @@ pub fn write(o: &RunOutputs, r: &Report) -> Result<()> {
         }
     }
     let _ = writeln!(md, "\n![success](success.png)\n");
+    md.push_str(&studies_markdown(r));
     let _ = writeln!(
         md,
         "## Timings\n\n| stage | seconds | reused |\n|---|---|---|"

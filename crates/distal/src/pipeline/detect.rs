@@ -8,7 +8,7 @@ use distal_core::EpisodeLayout;
 use distal_core::auroc::{
     Aggregation, AurocConfig, AurocReport, BalanceConfig, FrameData, Level, auroc_report,
 };
-use distal_core::knn::{BuildOptions, KnnIndex, Reduce};
+use distal_core::knn::{BuildOptions, KnnIndex};
 use distal_core::mahalanobis::{Mahalanobis, MahalanobisConfig};
 use serde::{Deserialize, Serialize};
 
@@ -21,16 +21,45 @@ pub fn knn_scores(
     max_frames: Option<usize>,
     seed: u64,
 ) -> Result<Vec<f64>> {
+    let mut s = knn_scores_multi(train, query, d, &[k], max_frames, seed)?;
+    Ok(s.remove(0))
+}
+
+/// [`knn_scores`] for several neighbour counts from one search at the
+/// largest: the mean over the nearest `k` of each (the index returns
+/// neighbours nearest first, so each equals its own search's score).
+pub fn knn_scores_multi(
+    train: &[f32],
+    query: &[f32],
+    d: usize,
+    ks: &[usize],
+    max_frames: Option<usize>,
+    seed: u64,
+) -> Result<Vec<Vec<f64>>> {
     let opts = BuildOptions {
         max_frames,
         seed,
         ..BuildOptions::default()
     };
     let index = KnnIndex::build(train, train.len() / d, d, None, &opts)?;
-    let k = k.min(index.len());
-    Ok(index
-        .search(query, query.len() / d, k, None)?
-        .score(Reduce::Mean))
+    let kmax = ks
+        .iter()
+        .copied()
+        .max()
+        .unwrap_or(1)
+        .min(index.len())
+        .max(1);
+    let nb = index.search(query, query.len() / d, kmax, None)?;
+    let dist = nb.distances();
+    Ok(ks
+        .iter()
+        .map(|&k| {
+            let k = k.clamp(1, kmax);
+            dist.chunks_exact(kmax)
+                .map(|row| row[..k].iter().sum::<f64>() / k as f64)
+                .collect()
+        })
+        .collect())
 }
 
 /// Mahalanobis distances of `query` rows to their own class (task) mean,
@@ -137,4 +166,28 @@ pub fn auroc_table(
         }
     }
     cells
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn one_search_serves_every_k() {
+        let d = 3;
+        let train: Vec<f32> = (0..40 * d).map(|i| ((i * 37 % 101) as f32).sin()).collect();
+        let query: Vec<f32> = (0..7 * d).map(|i| ((i * 53 % 89) as f32).cos()).collect();
+        let ks = [1, 5, 10, 50];
+        let multi = knn_scores_multi(&train, &query, d, &ks, None, 0).unwrap();
+        for (&k, m) in ks.iter().zip(&multi) {
+            let one = knn_scores(&train, &query, d, k, None, 0).unwrap();
+            assert_eq!(&one, m, "k = {k}");
+        }
+        // k beyond the index size is capped at it (40 rows).
+        assert_eq!(
+            multi[3],
+            knn_scores(&train, &query, d, 40, None, 0).unwrap()
+        );
+        assert!(multi[0].iter().zip(&multi[2]).all(|(a, b)| a <= b));
+    }
 }

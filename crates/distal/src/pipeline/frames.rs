@@ -149,6 +149,49 @@ impl FrameStore {
         })
     }
 
+    /// The episodes of `parts`, one store after the other (e.g. the
+    /// deployment sets of several rounds). Every part must have the same
+    /// cameras, image size, state and action dimensions, and either all or
+    /// none carry scene layouts.
+    pub fn concat(parts: &[&FrameStore]) -> Result<Self> {
+        let Some(first) = parts.first() else {
+            bail!("no frame stores to concatenate");
+        };
+        let mut lengths = Vec::new();
+        let mut out = Self {
+            images: Vec::new(),
+            cameras: first.cameras,
+            size: first.size,
+            state: Vec::new(),
+            action: Vec::new(),
+            state_dim: first.state_dim,
+            action_dim: first.action_dim,
+            layout: first.layout.clone(),
+            episodes: Vec::new(),
+            layouts: first.layouts.as_ref().map(|_| Vec::new()),
+            privileged: first.privileged,
+        };
+        for (i, p) in parts.iter().enumerate() {
+            if (p.cameras, p.size, p.state_dim, p.action_dim)
+                != (first.cameras, first.size, first.state_dim, first.action_dim)
+                || p.layouts.is_some() != first.layouts.is_some()
+                || p.privileged != first.privileged
+            {
+                bail!("frame store {i} differs from the first in cameras, sizes or layouts");
+            }
+            out.images.extend_from_slice(&p.images);
+            out.state.extend_from_slice(&p.state);
+            out.action.extend_from_slice(&p.action);
+            if let (Some(dst), Some(src)) = (out.layouts.as_mut(), p.layouts.as_ref()) {
+                dst.extend_from_slice(src);
+            }
+            out.episodes.extend(p.episodes.iter().cloned());
+            lengths.extend(p.layout.lengths());
+        }
+        out.layout = EpisodeLayout::from_lengths(&lengths)?;
+        Ok(out)
+    }
+
     /// Replays every episode in the simulator (same variant and seed, the
     /// recorded actions) and records the ground-truth scene layout before
     /// each action. Errors if a replayed state differs from the recorded one
