@@ -780,20 +780,31 @@ fn eval_episodes(cfg: &ExperimentConfig, seed: usize) -> Result<Vec<(Variant, u6
     Ok(eps)
 }
 
+/// Runs the evaluation episodes of `seeds` (seed indices) in one batch of
+/// lockstep environments, with CFG weight `guidance` and prompt `label`.
 fn run_eval(
     cfg: &ExperimentConfig,
     policy: &MiniPi05,
     tok: &WordTokenizer,
-    seed: usize,
+    seeds: &[usize],
     guidance: f64,
     label: Option<AdvantageLabel>,
     pb: &indicatif::ProgressBar,
 ) -> Result<Vec<EvalEpisode>> {
-    let eps = eval_episodes(cfg, seed)?;
+    let mut eps = Vec::new();
+    let mut seed_of = std::collections::HashMap::new();
+    for &seed in seeds {
+        for e in eval_episodes(cfg, seed)? {
+            seed_of.insert(e.1, seed);
+            eps.push(e);
+        }
+    }
+    // Every episode draws its noise from its own (variant, episode seed)
+    // stream, so batching the seeds together changes nothing per episode.
     let rc = RolloutConfig {
         guidance,
         label,
-        seed: cfg.seed * 1000 + seed as u64,
+        seed: cfg.seed,
         privileged_layout: cfg.privileged_layout,
         ..cfg.eval.rollout.clone()
     };
@@ -807,14 +818,18 @@ fn run_eval(
     let s = run_episodes(policy, tok, &eps, env_cfg, &rc, false, |_| Ok(()), &|n| {
         pb.set_position(start + n as u64)
     })?;
-    Ok(s.into_iter()
+    let mut out: Vec<EvalEpisode> = s
+        .into_iter()
         .map(|s| EvalEpisode {
-            seed,
+            seed: seed_of[&s.seed],
             guidance,
             variant: s.variant,
             success: s.success,
         })
-        .collect())
+        .collect();
+    // Completion order depends on episode lengths; keep a stable order.
+    out.sort_by_key(|e| e.seed);
+    Ok(out)
 }
 
 /// Evaluates one policy: for a conditioned policy, sweeps the CFG weights
@@ -843,7 +858,7 @@ pub fn evaluate(
     if conditioned {
         let mut best = f64::NEG_INFINITY;
         for &w in &cfg.eval.guidance {
-            let e = run_eval(cfg, &policy, &tok, 0, w, label, &pb)?;
+            let e = run_eval(cfg, &policy, &tok, &[0], w, label, &pb)?;
             let rate = e.iter().filter(|e| e.success).count() as f64 / e.len().max(1) as f64;
             sweep.push((w, rate));
             if rate > best {
@@ -853,9 +868,8 @@ pub fn evaluate(
             episodes.extend(e);
         }
     }
-    for seed in 1..=cfg.eval.seeds {
-        episodes.extend(run_eval(cfg, &policy, &tok, seed, guidance, label, &pb)?);
-    }
+    let test: Vec<usize> = (1..=cfg.eval.seeds).collect();
+    episodes.extend(run_eval(cfg, &policy, &tok, &test, guidance, label, &pb)?);
     pb.finish_and_clear();
     Ok(EvalFile {
         policy: name.into(),
