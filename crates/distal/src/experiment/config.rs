@@ -52,6 +52,10 @@ pub struct DeployConfig {
     /// Rollouts of the base policy per variant (each clean task and each
     /// perturbation of it).
     pub episodes_per_variant: usize,
+    /// When positive, replaces `episodes_per_variant`: this many rollouts
+    /// per task, spread round-robin over the task's clean and perturbed
+    /// variants (the paper's "50 rollouts per task").
+    pub episodes_per_task: usize,
     /// How the base policy is run.
     pub rollout: RolloutConfig,
 }
@@ -60,6 +64,7 @@ impl Default for DeployConfig {
     fn default() -> Self {
         Self {
             episodes_per_variant: 50,
+            episodes_per_task: 0,
             rollout: RolloutConfig::default(),
         }
     }
@@ -148,6 +153,10 @@ pub struct EvalConfig {
     pub seeds: usize,
     /// Episodes per variant and seed.
     pub episodes_per_variant: usize,
+    /// When positive, replaces `episodes_per_variant`: this many episodes
+    /// per task and seed, spread round-robin over the task's variants (the
+    /// paper's "50 episodes per task").
+    pub episodes_per_task: usize,
     /// CFG weights swept on the held-out seed for RECAP and DistAL.
     pub guidance: Vec<f64>,
     /// Evaluate the perturbed variants too (not only the clean tasks).
@@ -162,6 +171,7 @@ impl Default for EvalConfig {
         Self {
             seeds: 3,
             episodes_per_variant: 50,
+            episodes_per_task: 0,
             guidance: vec![1.0, 1.5, 2.0, 2.5],
             perturbed: true,
             rollout: RolloutConfig::default(),
@@ -283,7 +293,8 @@ impl ExperimentConfig {
     }
 
     /// The paper's counts: every task, all seven perturbations at level 2,
-    /// 50 deployment rollouts per variant, 3 test seeds × 50 episodes.
+    /// 50 deployment rollouts per task and 3 test seeds × 50 episodes per
+    /// task, each spread over the task's clean and perturbed variants.
     pub fn paper() -> Self {
         // Scene and left-wrist cameras: the wrist view roughly halved the
         // open-loop error of BC on push_block (docs/EXPERIMENT.md).
@@ -328,6 +339,12 @@ impl ExperimentConfig {
         for t in [&mut c.bc.train, &mut c.value.train, &mut c.finetune.train] {
             t.shards = 2;
         }
+        c.deploy.episodes_per_task = 50;
+        c.eval.episodes_per_task = 50;
+        // Chunk variance samples 8 chunks on every 4th frame: at 16 chunks
+        // on every frame it alone would take longer than the whole run.
+        c.detect.variance.samples = 8;
+        c.detect.variance_stride = 4;
         c
     }
 
@@ -344,6 +361,8 @@ impl ExperimentConfig {
         c.bc.train.steps = 1500;
         c.bc.train.warmup_steps = 75;
         c.deploy.episodes_per_variant = 12;
+        c.deploy.episodes_per_task = 0;
+        c.eval.episodes_per_task = 0;
         c.detect.variance.samples = 8;
         c.detect.variance_stride = 8;
         c.detect.bootstrap = 200;
@@ -473,10 +492,17 @@ impl ExperimentConfig {
             ("demos.per_task", self.demos.per_task),
             (
                 "deploy.episodes_per_variant",
-                self.deploy.episodes_per_variant,
+                self.deploy
+                    .episodes_per_variant
+                    .max(self.deploy.episodes_per_task),
             ),
             ("eval.seeds", self.eval.seeds),
-            ("eval.episodes_per_variant", self.eval.episodes_per_variant),
+            (
+                "eval.episodes_per_variant",
+                self.eval
+                    .episodes_per_variant
+                    .max(self.eval.episodes_per_task),
+            ),
             ("detect.k", self.detect.k),
             ("detect.variance_stride", self.detect.variance_stride),
             ("image_size", self.image_size as usize),
@@ -494,10 +520,16 @@ impl ExperimentConfig {
                 1000,
             ),
             (
+                "deploy.episodes_per_task",
+                self.deploy.episodes_per_task,
+                1000,
+            ),
+            (
                 "eval.episodes_per_variant",
                 self.eval.episodes_per_variant,
                 1000,
             ),
+            ("eval.episodes_per_task", self.eval.episodes_per_task, 1000),
             ("eval.seeds", self.eval.seeds, 9),
             ("demos.per_task", self.demos.per_task, 20_000),
             (

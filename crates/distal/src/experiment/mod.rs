@@ -317,6 +317,33 @@ pub fn variants(cfg: &ExperimentConfig, perturbed: bool) -> Result<Vec<Variant>>
     Ok(out)
 }
 
+/// Which episodes to run: `(variant index, episode index within the
+/// variant)`, `per_variant` of every variant, or, when `per_task` > 0,
+/// `per_task` per task dealt round-robin over the task's variants (clean
+/// first, in `vars` order).
+pub fn episode_plan(vars: &[Variant], per_variant: usize, per_task: usize) -> Vec<(usize, usize)> {
+    if per_task == 0 {
+        return (0..vars.len())
+            .flat_map(|vi| (0..per_variant).map(move |i| (vi, i)))
+            .collect();
+    }
+    let mut out = Vec::new();
+    let mut seen: Vec<TaskKind> = Vec::new();
+    for v in vars {
+        if seen.contains(&v.task) {
+            continue;
+        }
+        seen.push(v.task);
+        let of: Vec<usize> = (0..vars.len())
+            .filter(|&i| vars[i].task == v.task)
+            .collect();
+        for j in 0..per_task {
+            out.push((of[j % of.len()], j / of.len()));
+        }
+    }
+    out
+}
+
 /// Per-variant success counts.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct VariantCount {
@@ -372,15 +399,19 @@ pub fn record_rollouts(
 ) -> Result<Vec<VariantCount>> {
     let (_, policy, tok) = PolicyFiles::load(policy_dir)?;
     let vars = variants(cfg, true)?;
-    let mut eps = Vec::new();
-    for (vi, v) in vars.iter().enumerate() {
-        for i in 0..cfg.deploy.episodes_per_variant {
-            eps.push((
-                *v,
-                cfg.seed * 10_000_000 + block + vi as u64 * 1000 + i as u64,
-            ));
-        }
-    }
+    let eps: Vec<(Variant, u64)> = episode_plan(
+        &vars,
+        cfg.deploy.episodes_per_variant,
+        cfg.deploy.episodes_per_task,
+    )
+    .into_iter()
+    .map(|(vi, i)| {
+        (
+            vars[vi],
+            cfg.seed * 10_000_000 + block + vi as u64 * 1000 + i as u64,
+        )
+    })
+    .collect();
     let env_cfg = env_config(cfg);
     let mut w = benchmark_writer(out, &env_cfg)?;
     let pb = progress::bar(eps.len() as u64, "deploy");
@@ -764,20 +795,24 @@ pub struct EvalFile {
 }
 
 fn eval_episodes(cfg: &ExperimentConfig, seed: usize) -> Result<Vec<(Variant, u64)>> {
-    let mut eps = Vec::new();
-    for (vi, v) in variants(cfg, cfg.eval.perturbed)?.iter().enumerate() {
-        for i in 0..cfg.eval.episodes_per_variant {
-            eps.push((
-                *v,
-                cfg.seed * 10_000_000
-                    + EVAL_SEEDS
-                    + seed as u64 * 100_000
-                    + vi as u64 * 1000
-                    + i as u64,
-            ));
-        }
-    }
-    Ok(eps)
+    let vars = variants(cfg, cfg.eval.perturbed)?;
+    Ok(episode_plan(
+        &vars,
+        cfg.eval.episodes_per_variant,
+        cfg.eval.episodes_per_task,
+    )
+    .into_iter()
+    .map(|(vi, i)| {
+        (
+            vars[vi],
+            cfg.seed * 10_000_000
+                + EVAL_SEEDS
+                + seed as u64 * 100_000
+                + vi as u64 * 1000
+                + i as u64,
+        )
+    })
+    .collect())
 }
 
 /// Runs the evaluation episodes of `seeds` (seed indices) in one batch of
@@ -1358,4 +1393,42 @@ fn deploy_cache<'c>(
 /// Per-task tasks of the configuration (for tables), in order.
 pub fn task_list(cfg: &ExperimentConfig) -> Vec<TaskKind> {
     cfg.task_kinds().unwrap_or_default()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn episode_plans_per_variant_and_per_task() {
+        let cfg = ExperimentConfig::quick();
+        let vars = variants(&cfg, true).unwrap();
+        assert_eq!(vars.len(), 8);
+        let pv = episode_plan(&vars, 3, 0);
+        assert_eq!(pv.len(), 24);
+        assert_eq!(&pv[..4], &[(0, 0), (0, 1), (0, 2), (1, 0)]);
+        // 10 per task over 4 variants each: 3, 3, 2, 2, in variant order.
+        let pt = episode_plan(&vars, 3, 10);
+        assert_eq!(pt.len(), 20);
+        for task in 0..2 {
+            let counts: Vec<usize> = (0..4)
+                .map(|k| pt.iter().filter(|(vi, _)| *vi == task * 4 + k).count())
+                .collect();
+            assert_eq!(counts, [3, 3, 2, 2]);
+        }
+        // Every (variant, index) pair is distinct: distinct episode seeds.
+        let mut sorted = pt.clone();
+        sorted.sort_unstable();
+        sorted.dedup();
+        assert_eq!(sorted.len(), pt.len());
+        // The paper preset: 50 rollouts per task of 6 tasks.
+        let paper = ExperimentConfig::paper();
+        let pvars = variants(&paper, true).unwrap();
+        let plan = episode_plan(
+            &pvars,
+            paper.deploy.episodes_per_variant,
+            paper.deploy.episodes_per_task,
+        );
+        assert_eq!(plan.len(), 6 * 50);
+    }
 }

@@ -560,17 +560,33 @@ pub fn write(o: &RunOutputs, r: &Report) -> Result<()> {
         "* base policy: behaviour cloning, {} steps × batch {} in {:.0} s ({:.1} steps/s), loss {:.3} → {:.3}",
         b.steps, cfg.bc.train.batch_size, b.seconds, b.steps_per_second, b.loss_start, b.loss_end
     );
+    let count = |per_variant: usize, per_task: usize, what: &str| {
+        if per_task > 0 {
+            format!("{per_task} {what} per task, spread over its variants")
+        } else {
+            format!("{per_variant} {what} per variant")
+        }
+    };
     let _ = writeln!(
         md,
-        "* deployment: {} rollouts of the base policy per variant ({} variants)",
-        cfg.deploy.episodes_per_variant,
-        r.deployment.len()
+        "* deployment: {} of the base policy ({} variants, {} episodes)",
+        count(
+            cfg.deploy.episodes_per_variant,
+            cfg.deploy.episodes_per_task,
+            "rollouts"
+        ),
+        r.deployment.len(),
+        r.deployment.iter().map(|c| c.episodes).sum::<usize>()
     );
     let _ = writeln!(
         md,
-        "* evaluation: {} test seeds × {} episodes per variant{}; the CFG weight of RECAP and DistAL is chosen from {:?} on a held-out seed",
+        "* evaluation: {} test seeds × {}{}; the CFG weight of RECAP and DistAL is chosen from {:?} on a held-out seed",
         cfg.eval.seeds,
-        cfg.eval.episodes_per_variant,
+        count(
+            cfg.eval.episodes_per_variant,
+            cfg.eval.episodes_per_task,
+            "episodes"
+        ),
         if cfg.eval.perturbed {
             " (clean and perturbed)"
         } else {
