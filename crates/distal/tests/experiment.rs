@@ -49,12 +49,15 @@ fn tiny_preset_runs_end_to_end_and_resumes_without_work() {
         "labels",
         "finetunes",
         "evaluation",
+        "claims",
     ] {
         assert!(json.get(key).is_some(), "report.json lacks `{key}`");
     }
     finite(&json, "report");
     // Every detector × column × level has a cell; every policy an evaluation.
     assert_eq!(r.failure_prediction.len(), 5 * 3 * 3);
+    assert_eq!(r.claims.len(), 8);
+    assert!(r.claims[4..].iter().all(|c| c.holds.is_some()));
     for p in experiment::POLICIES {
         let e = &r.evaluation[p];
         for t in &cfg.tasks {

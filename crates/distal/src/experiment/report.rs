@@ -181,6 +181,9 @@ pub struct Report {
     pub finetunes: BTreeMap<String, TrainSummary>,
     /// Table III.
     pub evaluation: BTreeMap<String, PolicyResult>,
+    /// The paper's claims beside what this run measured.
+    #[serde(default)]
+    pub claims: Vec<Claim>,
     /// Beyond the paper: the reward ablations (first row: DistAL).
     #[serde(default)]
     pub ablations: Vec<super::studies::ArmResult>,
@@ -283,7 +286,7 @@ pub fn build(o: &RunOutputs) -> Report {
     let mut labels = BTreeMap::new();
     labels.insert("distal".into(), label_brief(&o.distal, &o.deploy));
     labels.insert("recap".into(), label_brief(&o.recap, &o.deploy));
-    Report {
+    let mut report = Report {
         version: env!("CARGO_PKG_VERSION").into(),
         git_commit: git_commit(),
         config: cfg.clone(),
@@ -315,7 +318,187 @@ pub fn build(o: &RunOutputs) -> Report {
         ablations: o.ablations.clone(),
         rounds: o.rounds.clone(),
         sweep: o.sweep.clone(),
+        claims: Vec::new(),
+    };
+    report.claims = claims(&report);
+    report
+}
+
+/// One of the paper's claims and this run's verdict on it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Claim {
+    /// What the paper claims.
+    pub claim: String,
+    /// The paper's own numbers.
+    pub paper: String,
+    /// What this run measured.
+    pub measured: String,
+    /// Whether the measured ordering agrees (None: not measurable here).
+    pub holds: Option<bool>,
+    /// For success-rate comparisons: whether the two 95% CIs overlap (the
+    /// difference is then within seed-to-seed noise).
+    pub ci_overlap: Option<bool>,
+    /// The verdict in words.
+    pub verdict: String,
+}
+
+fn verdict(holds: Option<bool>, ci_overlap: Option<bool>, tie: bool) -> String {
+    match (holds, ci_overlap) {
+        (None, _) => "not measurable here",
+        _ if tie => "no difference",
+        (Some(true), Some(true)) => "same direction, within the 95% CIs",
+        (Some(false), Some(true)) => "opposite direction, within the 95% CIs",
+        (Some(true), _) => "holds",
+        (Some(false), _) => "does not hold",
     }
+    .to_string()
+}
+
+fn rank_claim(
+    r: &Report,
+    level: &str,
+    claim: &str,
+    paper: &str,
+    winner: &str,
+    against: &[&str],
+) -> Claim {
+    let m = |d: &str| {
+        r.failure_prediction_mean
+            .get(d)
+            .and_then(|x| x.get(level))
+            .copied()
+            .flatten()
+    };
+    let shown: Vec<String> = std::iter::once(winner)
+        .chain(against.iter().copied())
+        .map(|d| match m(d) {
+            Some(v) => format!("{d} {v:.2}"),
+            None => format!("{d} n/a"),
+        })
+        .collect();
+    let holds = m(winner).and_then(|w| {
+        let others: Vec<f64> = against.iter().filter_map(|d| m(d)).collect();
+        (others.len() == against.len()).then(|| others.iter().all(|&o| w > o))
+    });
+    Claim {
+        claim: claim.into(),
+        paper: paper.into(),
+        measured: format!("mean AUROC ({level}): {}", shown.join(", ")),
+        holds,
+        ci_overlap: None,
+        verdict: verdict(holds, None, false),
+    }
+}
+
+fn success_claim(r: &Report, claim: &str, paper: &str, better: &str, worse: &str) -> Claim {
+    match (r.evaluation.get(better), r.evaluation.get(worse)) {
+        (Some(b), Some(w)) => {
+            let holds = Some(b.all.mean > w.all.mean);
+            let overlap = Some(b.all.ci95[0] <= w.all.ci95[1] && w.all.ci95[0] <= b.all.ci95[1]);
+            Claim {
+                claim: claim.into(),
+                paper: paper.into(),
+                measured: format!(
+                    "success over everything evaluated: {better} {}, {worse} {} ({:+.1} pts)",
+                    pct(&b.all),
+                    pct(&w.all),
+                    100.0 * (b.all.mean - w.all.mean)
+                ),
+                holds,
+                ci_overlap: overlap,
+                verdict: verdict(holds, overlap, b.all.mean == w.all.mean),
+            }
+        }
+        _ => Claim {
+            claim: claim.into(),
+            paper: paper.into(),
+            measured: "not evaluated".into(),
+            holds: None,
+            ci_overlap: None,
+            verdict: verdict(None, None, false),
+        },
+    }
+}
+
+/// The paper's claims (§V-A, §V-B) checked against this run's numbers.
+pub fn claims(r: &Report) -> Vec<Claim> {
+    let others = ["knn_post_lm", "mahalanobis", "vae", "variance"];
+    vec![
+        rank_claim(
+            r,
+            "trajectory_mean",
+            "kNN on the pre-LM (encoder) features is the best failure predictor per trajectory",
+            "0.82, ahead of the VAE (0.79), Mahalanobis (0.71) and post-LM kNN (0.57)",
+            "knn_pre_lm",
+            &others,
+        ),
+        rank_claim(
+            r,
+            "timestep",
+            "kNN on the pre-LM features is the best failure predictor per timestep",
+            "0.67, ahead of the VAE (0.65)",
+            "knn_pre_lm",
+            &others,
+        ),
+        rank_claim(
+            r,
+            "trajectory_mean",
+            "post-LM features are far less reliable for kNN than pre-LM features",
+            "0.57 vs 0.82",
+            "knn_pre_lm",
+            &["knn_post_lm"],
+        ),
+        rank_claim(
+            r,
+            "trajectory_mean",
+            "kNN uses the encoder space better than a Mahalanobis fit",
+            "0.82 vs 0.71",
+            "knn_pre_lm",
+            &["mahalanobis"],
+        ),
+        success_claim(
+            r,
+            "DistAL improves on the base policy",
+            "78.4% vs 75.1% overall (+3.3)",
+            "distal",
+            "base",
+        ),
+        success_claim(
+            r,
+            "DistAL's dense reward beats RECAP's binary reward",
+            "+1.2 points on both aggregates",
+            "distal",
+            "recap",
+        ),
+        success_claim(
+            r,
+            "DistAL beats success-filtered SFT",
+            "DistAL is the strongest method on every aggregate",
+            "distal",
+            "sft",
+        ),
+        success_claim(
+            r,
+            "advantage conditioning itself (RECAP's binary reward) improves on the base policy",
+            "most of DistAL's gain is shared by the binary-reward baseline",
+            "recap",
+            "base",
+        ),
+    ]
+}
+
+/// The claims as a markdown table.
+pub fn claims_markdown(r: &Report) -> String {
+    let mut md =
+        String::from("| the paper claims | paper | this run | verdict |\n|---|---|---|---|\n");
+    for c in &r.claims {
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} | {} |",
+            c.claim, c.paper, c.measured, c.verdict
+        );
+    }
+    md
 }
 
 fn opt_pct(s: Option<&SuccessStat>) -> String {
@@ -677,6 +860,13 @@ pub fn write(o: &RunOutputs, r: &Report) -> Result<()> {
         }
     }
     let _ = writeln!(md, "\n![success](success.png)\n");
+    let _ = writeln!(md, "## The paper's claims and this run\n");
+    let _ = writeln!(
+        md,
+        "Each claim beside what this run measured, whichever way it goes. The benchmark and its hyperparameters were not tuned to favour any method. Success comparisons whose 95% CIs overlap are within seed-to-seed noise.\n"
+    );
+    md.push_str(&claims_markdown(r));
+    md.push('\n');
     md.push_str(&studies_markdown(r));
     let _ = writeln!(
         md,
@@ -888,6 +1078,12 @@ pub fn terminal_summary(r: &Report) -> String {
             );
         }
     }
+    let held = r.claims.iter().filter(|c| c.holds == Some(true)).count();
+    let measurable = r.claims.iter().filter(|c| c.holds.is_some()).count();
+    let _ = writeln!(
+        s,
+        "the paper's claims: {held} of {measurable} measurable ones hold in this run (report.md lists each)"
+    );
     s
 }
 
