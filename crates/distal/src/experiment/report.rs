@@ -505,45 +505,46 @@ fn opt_pct(s: Option<&SuccessStat>) -> String {
     s.map_or("–".into(), pct)
 }
 
+/// The label and success cells of a study row: positive fractions in
+/// successes / failures, w, clean and perturbed success.
+fn arm_cells(
+    labels: &LabelBrief,
+    guidance: f64,
+    clean: &SuccessStat,
+    perturbed: Option<&SuccessStat>,
+) -> String {
+    format!(
+        "{:.1}% / {:.1}% | {guidance} | {} | {}",
+        100.0 * labels.positive_fraction[0],
+        100.0 * labels.positive_fraction[1],
+        pct(clean),
+        opt_pct(perturbed)
+    )
+}
+
 /// The studies beyond the paper, as markdown sections (empty when none ran).
 pub fn studies_markdown(r: &Report) -> String {
     let mut md = String::new();
     if !r.ablations.is_empty() {
+        let _ = writeln!(md, "## Beyond the paper: reward ablations\n");
         let _ = writeln!(
             md,
-            "## Beyond the paper: reward ablations
-"
+            "Each arm changes one thing in DistAL's reward; labels, value net, fine-tune and evaluation are as in the DistAL row (same deployment set, same seeds). Success on the test seeds, mean with a 95% CI, in %.\n"
         );
         let _ = writeln!(
             md,
-            "Each arm changes one thing in DistAL's reward; labels, value net, fine-tune and evaluation are as in the DistAL row (same deployment set, same seeds). Success on the test seeds, mean with a 95% CI, in %.
-"
-        );
-        let _ = writeln!(
-            md,
-            "| arm | change | positive in successes / failures | w | clean | perturbed |
-|---|---|---|---|---|---|"
+            "| arm | change | positive in successes / failures | w | clean | perturbed |\n|---|---|---|---|---|---|"
         );
         for a in &r.ablations {
-            let _ = writeln!(
-                md,
-                "| {} | {} | {:.1}% / {:.1}% | {} | {} | {} |",
-                a.arm,
-                a.change,
-                100.0 * a.labels.positive_fraction[0],
-                100.0 * a.labels.positive_fraction[1],
-                a.guidance,
-                pct(&a.clean),
-                opt_pct(a.perturbed.as_ref())
-            );
+            let cells = arm_cells(&a.labels, a.guidance, &a.clean, a.perturbed.as_ref());
+            let _ = writeln!(md, "| {} | {} | {cells} |", a.arm, a.change);
         }
         md.push('\n');
     }
     if !r.rounds.is_empty() {
         let _ = writeln!(
             md,
-            "## Beyond the paper: rounds of advantage conditioning
-"
+            "## Beyond the paper: rounds of advantage conditioning\n"
         );
         let _ = writeln!(
             md,
@@ -551,39 +552,29 @@ pub fn studies_markdown(r: &Report) -> String {
         );
         let _ = writeln!(
             md,
-            "| round | deployment success | episodes labelled | positive in successes / failures | w | clean | perturbed |
-|---|---|---|---|---|---|---|"
+            "| round | deployment success | episodes labelled | positive in successes / failures | w | clean | perturbed |\n|---|---|---|---|---|---|---|"
         );
         for x in &r.rounds {
+            let cells = arm_cells(&x.labels, x.guidance, &x.clean, x.perturbed.as_ref());
             let _ = writeln!(
                 md,
-                "| {} | {:.0}% | {} | {:.1}% / {:.1}% | {} | {} | {} |",
+                "| {} | {:.0}% | {} | {cells} |",
                 x.round,
                 100.0 * x.deploy_success,
-                x.episodes,
-                100.0 * x.labels.positive_fraction[0],
-                100.0 * x.labels.positive_fraction[1],
-                x.guidance,
-                pct(&x.clean),
-                opt_pct(x.perturbed.as_ref())
+                x.episodes
             );
         }
         md.push('\n');
     }
     if !r.sweep.is_empty() {
-        let _ = writeln!(
-            md,
-            "## Beyond the paper: base success sweep
-"
-        );
+        let _ = writeln!(md, "## Beyond the paper: base success sweep\n");
         let _ = writeln!(
             md,
             "The whole protocol once per demonstration count (each run's own report is in its directory). Clean-task success on the test seeds, in %; the gain is DistAL's mean minus the base policy's.\n"
         );
         let _ = writeln!(
             md,
-            "| demos per task | base in deployment | base | SFT | RECAP | DistAL | DistAL − base | run |
-|---|---|---|---|---|---|---|---|"
+            "| demos per task | base in deployment | base | SFT | RECAP | DistAL | DistAL − base | run |\n|---|---|---|---|---|---|---|---|"
         );
         for p in &r.sweep {
             let g = |k: &str| p.clean.get(k);
