@@ -1,0 +1,253 @@
+//! What the server serves: a [`ServePolicy`] takes a batch of mapped
+//! observations and returns one action chunk per observation. Any
+//! [`FlowPolicy`] is one through [`FlowServePolicy`]; [`ConstantPolicy`]
+//! serves zeros (wiring checks and protocol benchmarks).
+
+use std::time::Duration;
+
+use candle_core::{Device, Tensor};
+use distal_nn::policy::ObsBatch;
+use distal_nn::tokenizer::{WordTokenizer, prompt};
+use distal_nn::traits::FlowPolicy;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::mapping::{InputSpec, PolicyInput};
+
+/// One action chunk `(horizon, dim)`, row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Chunk {
+    /// Actions per chunk.
+    pub horizon: usize,
+    /// Action dimension.
+    pub dim: usize,
+    /// `horizon × dim` values.
+    pub values: Vec<f32>,
+}
+
+/// A policy behind the server. It is owned by the inference thread, so it
+/// needs to be `Send` but not `Sync`.
+pub trait ServePolicy: Send + 'static {
+    /// What each observation must carry (None: nothing is read).
+    fn input_spec(&self) -> Option<InputSpec>;
+    /// `(horizon, dim)` of the chunks.
+    fn action_shape(&self) -> (usize, usize);
+    /// One chunk per input, in order.
+    fn infer(&mut self, batch: &[PolicyInput]) -> Result<Vec<Chunk>, String>;
+}
+
+/// Zeros of shape `(H, D)`, optionally costing a fixed time per call plus a
+/// time per item (a stand-in for a GPU policy in throughput benchmarks).
+#[derive(Debug, Clone)]
+pub struct ConstantPolicy {
+    horizon: usize,
+    dim: usize,
+    /// Time of a call at batch 1.
+    pub cost: Duration,
+    /// Extra time per item beyond the first.
+    pub cost_per_item: Duration,
+}
+
+impl ConstantPolicy {
+    /// Zeros `(horizon, dim)` at no cost.
+    pub fn new(horizon: usize, dim: usize) -> Self {
+        Self {
+            horizon,
+            dim,
+            cost: Duration::ZERO,
+            cost_per_item: Duration::ZERO,
+        }
+    }
+
+    /// Parses `constant:H,D`.
+    pub fn parse(spec: &str) -> Result<Self, String> {
+        let rest = spec
+            .strip_prefix("constant:")
+            .ok_or_else(|| format!("{spec:?}: expected constant:H,D"))?;
+        let (h, d) = rest
+            .split_once(',')
+            .ok_or_else(|| format!("{spec:?}: expected constant:H,D"))?;
+        let parse = |s: &str| {
+            s.trim()
+                .parse::<usize>()
+                .ok()
+                .filter(|&n| n > 0 && n <= 65_536)
+                .ok_or_else(|| format!("{spec:?}: H and D must be integers in 1..=65536"))
+        };
+        Ok(Self::new(parse(h)?, parse(d)?))
+    }
+}
+
+impl ServePolicy for ConstantPolicy {
+    fn input_spec(&self) -> Option<InputSpec> {
+        None
+    }
+
+    fn action_shape(&self) -> (usize, usize) {
+        (self.horizon, self.dim)
+    }
+
+    fn infer(&mut self, batch: &[PolicyInput]) -> Result<Vec<Chunk>, String> {
+        let n = batch.len() as u32;
+        let cost = self.cost + self.cost_per_item * n.saturating_sub(1);
+        if !cost.is_zero() {
+            std::thread::sleep(cost);
+        }
+        Ok(batch
+            .iter()
+            .map(|_| Chunk {
+                horizon: self.horizon,
+                dim: self.dim,
+                values: vec![0.0; self.horizon * self.dim],
+            })
+            .collect())
+    }
+}
+
+/// A [`FlowPolicy`] with the benchmark's word tokenizer: builds the
+/// [`ObsBatch`], draws the noise, and samples with the request's CFG weight
+/// and advantage label (requests of a batch with different conditioning
+/// are sampled in separate calls).
+pub struct FlowServePolicy<P> {
+    policy: P,
+    tok: WordTokenizer,
+    spec: InputSpec,
+    steps: usize,
+    rng: ChaCha8Rng,
+}
+
+impl<P: FlowPolicy + Send + 'static> FlowServePolicy<P> {
+    /// Serves `policy`, whose inputs are `spec`, with `steps` Euler steps
+    /// and noise seeded by `seed`.
+    pub fn new(policy: P, tok: WordTokenizer, spec: InputSpec, steps: usize, seed: u64) -> Self {
+        Self {
+            policy,
+            tok,
+            spec,
+            steps: steps.max(1),
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        }
+    }
+
+    fn obs_batch(&self, items: &[&PolicyInput], labelled: bool) -> candle_core::Result<ObsBatch> {
+        let dev = Device::Cpu;
+        let (b, s, c) = (items.len(), self.spec.image_size, self.spec.cameras);
+        let mut images = Vec::with_capacity(b * c * 3 * s * s);
+        let mut state = Vec::with_capacity(b * self.spec.state_dim);
+        let (mut ids, mut mask) = (Vec::new(), Vec::new());
+        for it in items {
+            images.extend_from_slice(&it.images);
+            state.extend_from_slice(&it.state);
+            let text = if labelled {
+                prompt(&it.prompt, it.cond.label)
+            } else {
+                it.prompt.clone()
+            };
+            let (i, m) = self.tok.encode(&text);
+            ids.extend(i);
+            mask.extend(m);
+        }
+        let l = self.tok.max_len;
+        Ok(ObsBatch {
+            images: Some(Tensor::from_vec(images, (b, c, 3, s, s), &dev)?),
+            image_tokens: None,
+            state: Tensor::from_vec(state, (b, self.spec.state_dim), &dev)?,
+            tokens: Tensor::from_vec(ids, (b, l), &dev)?,
+            token_mask: Tensor::from_vec(mask, (b, l), &dev)?,
+        })
+    }
+
+    fn sample_group(&mut self, items: &[&PolicyInput]) -> candle_core::Result<Vec<Vec<f32>>> {
+        let (h, a) = (self.policy.action_horizon(), self.policy.action_dim());
+        let c = items[0].cond;
+        let cond = self.obs_batch(items, true)?;
+        let uncond = if c.label.is_some() && c.cfg_weight != 1.0 {
+            Some(self.obs_batch(items, false)?)
+        } else {
+            None
+        };
+        let noise = distal_nn::policy::sample_noise(&mut self.rng, items.len(), h, a, &Device::Cpu)?;
+        let out = self
+            .policy
+            .sample_actions(&cond, uncond.as_ref(), c.cfg_weight, &noise, self.steps)?;
+        out.to_vec3::<f32>()
+            .map(|v| v.into_iter().map(|r| r.concat()).collect())
+    }
+}
+
+impl<P: FlowPolicy + Send + 'static> ServePolicy for FlowServePolicy<P> {
+    fn input_spec(&self) -> Option<InputSpec> {
+        Some(self.spec)
+    }
+
+    fn action_shape(&self) -> (usize, usize) {
+        (self.policy.action_horizon(), self.policy.action_dim())
+    }
+
+    fn infer(&mut self, batch: &[PolicyInput]) -> Result<Vec<Chunk>, String> {
+        let (h, a) = self.action_shape();
+        let mut out: Vec<Option<Chunk>> = vec![None; batch.len()];
+        // Group by conditioning, keeping arrival order within a group.
+        let mut groups: Vec<(crate::mapping::Conditioning, Vec<usize>)> = Vec::new();
+        for (i, it) in batch.iter().enumerate() {
+            if it.images.len() != self.spec.cameras * 3 * self.spec.image_size.pow(2)
+                || it.state.len() != self.spec.state_dim
+            {
+                return Err("input does not match the policy's spec".into());
+            }
+            match groups.iter_mut().find(|(c, _)| *c == it.cond) {
+                Some((_, v)) => v.push(i),
+                None => groups.push((it.cond, vec![i])),
+            }
+        }
+        for (_, idx) in groups {
+            let items: Vec<&PolicyInput> = idx.iter().map(|&i| &batch[i]).collect();
+            let chunks = self
+                .sample_group(&items)
+                .map_err(|e| format!("policy: {e}"))?;
+            for (&i, values) in idx.iter().zip(chunks) {
+                out[i] = Some(Chunk {
+                    horizon: h,
+                    dim: a,
+                    values,
+                });
+            }
+        }
+        out.into_iter()
+            .map(|c| c.ok_or_else(|| "policy returned too few chunks".to_string()))
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn constant_spec_parses() {
+        let p = ConstantPolicy::parse("constant:10,7").unwrap();
+        assert_eq!(p.action_shape(), (10, 7));
+        for bad in ["constant:10", "constant:0,7", "constant:a,7", "zeros:1,1"] {
+            assert!(ConstantPolicy::parse(bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn constant_cost_grows_less_than_linearly() {
+        let mut p = ConstantPolicy::new(2, 3);
+        p.cost = Duration::from_millis(5);
+        p.cost_per_item = Duration::from_millis(1);
+        let one = PolicyInput {
+            images: vec![],
+            state: vec![],
+            prompt: String::new(),
+            cond: Default::default(),
+        };
+        let t = std::time::Instant::now();
+        let out = p.infer(&vec![one; 4]).unwrap();
+        let el = t.elapsed();
+        assert_eq!(out.len(), 4);
+        assert!(out.iter().all(|c| c.values == vec![0.0; 6]));
+        assert!(el >= Duration::from_millis(8), "{el:?}");
+    }
+}
