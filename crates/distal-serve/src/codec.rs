@@ -511,8 +511,9 @@ pub fn decode(bytes: &[u8], limits: &Limits) -> Result<Value, CodecError> {
 fn key_str<'a>(k: &'a ValueRef<'a>) -> Result<&'a str, CodecError> {
     match k {
         ValueRef::String(s) => s.as_str().ok_or(CodecError::Utf8),
-        ValueRef::Binary(b) => std::str::from_utf8(b)
-            .map_err(|_| CodecError::Key("bytes that are not UTF-8".into())),
+        ValueRef::Binary(b) => {
+            std::str::from_utf8(b).map_err(|_| CodecError::Key("bytes that are not UTF-8".into()))
+        }
         other => Err(CodecError::Key(kind_ref(other).into())),
     }
 }
@@ -675,7 +676,10 @@ fn to_ref(v: &Value) -> ValueRef<'_> {
                 .collect(),
         ),
         Value::Array(a) => ValueRef::Map(vec![
-            (ValueRef::Binary(NDARRAY.as_bytes()), ValueRef::Boolean(true)),
+            (
+                ValueRef::Binary(NDARRAY.as_bytes()),
+                ValueRef::Boolean(true),
+            ),
             (ValueRef::Binary(b"data"), ValueRef::Binary(&a.data)),
             (
                 ValueRef::Binary(b"dtype"),
@@ -716,7 +720,10 @@ fn to_ref(v: &Value) -> ValueRef<'_> {
                     Number::Float(f) => ValueRef::F64(f),
                 },
             ),
-            (ValueRef::Binary(b"dtype"), ValueRef::from(s.dtype.numpy_str())),
+            (
+                ValueRef::Binary(b"dtype"),
+                ValueRef::from(s.dtype.numpy_str()),
+            ),
         ]),
     }
 }

@@ -21,4 +21,4 @@ pub mod policy;
 pub mod server;
 
 pub use client::{Client, ClientError};
-pub use server::{ServeConfig, ServeError, Server, ServerHandle, spawn};
+pub use server::{ServeConfig, ServeError, Server, ServerHandle, run_until_signal, spawn};

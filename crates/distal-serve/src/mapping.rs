@@ -335,11 +335,9 @@ impl Mapping {
         let mut images = Vec::with_capacity(spec.cameras * 3 * s * s);
         for key in self.cfg.images.iter().take(spec.cameras) {
             match self.lookup(obs, key) {
-                Some(Value::Array(a)) => {
-                    images.extend(image_chw(a, s, self.cfg.float_images).map_err(|e| {
-                        format!("{key:?}: {e}")
-                    })?)
-                }
+                Some(Value::Array(a)) => images.extend(
+                    image_chw(a, s, self.cfg.float_images).map_err(|e| format!("{key:?}: {e}"))?,
+                ),
                 Some(o) => return Err(format!("{key:?} must be an image array, got {}", o.kind())),
                 None if self.cfg.missing_image == MissingImage::Zeros => {
                     // Black in [-1, 1].
@@ -374,10 +372,7 @@ impl Mapping {
         if let Some(n) = &self.cfg.state_norm {
             n.normalize(&mut state);
         }
-        let prompt = match (
-            self.lookup(obs, &self.cfg.prompt),
-            &self.cfg.default_prompt,
-        ) {
+        let prompt = match (self.lookup(obs, &self.cfg.prompt), &self.cfg.default_prompt) {
             (Some(Value::Str(p)), _) => p.clone(),
             (Some(Value::Bin(b)), _) => String::from_utf8(b.clone())
                 .map_err(|_| format!("{:?} is not UTF-8", self.cfg.prompt))?,
@@ -518,8 +513,12 @@ mod tests {
 
     #[test]
     fn libero_keys_map_to_inputs() {
-        let m = Mapping::new(MappingConfig::default(), Some(spec()), Conditioning::default())
-            .unwrap();
+        let m = Mapping::new(
+            MappingConfig::default(),
+            Some(spec()),
+            Conditioning::default(),
+        )
+        .unwrap();
         let img = NdArray::from_u8(vec![4, 4, 3], vec![255; 48]).unwrap();
         let p = m.apply(&obs(img)).unwrap();
         assert_eq!(p.images.len(), 2 * 3 * 16);
@@ -548,8 +547,12 @@ mod tests {
 
     #[test]
     fn errors_name_the_key() {
-        let m = Mapping::new(MappingConfig::default(), Some(spec()), Conditioning::default())
-            .unwrap();
+        let m = Mapping::new(
+            MappingConfig::default(),
+            Some(spec()),
+            Conditioning::default(),
+        )
+        .unwrap();
         let img = NdArray::from_u8(vec![4, 4, 3], vec![0; 48]).unwrap();
         let mut o = obs(img.clone());
         o.remove("observation/state");

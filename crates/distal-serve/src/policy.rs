@@ -166,10 +166,11 @@ impl<P: FlowPolicy + Send + 'static> FlowServePolicy<P> {
         } else {
             None
         };
-        let noise = distal_nn::policy::sample_noise(&mut self.rng, items.len(), h, a, &Device::Cpu)?;
-        let out = self
-            .policy
-            .sample_actions(&cond, uncond.as_ref(), c.cfg_weight, &noise, self.steps)?;
+        let noise =
+            distal_nn::policy::sample_noise(&mut self.rng, items.len(), h, a, &Device::Cpu)?;
+        let out =
+            self.policy
+                .sample_actions(&cond, uncond.as_ref(), c.cfg_weight, &noise, self.steps)?;
         out.to_vec3::<f32>()
             .map(|v| v.into_iter().map(|r| r.concat()).collect())
     }

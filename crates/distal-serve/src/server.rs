@@ -217,8 +217,9 @@ fn batch_loop(
         }
         let inputs: Vec<PolicyInput> = jobs.iter().map(|j| j.input.clone()).collect();
         let start = Instant::now();
-        let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| policy.infer(&inputs)))
-            .unwrap_or_else(|_| Err("the policy panicked".into()));
+        let result =
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| policy.infer(&inputs)))
+                .unwrap_or_else(|_| Err("the policy panicked".into()));
         let infer_ms = start.elapsed().as_secs_f64() * 1e3;
         let n = jobs.len();
         debug!(batch = n, infer_ms, "policy call");
@@ -320,7 +321,10 @@ impl Server {
     /// Serves until `shutdown` completes, then stops accepting, lets open
     /// connections finish their request (up to the grace period), closes
     /// them with 1001 and stops the inference thread.
-    pub async fn run(self, shutdown: impl std::future::Future<Output = ()>) -> Result<(), ServeError> {
+    pub async fn run(
+        self,
+        shutdown: impl std::future::Future<Output = ()>,
+    ) -> Result<(), ServeError> {
         let (stop_tx, stop_rx) = watch::channel(false);
         let mut conns = tokio::task::JoinSet::new();
         tokio::pin!(shutdown);
@@ -415,7 +419,9 @@ impl ServerHandle {
         }
         match self.thread.take().map(|t| t.join()) {
             Some(Ok(r)) => r,
-            Some(Err(_)) => Err(ServeError::Io(std::io::Error::other("server thread panicked"))),
+            Some(Err(_)) => Err(ServeError::Io(std::io::Error::other(
+                "server thread panicked",
+            ))),
             None => Ok(()),
         }
     }
@@ -522,8 +528,7 @@ fn is_healthz(head: &[u8]) -> bool {
     let line = head.split(|&b| b == b'\r').next().unwrap_or_default();
     let mut parts = line.split(|&b| b == b' ');
     let (method, path) = (parts.next(), parts.next());
-    method == Some(b"GET")
-        && path.is_some_and(|p| p == b"/healthz" || p.starts_with(b"/healthz?"))
+    method == Some(b"GET") && path.is_some_and(|p| p == b"/healthz" || p.starts_with(b"/healthz?"))
 }
 
 fn key_matches(given: &[u8], want: &[u8]) -> bool {
@@ -574,9 +579,10 @@ async fn connection(
         pos: 0,
         inner: stream,
     };
-    let ws = tokio_tungstenite::accept_hdr_async_with_config(prefixed, auth, Some(shared.ws_config))
-        .await
-        .map_err(|e| format!("handshake: {e}"))?;
+    let ws =
+        tokio_tungstenite::accept_hdr_async_with_config(prefixed, auth, Some(shared.ws_config))
+            .await
+            .map_err(|e| format!("handshake: {e}"))?;
     shared.open.fetch_add(1, Ordering::Relaxed);
     info!(%peer, "connection opened");
     let r = serve_ws(ws, &shared, stop).await;
@@ -612,7 +618,12 @@ async fn fail(ws: &mut Ws, msg: &str) -> Result<(), String> {
 fn start_request(shared: &Shared, data: &[u8], start: Instant) -> Result<InFlight, String> {
     let obs = match codec::decode(data, &shared.limits).map_err(|e| e.to_string())? {
         Value::Map(m) => m,
-        other => return Err(format!("an observation must be a map, got {}", other.kind())),
+        other => {
+            return Err(format!(
+                "an observation must be a map, got {}",
+                other.kind()
+            ));
+        }
     };
     let input = shared.mapping.apply(&obs)?;
     let (tx, rx) = oneshot::channel();
@@ -650,7 +661,11 @@ fn reply_bytes(shared: &Shared, r: Reply, prev_total_ms: Option<f64>) -> Result<
 /// Requests a client may queue behind the one in flight.
 const MAX_PIPELINED: usize = 8;
 
-async fn serve_ws(mut ws: Ws, shared: &Shared, mut stop: watch::Receiver<bool>) -> Result<(), String> {
+async fn serve_ws(
+    mut ws: Ws,
+    shared: &Shared,
+    mut stop: watch::Receiver<bool>,
+) -> Result<(), String> {
     ws.send(Message::binary(shared.metadata.clone()))
         .await
         .map_err(|e| e.to_string())?;
@@ -723,4 +738,23 @@ async fn serve_ws(mut ws: Ws, shared: &Shared, mut stop: watch::Receiver<bool>) 
             }
         }
     }
+}
+
+/// Binds, calls `on_ready` with the address, and serves on a new
+/// `io_threads`-thread runtime until SIGINT or SIGTERM (the CLI's loop).
+pub fn run_until_signal(
+    cfg: ServeConfig,
+    policy: Box<dyn ServePolicy>,
+    io_threads: usize,
+    on_ready: impl FnOnce(SocketAddr),
+) -> Result<(), ServeError> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(io_threads.max(1))
+        .enable_all()
+        .build()?;
+    rt.block_on(async {
+        let server = Server::bind(cfg, policy).await?;
+        on_ready(server.local_addr()?);
+        server.run(shutdown_signal()).await
+    })
 }

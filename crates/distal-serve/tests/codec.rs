@@ -35,7 +35,8 @@ const NPGENERIC_I32: &str =
 // {"b": np.array([True, False])}
 const BOOL_ARR: &str = "81a16284c40b5f5f6e6461727261795f5fc3c40464617461c4020100c4056474797065a37c6231c40573686170659102";
 // {"prompt": "hi", "n": 300, "neg": -5, "f": 0.25, "none": None, "t": (1, 2)}
-const MIXED: &str = "86a670726f6d7074a26869a16ecd012ca36e6567fba166cb3fd0000000000000a46e6f6e65c0a174920102";
+const MIXED: &str =
+    "86a670726f6d7074a26869a16ecd012ca36e6567fba166cb3fd0000000000000a46e6f6e65c0a174920102";
 // {"h": np.array([1.0, -2.0], dtype=">f2")}
 const F16_BE: &str = "81a16884c40b5f5f6e6461727261795f5fc3c40464617461c4043c00c000c4056474797065a33e6632c40573686170659102";
 
@@ -110,32 +111,50 @@ fn every_dtype_round_trips_with_its_values() {
         (Dtype::I8, vec![0, 0x80, 0xff], vec![0.0, -128.0, -1.0]),
         (
             Dtype::U16,
-            [1u16, 65535, 2].iter().flat_map(|v| v.to_le_bytes()).collect(),
+            [1u16, 65535, 2]
+                .iter()
+                .flat_map(|v| v.to_le_bytes())
+                .collect(),
             vec![1.0, 65535.0, 2.0],
         ),
         (
             Dtype::I16,
-            [-1i16, 300, 2].iter().flat_map(|v| v.to_le_bytes()).collect(),
+            [-1i16, 300, 2]
+                .iter()
+                .flat_map(|v| v.to_le_bytes())
+                .collect(),
             vec![-1.0, 300.0, 2.0],
         ),
         (
             Dtype::U32,
-            [4_000_000_000u32, 0, 1].iter().flat_map(|v| v.to_le_bytes()).collect(),
+            [4_000_000_000u32, 0, 1]
+                .iter()
+                .flat_map(|v| v.to_le_bytes())
+                .collect(),
             vec![4e9, 0.0, 1.0],
         ),
         (
             Dtype::I32,
-            [-7i32, 0, 1 << 30].iter().flat_map(|v| v.to_le_bytes()).collect(),
+            [-7i32, 0, 1 << 30]
+                .iter()
+                .flat_map(|v| v.to_le_bytes())
+                .collect(),
             vec![-7.0, 0.0, (1u64 << 30) as f64],
         ),
         (
             Dtype::U64,
-            [1u64 << 40, 0, 3].iter().flat_map(|v| v.to_le_bytes()).collect(),
+            [1u64 << 40, 0, 3]
+                .iter()
+                .flat_map(|v| v.to_le_bytes())
+                .collect(),
             vec![(1u64 << 40) as f64, 0.0, 3.0],
         ),
         (
             Dtype::I64,
-            [-(1i64 << 40), 0, 3].iter().flat_map(|v| v.to_le_bytes()).collect(),
+            [-(1i64 << 40), 0, 3]
+                .iter()
+                .flat_map(|v| v.to_le_bytes())
+                .collect(),
             vec![-((1u64 << 40) as f64), 0.0, 3.0],
         ),
         (
@@ -148,12 +167,18 @@ fn every_dtype_round_trips_with_its_values() {
         ),
         (
             Dtype::F32,
-            [0.1f32, -2.5, 1e30].iter().flat_map(|v| v.to_le_bytes()).collect(),
+            [0.1f32, -2.5, 1e30]
+                .iter()
+                .flat_map(|v| v.to_le_bytes())
+                .collect(),
             vec![f64::from(0.1f32), -2.5, f64::from(1e30f32)],
         ),
         (
             Dtype::F64,
-            [0.1f64, -2.5, 1e300].iter().flat_map(|v| v.to_le_bytes()).collect(),
+            [0.1f64, -2.5, 1e300]
+                .iter()
+                .flat_map(|v| v.to_le_bytes())
+                .collect(),
             vec![0.1, -2.5, 1e300],
         ),
     ];
@@ -176,7 +201,13 @@ fn numpy_scalars_of_every_kind() {
         (Dtype::I8, Number::Int(-1)),
         (Dtype::F32, Number::Float(0.5)),
     ] {
-        let v = map(vec![("s", Value::Scalar(Scalar { dtype: dt, value: n }))]);
+        let v = map(vec![(
+            "s",
+            Value::Scalar(Scalar {
+                dtype: dt,
+                value: n,
+            }),
+        )]);
         assert_eq!(dec(&codec::encode(&v)).unwrap(), v);
     }
 }
@@ -213,7 +244,10 @@ fn bad_input_gives_clear_errors() {
     assert_eq!(dec(&t).unwrap_err(), CodecError::Trailing(1));
     // Empty and garbage.
     assert!(matches!(dec(&[]).unwrap_err(), CodecError::Msgpack(_)));
-    assert!(matches!(dec(&[0x92, 0x01]).unwrap_err(), CodecError::Msgpack(_)));
+    assert!(matches!(
+        dec(&[0x92, 0x01]).unwrap_err(),
+        CodecError::Msgpack(_)
+    ));
     // Wrong dtype.
     let e = dec(&ndarray_bytes("<c8", &[1], &[0; 8])).unwrap_err();
     assert!(e.to_string().contains("dtype \"<c8\""), "{e}");
@@ -233,7 +267,10 @@ fn bad_input_gives_clear_errors() {
     let e = codec::decode(&ndarray_bytes("<f4", &[4], &[0; 16]), &small).unwrap_err();
     assert_eq!(e, CodecError::TooLarge { bytes: 16, max: 8 });
     // A non-string key: {1: 2}.
-    assert!(matches!(dec(&[0x81, 0x01, 0x02]).unwrap_err(), CodecError::Key(_)));
+    assert!(matches!(
+        dec(&[0x81, 0x01, 0x02]).unwrap_err(),
+        CodecError::Key(_)
+    ));
     // Nesting deeper than the limit: 100 nested one-element lists.
     let mut deep = vec![0x91u8; 100];
     deep.push(0xc0);
@@ -261,7 +298,9 @@ fn arb_value() -> impl Strategy<Value = Value> {
         (0usize..12, proptest::collection::vec(0usize..4, 0..3)).prop_map(|(d, shape)| {
             let dt = Dtype::ALL[d];
             let n: usize = shape.iter().product();
-            let data = (0..n * dt.itemsize()).map(|i| (i * 37 % 251) as u8).collect();
+            let data = (0..n * dt.itemsize())
+                .map(|i| (i * 37 % 251) as u8)
+                .collect();
             Value::Array(NdArray::new(dt, shape, data).unwrap())
         }),
     ];

@@ -107,7 +107,12 @@ fn metadata_reply_keys_and_timing() {
         .insert("policy".into(), toml::Value::String("zeros".into()));
     c.metadata
         .insert("action_horizon".into(), toml::Value::Integer(10));
-    let h = spawn(c, Box::new(ConstantPolicy::parse("constant:10,7").unwrap()), 2).unwrap();
+    let h = spawn(
+        c,
+        Box::new(ConstantPolicy::parse("constant:10,7").unwrap()),
+        2,
+    )
+    .unwrap();
     let mut client = Client::connect(&h.url(), None).unwrap();
     assert_eq!(
         client.metadata().get("policy"),
@@ -124,7 +129,10 @@ fn metadata_reply_keys_and_timing() {
     assert!(a.to_f32().unwrap().iter().all(|&v| v == 0.0));
     let st = r.get("server_timing").and_then(Value::as_map).unwrap();
     assert!(st.get("infer_ms").and_then(Value::as_f64).unwrap() >= 0.0);
-    assert!(st.get("prev_total_ms").is_none(), "openpi omits it at first");
+    assert!(
+        st.get("prev_total_ms").is_none(),
+        "openpi omits it at first"
+    );
     let pt = r.get("policy_timing").and_then(Value::as_map).unwrap();
     assert_eq!(pt.get("batch_size"), Some(&Value::Int(1)));
     let r = client.infer(&libero_obs()).unwrap();
@@ -252,10 +260,7 @@ fn bad_input_is_answered_with_1011_and_isolated() {
                 )
             })),
         ),
-        (
-            "message too large",
-            Message::binary(vec![0u8; 200 * 1024]),
-        ),
+        ("message too large", Message::binary(vec![0u8; 200 * 1024])),
         ("text frames are not observations", Message::text("{}")),
     ];
     for (want, payload) in cases {
@@ -293,7 +298,11 @@ fn a_client_leaving_mid_request_does_not_disturb_others() {
     let t = Instant::now();
     assert_eq!(actions(&b.infer(&Map::new()).unwrap()), vec![0.0; 4]);
     // Abandoned requests are skipped or batched, not served one by one.
-    assert!(t.elapsed() < Duration::from_millis(1000), "{:?}", t.elapsed());
+    assert!(
+        t.elapsed() < Duration::from_millis(1000),
+        "{:?}",
+        t.elapsed()
+    );
     assert_eq!(actions(&b.infer(&Map::new()).unwrap()), vec![0.0; 4]);
 }
 

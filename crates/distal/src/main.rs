@@ -62,12 +62,14 @@ enum Command {
     Knn(cmd::knn::KnnArgs),
     /// AUROC of per-frame scores as failure predictors (JSON out).
     Auroc(cmd::auroc::AurocArgs),
-    /// The embedded tabletop benchmark: list, render, bench.
+    /// The embedded tabletop benchmark: list, render, bench, eval.
     #[command(subcommand)]
     Sim(cmd::sim::SimCommand),
     /// Benchmarks against the reference implementations.
     #[command(subcommand)]
     Bench(cmd::bench::BenchCommand),
+    /// Serve a policy over openpi's websocket protocol (LIBERO, robots).
+    Serve(cmd::serve::ServeArgs),
 }
 
 /// candle sizes its matmul parallelism from `RAYON_NUM_THREADS` (falling
@@ -112,6 +114,7 @@ fn main() -> std::process::ExitCode {
         Command::Auroc(a) => cmd::auroc::run(a),
         Command::Sim(c) => cmd::sim::run(c),
         Command::Bench(c) => cmd::bench::run(c),
+        Command::Serve(a) => cmd::serve::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -4,4 +4,6 @@ pub mod auroc;
 pub mod bench;
 pub mod experiment;
 pub mod knn;
+pub mod serve;
 pub mod sim;
+pub mod sim_eval;

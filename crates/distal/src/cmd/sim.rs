@@ -20,6 +20,8 @@ pub enum SimCommand {
     Render(RenderArgs),
     /// Measure environment steps per second with rendering, on one thread.
     Bench(SimBenchArgs),
+    /// Run benchmark episodes through an openpi-protocol policy server.
+    Eval(super::sim_eval::EvalArgs),
 }
 
 /// Record demonstrations of the scripted experts as a LeRobot v3.0 dataset.
@@ -101,6 +103,7 @@ pub fn run(cmd: &SimCommand) -> Result<()> {
         SimCommand::Demos(a) => demos(a),
         SimCommand::Render(a) => render(a),
         SimCommand::Bench(a) => bench(a),
+        SimCommand::Eval(a) => super::sim_eval::run(a),
     }
 }
 

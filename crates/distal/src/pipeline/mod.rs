@@ -5,4 +5,5 @@ pub mod frames;
 pub mod labels;
 pub mod perception;
 pub mod policy_train;
+pub mod remote;
 pub mod rollout;

@@ -140,6 +140,75 @@ fn episode_rng(seed: u64, variant: &Variant, episode_seed: u64) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(h)
 }
 
+/// One environment that needs a new action chunk.
+pub struct ChunkRequest<'a> {
+    /// What it sees now.
+    pub obs: &'a Observation,
+    /// Its instruction (without an advantage label).
+    pub instruction: &'a str,
+    /// The ground-truth scene layout (only with `privileged_layout`).
+    pub layout: Option<[f32; distal_sim::LAYOUT_DIM]>,
+    /// The episode's noise stream.
+    pub rng: &'a mut ChaCha8Rng,
+}
+
+/// Where a rollout's action chunks come from: a local policy
+/// ([`run_episodes`]) or a policy server (`distal sim eval --server`).
+pub trait ChunkSource {
+    /// One chunk (rows of actions) per request, in order.
+    fn chunks(&mut self, reqs: &mut [ChunkRequest<'_>]) -> Result<Vec<Vec<Vec<f32>>>>;
+}
+
+/// A local flow policy sampled in one batch per call.
+struct LocalPolicy<'a> {
+    policy: &'a MiniPi05,
+    tok: &'a WordTokenizer,
+    cfg: &'a RolloutConfig,
+}
+
+impl ChunkSource for LocalPolicy<'_> {
+    fn chunks(&mut self, reqs: &mut [ChunkRequest<'_>]) -> Result<Vec<Vec<Vec<f32>>>> {
+        let (policy, cfg, device) = (self.policy, self.cfg, Device::Cpu);
+        let h = policy.config().action_horizon;
+        let a = policy.config().action_dim;
+        let sel: Vec<&Observation> = reqs.iter().map(|r| r.obs).collect();
+        let instr: Vec<String> = reqs.iter().map(|r| r.instruction.to_string()).collect();
+        let cond_prompts: Vec<String> = instr.iter().map(|t| prompt(t, cfg.label)).collect();
+        let cams = policy.config().cameras;
+        let mut cond = obs_batch(&sel, cams, &cond_prompts, self.tok, &device)?;
+        let mut uncond = if cfg.label.is_some() && cfg.guidance != 1.0 {
+            Some(obs_batch(&sel, cams, &instr, self.tok, &device)?)
+        } else {
+            None
+        };
+        if cfg.privileged_layout {
+            let lay: Vec<f32> = reqs
+                .iter()
+                .flat_map(|r| r.layout.unwrap_or_default())
+                .collect();
+            let lay = Tensor::from_vec(lay, (reqs.len(), distal_sim::LAYOUT_DIM), &device)?;
+            cond.state = Tensor::cat(&[&cond.state, &lay], 1)?;
+            if let Some(u) = uncond.as_mut() {
+                u.state = Tensor::cat(&[&u.state, &lay], 1)?;
+            }
+        }
+        let mut noise = Vec::with_capacity(reqs.len() * h * a);
+        for r in reqs.iter_mut() {
+            let n = distal_nn::policy::sample_noise(r.rng, 1, h, a, &device)?;
+            noise.extend(n.flatten_all()?.to_vec1::<f32>()?);
+        }
+        let noise = Tensor::from_vec(noise, (reqs.len(), h, a), &device)?;
+        let chunks = policy.sample(
+            &cond,
+            uncond.as_ref(),
+            cfg.guidance,
+            &noise,
+            cfg.euler_steps,
+        )?;
+        Ok(chunks.to_vec3::<f32>()?)
+    }
+}
+
 /// Runs every `(variant, seed)` episode to its end with `policy`, calling
 /// `on_done` for each finished one (in completion order) and `progress` with
 /// the number finished so far. With `record`, each rollout carries its frames.
@@ -151,13 +220,40 @@ pub fn run_episodes(
     env_cfg: EnvConfig,
     cfg: &RolloutConfig,
     record: bool,
+    on_done: impl FnMut(Rollout) -> Result<()>,
+    progress: &dyn Fn(usize),
+) -> Result<Vec<EpisodeSummary>> {
+    let replan = cfg.replan.clamp(1, policy.config().action_horizon);
+    let mut source = LocalPolicy { policy, tok, cfg };
+    let cfg = RolloutConfig {
+        replan,
+        ..cfg.clone()
+    };
+    run_episodes_with(
+        &mut source,
+        episodes,
+        env_cfg,
+        &cfg,
+        record,
+        on_done,
+        progress,
+    )
+}
+
+/// [`run_episodes`] with chunks from any [`ChunkSource`]; of `cfg` it uses
+/// `parallel`, `replan` (cut to each chunk's length), `seed` and
+/// `privileged_layout`.
+#[allow(clippy::too_many_arguments)]
+pub fn run_episodes_with(
+    source: &mut dyn ChunkSource,
+    episodes: &[(Variant, u64)],
+    env_cfg: EnvConfig,
+    cfg: &RolloutConfig,
+    record: bool,
     mut on_done: impl FnMut(Rollout) -> Result<()>,
     progress: &dyn Fn(usize),
 ) -> Result<Vec<EpisodeSummary>> {
-    let device = Device::Cpu;
-    let h = policy.config().action_horizon;
-    let a = policy.config().action_dim;
-    let replan = cfg.replan.clamp(1, h);
+    let replan = cfg.replan.max(1);
     let mut pending = episodes.iter().rev().copied().collect::<Vec<_>>();
     let mut slots: Vec<Slot> = Vec::new();
     let mut summaries = Vec::with_capacity(episodes.len());
@@ -182,46 +278,28 @@ pub fn run_episodes(
             .filter(|&i| slots[i].queue.is_empty())
             .collect();
         if !need.is_empty() {
-            let sel: Vec<&Observation> = need.iter().map(|&i| &obs[i]).collect();
-            let instr: Vec<String> = need
-                .iter()
-                .map(|&i| slots[i].env.instruction().to_string())
+            let privileged = cfg.privileged_layout;
+            let mut reqs: Vec<ChunkRequest<'_>> = slots
+                .iter_mut()
+                .zip(&obs)
+                .filter(|(s, _)| s.queue.is_empty())
+                .map(|(s, o)| ChunkRequest {
+                    obs: o,
+                    instruction: s.env.instruction(),
+                    layout: privileged.then(|| s.env.scene_layout()),
+                    rng: &mut s.rng,
+                })
                 .collect();
-            let cond_prompts: Vec<String> = instr.iter().map(|t| prompt(t, cfg.label)).collect();
-            let cams = policy.config().cameras;
-            let mut cond = obs_batch(&sel, cams, &cond_prompts, tok, &device)?;
-            let mut uncond = if cfg.label.is_some() && cfg.guidance != 1.0 {
-                Some(obs_batch(&sel, cams, &instr, tok, &device)?)
-            } else {
-                None
-            };
-            if cfg.privileged_layout {
-                let lay: Vec<f32> = need
-                    .iter()
-                    .flat_map(|&i| slots[i].env.scene_layout())
-                    .collect();
-                let lay = Tensor::from_vec(lay, (need.len(), distal_sim::LAYOUT_DIM), &device)?;
-                cond.state = Tensor::cat(&[&cond.state, &lay], 1)?;
-                if let Some(u) = uncond.as_mut() {
-                    u.state = Tensor::cat(&[&u.state, &lay], 1)?;
+            let chunks = source.chunks(&mut reqs)?;
+            drop(reqs);
+            if chunks.len() != need.len() {
+                anyhow::bail!("{} chunks for {} requests", chunks.len(), need.len());
+            }
+            for (chunk, &i) in chunks.iter().zip(&need) {
+                if chunk.is_empty() {
+                    anyhow::bail!("the policy returned an empty action chunk");
                 }
-            }
-            let mut noise = Vec::with_capacity(need.len() * h * a);
-            for &i in &need {
-                let n = distal_nn::policy::sample_noise(&mut slots[i].rng, 1, h, a, &device)?;
-                noise.extend(n.flatten_all()?.to_vec1::<f32>()?);
-            }
-            let noise = Tensor::from_vec(noise, (need.len(), h, a), &device)?;
-            let chunks = policy.sample(
-                &cond,
-                uncond.as_ref(),
-                cfg.guidance,
-                &noise,
-                cfg.euler_steps,
-            )?;
-            let chunks = chunks.to_vec3::<f32>()?;
-            for (k, &i) in need.iter().enumerate() {
-                for step in chunks[k].iter().take(replan) {
+                for step in chunk.iter().take(replan) {
                     let mut act = [0f32; ACTION_DIM];
                     for (d, v) in act.iter_mut().zip(step) {
                         *d = *v;
