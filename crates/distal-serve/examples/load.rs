@@ -41,7 +41,8 @@ fn main() {
         ..ServeConfig::default()
     };
     let ms = |i: usize| {
-        args.get(i).map_or(0.0, |s| s.parse::<f64>().expect("COST_MS"))
+        args.get(i)
+            .map_or(0.0, |s| s.parse::<f64>().expect("COST_MS"))
     };
     let mut policy = ConstantPolicy::new(10, 7);
     policy.cost = std::time::Duration::from_secs_f64(ms(3) / 1e3);
@@ -86,7 +87,9 @@ fn main() {
                 })
             })
             .collect();
-        hs.into_iter().map(|h| h.join().expect("client thread")).collect()
+        hs.into_iter()
+            .map(|h| h.join().expect("client thread"))
+            .collect()
     });
     let wall = t0.elapsed().as_secs_f64();
     let errors: usize = results.iter().map(|r| r.1).sum();

@@ -30,7 +30,10 @@ fn python() -> Option<PathBuf> {
     };
     for p in &candidates {
         let ok = Command::new(p)
-            .args(["-c", "import openpi_client.websocket_client_policy, openpi_server"])
+            .args([
+                "-c",
+                "import openpi_client.websocket_client_policy, openpi_server",
+            ])
             .stdout(Stdio::null())
             .stderr(Stdio::null())
             .status()
@@ -76,10 +79,7 @@ impl Serve {
     /// SIGTERM, then the exit status must be success within 10 s.
     fn stop(mut self) {
         let pid = self.child.id().to_string();
-        let st = Command::new("kill")
-            .args(["-TERM", &pid])
-            .status()
-            .unwrap();
+        let st = Command::new("kill").args(["-TERM", &pid]).status().unwrap();
         assert!(st.success());
         let t = Instant::now();
         loop {
@@ -87,7 +87,10 @@ impl Serve {
                 assert!(s.success(), "distal serve exited with {s}");
                 return;
             }
-            assert!(t.elapsed() < Duration::from_secs(10), "no exit after SIGTERM");
+            assert!(
+                t.elapsed() < Duration::from_secs(10),
+                "no exit after SIGTERM"
+            );
             std::thread::sleep(Duration::from_millis(20));
         }
     }
@@ -109,7 +112,10 @@ fn checkpoint(dir: &Path) {
     };
     pc.vision.image_size = 32;
     let tok = WordTokenizer::build(
-        ["pick up the black bowl and place it on the plate", "push the block"],
+        [
+            "pick up the black bowl and place it on the plate",
+            "push the block",
+        ],
         pc.max_prompt_len,
     );
     let vm = VarMap::new();
@@ -139,16 +145,30 @@ fn openpi_client_drives_distal_serve() {
     let s = Serve::start(&["--policy", "constant:10,7"]);
     let out = run_python(
         &py,
-        &["client", &s.url, "--shape", "10,7", "--bad", "malformed-array"],
+        &[
+            "client",
+            &s.url,
+            "--shape",
+            "10,7",
+            "--bad",
+            "malformed-array",
+        ],
     );
-    assert!(out.contains("ok server error raised in the client"), "{out}");
+    assert!(
+        out.contains("ok server error raised in the client"),
+        "{out}"
+    );
     s.stop();
     // A real (random) flow policy with LIBERO's keys: 224 px images resized
     // to the policy's 32 px, 7 of its 8 action dims kept; a missing key raises.
     let dir = tempfile::tempdir().unwrap();
     checkpoint(dir.path());
     let cfg = dir.path().join("libero.toml");
-    std::fs::write(&cfg, "[mapping]\naction_dim = 7\n[metadata]\nrobot = \"libero\"\n").unwrap();
+    std::fs::write(
+        &cfg,
+        "[mapping]\naction_dim = 7\n[metadata]\nrobot = \"libero\"\n",
+    )
+    .unwrap();
     let s = Serve::start(&[
         "--policy",
         dir.path().to_str().unwrap(),
@@ -157,7 +177,14 @@ fn openpi_client_drives_distal_serve() {
     ]);
     let out = run_python(
         &py,
-        &["client", &s.url, "--shape", "10,7", "--bad", "missing-state"],
+        &[
+            "client",
+            &s.url,
+            "--shape",
+            "10,7",
+            "--bad",
+            "missing-state",
+        ],
     );
     assert!(out.contains("'robot': 'libero'"), "{out}");
     assert!(out.contains("missing key"), "{out}");
@@ -182,7 +209,13 @@ fn rust_client_against_the_openpi_reference_server() {
     let _server = Kill(
         Command::new(&py)
             .arg(root().join("tools/openpi/interop.py"))
-            .args(["reference-server", "--port", &port.to_string(), "--shape", "10,7"])
+            .args([
+                "reference-server",
+                "--port",
+                &port.to_string(),
+                "--shape",
+                "10,7",
+            ])
             .stdout(Stdio::null())
             .stderr(Stdio::null())
             .spawn()
@@ -223,7 +256,10 @@ fn rust_client_against_the_openpi_reference_server() {
     obs.insert("raise", Value::Bool(true));
     match c.infer(&obs) {
         Err(distal_serve::ClientError::Server(t)) => {
-            assert!(t.contains("Traceback") && t.contains("asked to raise"), "{t}")
+            assert!(
+                t.contains("Traceback") && t.contains("asked to raise"),
+                "{t}"
+            )
         }
         other => panic!("{other:?}"),
     }
@@ -233,7 +269,12 @@ fn rust_client_against_the_openpi_reference_server() {
 fn sim_eval_runs_benchmark_episodes_through_distal_serve() {
     let dir = tempfile::tempdir().unwrap();
     checkpoint(dir.path());
-    let s = Serve::start(&["--policy", dir.path().to_str().unwrap(), "--euler-steps", "2"]);
+    let s = Serve::start(&[
+        "--policy",
+        dir.path().to_str().unwrap(),
+        "--euler-steps",
+        "2",
+    ]);
     let out = Command::new(env!("CARGO_BIN_EXE_distal"))
         .args(["sim", "eval", "--server", &s.url, "--task", "push_block"])
         .args(["--episodes", "2", "--parallel", "2", "--image-size", "32"])

@@ -97,6 +97,9 @@ pub fn chunk_of(reply: &Map) -> Result<Vec<Vec<f32>>> {
     Ok((0..h).map(|i| v[i * d..(i + 1) * d].to_vec()).collect())
 }
 
+/// A request's index and its chunk with the round trip (ms), or the error.
+type Answer = (usize, Result<(Vec<Vec<f32>>, f64)>);
+
 impl ChunkSource for RemotePolicy {
     fn chunks(&mut self, reqs: &mut [ChunkRequest<'_>]) -> Result<Vec<Vec<Vec<f32>>>> {
         let maps = reqs
@@ -105,7 +108,7 @@ impl ChunkSource for RemotePolicy {
             .collect::<Result<Vec<_>>>()?;
         let n = self.clients.len();
         // Connection k sends requests k, k + n, …; all connections at once.
-        let results: Vec<Vec<(usize, Result<(Vec<Vec<f32>>, f64)>)>> = std::thread::scope(|s| {
+        let results: Vec<Vec<Answer>> = std::thread::scope(|s| {
             let handles: Vec<_> = self
                 .clients
                 .iter_mut()
