@@ -302,3 +302,49 @@ fn sim_eval_runs_benchmark_episodes_through_distal_serve() {
     assert!(err.contains("the policy takes 8"), "{err}");
     s.stop();
 }
+
+#[test]
+fn serve_and_sim_eval_have_help_and_reject_bad_flags() {
+    let distal = |args: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_distal"))
+            .args(args)
+            .output()
+            .unwrap()
+    };
+    for cmd in [vec!["serve", "--help"], vec!["sim", "eval", "--help"]] {
+        let o = distal(&cmd);
+        assert!(o.status.success(), "{cmd:?}");
+        assert!(
+            String::from_utf8_lossy(&o.stdout).contains("Usage"),
+            "{cmd:?}"
+        );
+    }
+    for (args, want) in [
+        (vec!["serve", "--policy", "nope"], "not constant:H,D"),
+        (vec!["serve", "--policy", "constant:0,7"], "H and D must be"),
+        (
+            vec!["serve", "--policy", "constant:1,1", "--label", "great"],
+            "expected positive",
+        ),
+        (
+            vec!["serve", "--policy", "constant:1,1", "--max-batch", "0"],
+            "max_batch",
+        ),
+        (
+            vec![
+                "sim",
+                "eval",
+                "--server",
+                "ws://127.0.0.1:1",
+                "--episodes",
+                "1",
+            ],
+            "connecting to ws://127.0.0.1:1",
+        ),
+    ] {
+        let o = distal(&args);
+        assert!(!o.status.success(), "{args:?}");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(want), "{args:?}: {err}");
+    }
+}
