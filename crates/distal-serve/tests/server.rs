@@ -436,3 +436,28 @@ fn a_flow_policy_serves_libero_observations() {
     o.remove("observation/wrist_image");
     assert!(matches!(cl.infer(&o), Err(ClientError::Server(_))));
 }
+
+#[test]
+fn pings_are_answered_while_inference_runs() {
+    let mut p = ConstantPolicy::new(1, 1);
+    p.cost = Duration::from_millis(400);
+    let h = spawn(cfg(), Box::new(p), 2).unwrap();
+    let (mut ws, _) = tungstenite::connect(h.url()).unwrap();
+    ws.read().unwrap();
+    let t = Instant::now();
+    ws.send(Message::binary(codec::encode_map(&Map::new())))
+        .unwrap();
+    ws.send(Message::Ping(vec![7u8].into())).unwrap();
+    // The pong comes first, long before the 400 ms inference ends.
+    match ws.read().unwrap() {
+        Message::Pong(p) => assert_eq!(&p[..], &[7]),
+        other => panic!("expected the pong first, got {other:?}"),
+    }
+    assert!(
+        t.elapsed() < Duration::from_millis(300),
+        "{:?}",
+        t.elapsed()
+    );
+    assert!(ws.read().unwrap().is_binary());
+    assert!(t.elapsed() >= Duration::from_millis(400));
+}
