@@ -397,6 +397,12 @@ impl Mapping {
     /// A policy's chunk `(H, D)` → the reply's `actions` array: cut to
     /// `action_dim` and unnormalised.
     pub fn actions(&self, h: usize, d: usize, mut values: Vec<f32>) -> Result<NdArray, String> {
+        if h.checked_mul(d) != Some(values.len()) || d == 0 {
+            return Err(format!(
+                "the policy returned {} values for a ({h}, {d}) chunk",
+                values.len()
+            ));
+        }
         if let Some(n) = &self.cfg.action_norm {
             n.unnormalize(&mut values, d);
         }
@@ -618,5 +624,11 @@ mod tests {
         assert_eq!(a.shape(), &[2, 1]);
         let v = a.to_f32().unwrap();
         assert!((v[0] - 3.0).abs() < 1e-5 && (v[1] - 1.0).abs() < 1e-5);
+        // A chunk of the wrong size is an error, not a panic.
+        assert!(
+            m.actions(2, 2, vec![0.0; 3])
+                .unwrap_err()
+                .contains("3 values")
+        );
     }
 }
