@@ -6,4 +6,5 @@ pub mod labels;
 pub mod par;
 pub mod perception;
 pub mod policy_train;
+pub mod remote;
 pub mod rollout;

@@ -146,6 +146,82 @@ fn episode_rng(seed: u64, variant: &Variant, episode_seed: u64) -> ChaCha8Rng {
 /// thread count) keeps the results independent of `--threads`.
 const POLICY_CHUNK: usize = 16;
 
+/// One environment that needs a new action chunk.
+pub struct ChunkRequest<'a> {
+    /// What it sees now.
+    pub obs: &'a Observation,
+    /// Its instruction (without an advantage label).
+    pub instruction: &'a str,
+    /// The ground-truth scene layout (only with `privileged_layout`).
+    pub layout: Option<[f32; distal_sim::LAYOUT_DIM]>,
+    /// The episode's noise stream.
+    pub rng: &'a mut ChaCha8Rng,
+}
+
+/// Where a rollout's action chunks come from: a local policy
+/// ([`run_episodes`]) or a policy server (`distal sim eval --server`).
+pub trait ChunkSource {
+    /// One chunk (rows of actions) per request, in order.
+    fn chunks(&mut self, reqs: &mut [ChunkRequest<'_>]) -> Result<Vec<Vec<Vec<f32>>>>;
+}
+
+/// A local flow policy, sampled in pieces of [`POLICY_CHUNK`] requests
+/// that run in parallel on the current rayon pool.
+struct LocalPolicy<'a> {
+    policy: &'a MiniPi05,
+    tok: &'a WordTokenizer,
+    cfg: &'a RolloutConfig,
+}
+
+impl ChunkSource for LocalPolicy<'_> {
+    fn chunks(&mut self, reqs: &mut [ChunkRequest<'_>]) -> Result<Vec<Vec<Vec<f32>>>> {
+        let (policy, cfg, device) = (self.policy, self.cfg, Device::Cpu);
+        let h = policy.config().action_horizon;
+        let a = policy.config().action_dim;
+        // The noise first, in request order, from each episode's stream.
+        let mut noise = Vec::with_capacity(reqs.len() * h * a);
+        for r in reqs.iter_mut() {
+            let n = distal_nn::policy::sample_noise(r.rng, 1, h, a, &device)?;
+            noise.extend(n.flatten_all()?.to_vec1::<f32>()?);
+        }
+        let sel: Vec<&Observation> = reqs.iter().map(|r| r.obs).collect();
+        let instr: Vec<String> = reqs.iter().map(|r| r.instruction.to_string()).collect();
+        let layouts: Vec<f32> = if cfg.privileged_layout {
+            reqs.iter()
+                .flat_map(|r| r.layout.unwrap_or_default())
+                .collect()
+        } else {
+            Vec::new()
+        };
+        let d = distal_sim::LAYOUT_DIM;
+        let pieces = super::par::map_chunks(
+            reqs.len(),
+            POLICY_CHUNK,
+            |r| {
+                let noise = Tensor::from_slice(
+                    &noise[r.start * h * a..r.end * h * a],
+                    (r.len(), h, a),
+                    &device,
+                )?;
+                let lay = cfg
+                    .privileged_layout
+                    .then(|| &layouts[r.start * d..r.end * d]);
+                sample_chunks(
+                    policy,
+                    self.tok,
+                    cfg,
+                    &sel[r.clone()],
+                    &instr[r],
+                    lay,
+                    &noise,
+                )
+            },
+            &|_| {},
+        )?;
+        Ok(pieces.into_iter().flatten().collect())
+    }
+}
+
 /// Chunks `(B, H, A)` for the observations `sel`, their instructions and,
 /// in the privileged mode, their scene layouts (`B × LAYOUT_DIM`).
 fn sample_chunks(
@@ -188,13 +264,40 @@ pub fn run_episodes(
     env_cfg: EnvConfig,
     cfg: &RolloutConfig,
     record: bool,
+    on_done: impl FnMut(Rollout) -> Result<()>,
+    progress: &dyn Fn(usize),
+) -> Result<Vec<EpisodeSummary>> {
+    let replan = cfg.replan.clamp(1, policy.config().action_horizon);
+    let mut source = LocalPolicy { policy, tok, cfg };
+    let cfg = RolloutConfig {
+        replan,
+        ..cfg.clone()
+    };
+    run_episodes_with(
+        &mut source,
+        episodes,
+        env_cfg,
+        &cfg,
+        record,
+        on_done,
+        progress,
+    )
+}
+
+/// [`run_episodes`] with chunks from any [`ChunkSource`]; of `cfg` it uses
+/// `parallel`, `replan` (cut to each chunk's length), `seed` and
+/// `privileged_layout`.
+#[allow(clippy::too_many_arguments)]
+pub fn run_episodes_with(
+    source: &mut dyn ChunkSource,
+    episodes: &[(Variant, u64)],
+    env_cfg: EnvConfig,
+    cfg: &RolloutConfig,
+    record: bool,
     mut on_done: impl FnMut(Rollout) -> Result<()>,
     progress: &dyn Fn(usize),
 ) -> Result<Vec<EpisodeSummary>> {
-    let device = Device::Cpu;
-    let h = policy.config().action_horizon;
-    let a = policy.config().action_dim;
-    let replan = cfg.replan.clamp(1, h);
+    let replan = cfg.replan.max(1);
     let mut pending = episodes.iter().rev().copied().collect::<Vec<_>>();
     let mut slots: Vec<Slot> = Vec::new();
     let mut summaries = Vec::with_capacity(episodes.len());
@@ -221,41 +324,27 @@ pub fn run_episodes(
             .filter(|&i| slots[i].queue.is_empty())
             .collect();
         if !need.is_empty() {
-            let mut noise = Vec::with_capacity(need.len() * h * a);
-            for &i in &need {
-                let n = distal_nn::policy::sample_noise(&mut slots[i].rng, 1, h, a, &device)?;
-                noise.extend(n.flatten_all()?.to_vec1::<f32>()?);
-            }
-            let instr: Vec<String> = need
-                .iter()
-                .map(|&i| slots[i].env.instruction().to_string())
+            let privileged = cfg.privileged_layout;
+            let mut reqs: Vec<ChunkRequest<'_>> = slots
+                .iter_mut()
+                .zip(&obs)
+                .filter(|(s, _)| s.queue.is_empty())
+                .map(|(s, o)| ChunkRequest {
+                    obs: o,
+                    instruction: s.env.instruction(),
+                    layout: privileged.then(|| s.env.scene_layout()),
+                    rng: &mut s.rng,
+                })
                 .collect();
-            let layouts: Vec<f32> = if cfg.privileged_layout {
-                need.iter()
-                    .flat_map(|&i| slots[i].env.scene_layout())
-                    .collect()
-            } else {
-                Vec::new()
-            };
-            let chunks = super::par::map_chunks(
-                need.len(),
-                POLICY_CHUNK,
-                |r| {
-                    let ids = &need[r.clone()];
-                    let sel: Vec<&Observation> = ids.iter().map(|&i| &obs[i]).collect();
-                    let noise = Tensor::from_slice(
-                        &noise[r.start * h * a..r.end * h * a],
-                        (ids.len(), h, a),
-                        &device,
-                    )?;
-                    let lay = cfg.privileged_layout.then(|| {
-                        &layouts[r.start * distal_sim::LAYOUT_DIM..r.end * distal_sim::LAYOUT_DIM]
-                    });
-                    sample_chunks(policy, tok, cfg, &sel, &instr[r], lay, &noise)
-                },
-                &|_| {},
-            )?;
-            for (&i, chunk) in need.iter().zip(chunks.into_iter().flatten()) {
+            let chunks = source.chunks(&mut reqs)?;
+            drop(reqs);
+            if chunks.len() != need.len() {
+                anyhow::bail!("{} chunks for {} requests", chunks.len(), need.len());
+            }
+            for (chunk, &i) in chunks.iter().zip(&need) {
+                if chunk.is_empty() {
+                    anyhow::bail!("the policy returned an empty action chunk");
+                }
                 for step in chunk.iter().take(replan) {
                     let mut act = [0f32; ACTION_DIM];
                     for (d, v) in act.iter_mut().zip(step) {
