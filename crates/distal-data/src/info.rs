@@ -14,6 +14,15 @@ use crate::feature::{Dtype, FeatureSpec};
 
 /// The codebase version this crate writes and reads.
 pub const CODEBASE_VERSION: &str = "v3.0";
+/// The older codebase version this crate reads (not writes): per-episode
+/// files and JSONL metadata (LeRobot <= 0.3).
+pub const CODEBASE_VERSION_V21: &str = "v2.1";
+/// v2.1: the task table.
+pub const TASKS_JSONL_PATH: &str = "meta/tasks.jsonl";
+/// v2.1: the episode table.
+pub const EPISODES_JSONL_PATH: &str = "meta/episodes.jsonl";
+/// v2.1: per-episode stats.
+pub const EPISODES_STATS_JSONL_PATH: &str = "meta/episodes_stats.jsonl";
 /// `info.json`'s path inside a dataset.
 pub const INFO_PATH: &str = "meta/info.json";
 /// `stats.json`'s path inside a dataset.
@@ -87,6 +96,39 @@ impl Info {
         )
     }
 
+    /// Whether this is a codebase v2.1 dataset (else v3.0).
+    pub fn is_v21(&self) -> bool {
+        self.codebase_version == CODEBASE_VERSION_V21
+    }
+
+    /// The data file holding `episode_index`, relative to the root, for a
+    /// v2.1 template (`{episode_chunk}`, `{episode_index}`).
+    pub(crate) fn data_file_v21(&self, episode_index: usize) -> String {
+        format_path(
+            &self.data_path,
+            &[
+                ("episode_chunk", (episode_index / self.chunks_size).into()),
+                ("episode_index", episode_index.into()),
+            ],
+        )
+    }
+
+    /// The mp4 of video feature `key`: v3.0 `(chunk_index, file_index)`,
+    /// v2.1 `(episode_chunk, episode_index)`; relative to the root.
+    pub fn video_file(&self, key: &str, chunk_index: usize, file_index: usize) -> Option<String> {
+        let t = self.video_path.as_deref()?;
+        Some(format_path(
+            t,
+            &[
+                ("video_key", key.into()),
+                ("chunk_index", chunk_index.into()),
+                ("file_index", file_index.into()),
+                ("episode_chunk", chunk_index.into()),
+                ("episode_index", file_index.into()),
+            ],
+        ))
+    }
+
     /// Parse `info.json` text; `path` is only used in errors.
     pub fn parse(text: &str, path: &Path) -> Result<Info> {
         let raw: RawInfo = serde_json::from_str(text).map_err(|e| Error::Json {
@@ -98,11 +140,11 @@ impl Info {
         let field = |k: &str, m: String| Error::format(path, k, m);
 
         let codebase_version = take_str(&mut rest, "codebase_version", path)?;
-        if codebase_version != CODEBASE_VERSION {
+        if codebase_version != CODEBASE_VERSION && codebase_version != CODEBASE_VERSION_V21 {
             return Err(field(
                 "codebase_version",
                 format!(
-                    "is {codebase_version:?}; this reader handles {CODEBASE_VERSION:?} (v2.1 is issue #6)"
+                    "is {codebase_version:?}; this reader handles {CODEBASE_VERSION:?} and {CODEBASE_VERSION_V21:?}"
                 ),
             ));
         }

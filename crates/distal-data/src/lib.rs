@@ -34,10 +34,13 @@ mod feature;
 pub mod frametable;
 mod imagecodec;
 mod info;
+pub mod labels;
 mod reader;
 pub mod sidecar;
 pub mod stats;
+mod v21;
 mod value;
+mod video;
 mod writer;
 
 pub use error::{Error, Result};
@@ -45,12 +48,14 @@ pub use feature::{DEFAULT_FEATURES, Dtype, FeatureSpec};
 pub use frametable::{TableColumn, write_frame_table};
 pub use imagecodec::PngCompression;
 pub use info::{
-    CODEBASE_VERSION, DEFAULT_CHUNKS_SIZE, DEFAULT_DATA_FILE_SIZE_IN_MB, DEFAULT_DATA_PATH,
-    DEFAULT_VIDEO_PATH, EPISODES_PATH, INFO_PATH, Info, STATS_PATH, TASKS_PATH,
+    CODEBASE_VERSION, CODEBASE_VERSION_V21, DEFAULT_CHUNKS_SIZE, DEFAULT_DATA_FILE_SIZE_IN_MB,
+    DEFAULT_DATA_PATH, DEFAULT_VIDEO_PATH, EPISODES_PATH, INFO_PATH, Info, STATS_PATH, TASKS_PATH,
 };
-pub use reader::{Dataset, Episode, Frames, VideoSpan};
+pub use labels::{SuccessLabels, VARIANT_NAMES_PATH};
+pub use reader::{Dataset, Episode, FrameStream, Frames, VideoSpan};
 pub use stats::FeatureStats;
 pub use value::{Column, Frame, RgbImage, Value};
+pub use video::{DEFAULT_FRAME_CACHE_BYTES, decode_all_frames};
 pub use writer::{DatasetWriter, WriterOptions};
 
 #[cfg(test)]

@@ -21,9 +21,10 @@ use crate::info::{EPISODES_DIR, INFO_PATH, Info, STATS_PATH, TASKS_PATH};
 use crate::sidecar::{SIDECAR_PATH, parse_sidecar};
 use crate::stats::{FeatureStats, parse_stats_json};
 use crate::value::{Column, RgbImage};
+use crate::video::{DEFAULT_FRAME_CACHE_BYTES, FrameCache, SharedCache, VideoReader};
 
 /// Where an episode's frames of one video feature are (v3.0: many
-/// episodes per mp4). Read from the episode metadata; decoding is #6.
+/// episodes per mp4; v2.1: one mp4 per episode, `from_timestamp` 0).
 #[derive(Clone, Debug, PartialEq)]
 pub struct VideoSpan {
     /// `videos/{key}/chunk_index`.
@@ -128,6 +129,61 @@ fn append_column(a: &mut Column, b: Column) {
     }
 }
 
+/// Open video decoders, reused across reads of one stream.
+#[derive(Debug, Default)]
+struct VideoPool {
+    readers: Vec<(PathBuf, VideoReader)>,
+}
+
+impl VideoPool {
+    /// At most this many files open at once (v2.1 opens one per episode).
+    const MAX_OPEN: usize = 8;
+
+    fn get(&mut self, path: &Path, field: &str, threads: usize) -> Result<&mut VideoReader> {
+        if let Some(i) = self.readers.iter().position(|(p, _)| p == path) {
+            return Ok(&mut self.readers[i].1);
+        }
+        if self.readers.len() >= Self::MAX_OPEN {
+            self.readers.remove(0);
+        }
+        let r = VideoReader::open(path, field, threads)?;
+        self.readers.push((path.to_path_buf(), r));
+        Ok(&mut self.readers.last_mut().expect("just pushed").1)
+    }
+}
+
+/// Sequential batches of frames from [`Dataset::stream`].
+#[derive(Debug)]
+pub struct FrameStream<'a> {
+    ds: &'a Dataset,
+    columns: Option<Vec<String>>,
+    next: usize,
+    end: usize,
+    batch: usize,
+    pool: VideoPool,
+}
+
+impl Iterator for FrameStream<'_> {
+    type Item = Result<Frames>;
+
+    fn next(&mut self) -> Option<Result<Frames>> {
+        if self.next >= self.end {
+            return None;
+        }
+        let hi = (self.next + self.batch).min(self.end);
+        let cols: Option<Vec<&str>> = self
+            .columns
+            .as_ref()
+            .map(|c| c.iter().map(String::as_str).collect());
+        let r = self
+            .ds
+            .read_frames_with(self.next..hi, cols.as_deref(), &mut self.pool);
+        // After an error the stream ends.
+        self.next = if r.is_ok() { hi } else { self.end };
+        Some(r)
+    }
+}
+
 #[derive(Clone, Debug)]
 struct DataFile {
     /// Relative to the root.
@@ -155,6 +211,12 @@ pub struct Dataset {
     files: Vec<DataFile>,
     /// Episode → index into `files`.
     episode_file: Vec<usize>,
+    /// Per episode, its metadata fields beyond LeRobot's (e.g. `success`).
+    episode_fields: Vec<serde_json::Map<String, Json>>,
+    /// Decoded video frames, bounded (shared by clones).
+    cache: SharedCache,
+    /// Decoder threads per video (0: FFmpeg's choice).
+    video_threads: usize,
 }
 
 impl Dataset {
@@ -171,26 +233,40 @@ impl Dataset {
         let text = read_text(&info_path, "dataset info (meta/info.json)")?;
         let info = Info::parse(&text, &info_path)?;
 
-        let tasks = read_tasks(&root.join(TASKS_PATH))?;
+        let v21 = info.is_v21();
+        let (tasks_file, episodes_file) = if v21 {
+            ("meta/tasks.jsonl", "meta/episodes.jsonl")
+        } else {
+            ("meta/tasks.parquet", "meta/episodes")
+        };
+        let tasks = if v21 {
+            crate::v21::read_tasks(&root)?
+        } else {
+            read_tasks(&root.join(TASKS_PATH))?
+        };
         if tasks.len() != info.total_tasks {
             return Err(Error::format(
                 &info_path,
                 "total_tasks",
                 format!(
-                    "is {}, but meta/tasks.parquet has {} tasks",
+                    "is {}, but {tasks_file} has {} tasks",
                     info.total_tasks,
                     tasks.len()
                 ),
             ));
         }
 
-        let episodes = read_episodes(&root, &info, &tasks)?;
+        let (episodes, episode_fields) = if v21 {
+            crate::v21::read_episodes(&root, &info, &tasks)?
+        } else {
+            read_episodes(&root, &info, &tasks)?
+        };
         if episodes.len() != info.total_episodes {
             return Err(Error::format(
                 &info_path,
                 "total_episodes",
                 format!(
-                    "is {}, but meta/episodes has {} episodes",
+                    "is {}, but {episodes_file} has {} episodes",
                     info.total_episodes,
                     episodes.len()
                 ),
@@ -239,7 +315,8 @@ impl Dataset {
             episodes = episodes.len(),
             frames,
             files = files.len(),
-            "opened LeRobot v3.0 dataset"
+            version = %info.codebase_version,
+            "opened LeRobot dataset"
         );
         Ok(Dataset {
             root,
@@ -250,6 +327,11 @@ impl Dataset {
             extras,
             files,
             episode_file,
+            episode_fields,
+            cache: std::sync::Arc::new(std::sync::Mutex::new(FrameCache::new(
+                DEFAULT_FRAME_CACHE_BYTES,
+            ))),
+            video_threads: 0,
         })
     }
 
@@ -324,6 +406,13 @@ impl Dataset {
         (i < self.episodes.len()).then_some(i)
     }
 
+    /// An episode's metadata fields beyond LeRobot's own (v3.0: extra
+    /// scalar columns of `meta/episodes/…`; v2.1: extra keys of
+    /// `meta/episodes.jsonl`), e.g. `success`.
+    pub fn episode_fields(&self, episode_index: usize) -> Option<&serde_json::Map<String, Json>> {
+        self.episode_fields.get(episode_index)
+    }
+
     /// `meta/stats.json`, if the dataset has it.
     pub fn stats(&self) -> Option<&BTreeMap<String, FeatureStats>> {
         self.stats.as_ref()
@@ -345,21 +434,37 @@ impl Dataset {
 
     /// Read the frames with global indices in `range` (across episodes and
     /// files).
+    ///
+    /// Video features are decoded (only those asked for) through the
+    /// dataset's bounded frame cache; `None` reads every feature, videos
+    /// included. For long sequential reads, [`stream`](Self::stream) keeps
+    /// the decoders open between batches.
     pub fn read_frames(&self, range: Range<usize>, columns: Option<&[&str]>) -> Result<Frames> {
+        self.read_frames_with(range, columns, &mut VideoPool::default())
+    }
+
+    fn read_frames_with(
+        &self,
+        range: Range<usize>,
+        columns: Option<&[&str]>,
+        pool: &mut VideoPool,
+    ) -> Result<Frames> {
         if range.start > range.end || range.end > self.num_frames() {
             return Err(Error::Usage(format!(
                 "frames {range:?} out of range (the dataset has {})",
                 self.num_frames()
             )));
         }
-        let feats = self.select(columns)?;
+        let all = self.select(columns)?;
         let mut out = Frames::default();
-        for f in &feats {
+        for f in &all {
             out.columns.insert(f.name.clone(), empty_column(f));
         }
         if range.is_empty() {
             return Ok(out);
         }
+        let (videos, feats): (Vec<FeatureSpec>, Vec<FeatureSpec>) =
+            all.into_iter().partition(|f| f.dtype == Dtype::Video);
         // Files are sorted by their first frame and cover disjoint ranges.
         let start = self
             .files
@@ -373,7 +478,188 @@ impl Dataset {
             let part = self.read_file_rows(file, lo - file.first, hi - lo, &feats)?;
             out.append(part);
         }
+        for v in &videos {
+            let imgs = self.decode_video(v, &out, pool)?;
+            out.columns.insert(v.name.clone(), Column::Image(imgs));
+        }
         Ok(out)
+    }
+
+    /// Stream the frames of `range` in batches of `batch` frames (the last
+    /// one shorter), keeping video decoders open so that consecutive
+    /// batches decode on without seeking.
+    pub fn stream(
+        &self,
+        range: Range<usize>,
+        columns: Option<&[&str]>,
+        batch: usize,
+    ) -> Result<FrameStream<'_>> {
+        if range.start > range.end || range.end > self.num_frames() {
+            return Err(Error::Usage(format!(
+                "frames {range:?} out of range (the dataset has {})",
+                self.num_frames()
+            )));
+        }
+        if batch == 0 {
+            return Err(Error::Usage("stream batch size must be positive".into()));
+        }
+        // Validate the names now rather than on the first batch.
+        self.select(columns)?;
+        Ok(FrameStream {
+            ds: self,
+            columns: columns.map(|c| c.iter().map(|s| s.to_string()).collect()),
+            next: range.start,
+            end: range.end,
+            batch,
+            pool: VideoPool::default(),
+        })
+    }
+
+    /// [`stream`](Self::stream) over one episode.
+    pub fn stream_episode(
+        &self,
+        episode_index: usize,
+        columns: Option<&[&str]>,
+        batch: usize,
+    ) -> Result<FrameStream<'_>> {
+        let ep = self.episode(episode_index)?;
+        self.stream(ep.frames(), columns, batch)
+    }
+
+    /// The camera features (`image` and `video`), in `info.json` order.
+    pub fn cameras(&self) -> Vec<&FeatureSpec> {
+        self.info
+            .features
+            .iter()
+            .filter(|f| f.dtype.is_visual())
+            .collect()
+    }
+
+    /// The mp4 holding an episode's frames of video feature `key`.
+    pub fn video_file(&self, key: &str, episode_index: usize) -> Result<PathBuf> {
+        let ep = self.episode(episode_index)?;
+        let meta = if self.info.is_v21() {
+            "meta/episodes.jsonl"
+        } else {
+            EPISODES_DIR
+        };
+        let span = ep.videos.get(key).ok_or_else(|| {
+            Error::format(
+                self.root.join(meta),
+                format!("videos/{key}/chunk_index"),
+                format!("episode {episode_index} has no video location for `{key}`"),
+            )
+        })?;
+        let rel = self
+            .info
+            .video_file(key, span.chunk_index, span.file_index)
+            .ok_or_else(|| {
+                Error::format(
+                    self.root.join(INFO_PATH),
+                    "video_path",
+                    format!("is null, but `{key}` is a video feature"),
+                )
+            })?;
+        Ok(self.root.join(rel))
+    }
+
+    /// Bound the decoded-frame cache (bytes of RGB data; default 256 MiB).
+    /// Shared by clones of this dataset. 0 disables it.
+    pub fn set_frame_cache_bytes(&self, bytes: usize) {
+        self.lock_cache().set_capacity(bytes);
+    }
+
+    /// `(frames, bytes)` held by the decoded-frame cache.
+    pub fn frame_cache_usage(&self) -> (usize, usize) {
+        let c = self.lock_cache();
+        (c.len(), c.used_bytes())
+    }
+
+    /// Decoder threads per video stream (0, the default: FFmpeg's choice).
+    pub fn with_video_threads(mut self, threads: usize) -> Self {
+        self.video_threads = threads;
+        self
+    }
+
+    fn lock_cache(&self) -> std::sync::MutexGuard<'_, FrameCache> {
+        // A panic while holding the lock cannot leave the cache
+        // inconsistent in a way that matters (worst case: a stale size
+        // count), so a poisoned lock is used as is.
+        self.cache.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Decode `feat`'s frames for the rows of `frames` (cache first).
+    fn decode_video(
+        &self,
+        feat: &FeatureSpec,
+        frames: &Frames,
+        pool: &mut VideoPool,
+    ) -> Result<Vec<RgbImage>> {
+        let key: std::sync::Arc<str> = feat.name.as_str().into();
+        let n = frames.len();
+        let mut out: Vec<Option<RgbImage>> = vec![None; n];
+        {
+            let mut c = self.lock_cache();
+            for (i, o) in out.iter_mut().enumerate() {
+                if let Some(img) = c.get(&(key.clone(), frames.index[i] as usize)) {
+                    *o = Some((*img).clone());
+                }
+            }
+        }
+        let (h, w) = feat.image_hw().unwrap_or((0, 0));
+        // Half a frame period: the nearest frame, never its neighbour.
+        let tolerance = 0.5 / f64::from(self.info.fps) - 1e-6;
+        let mut i = 0;
+        while i < n {
+            if out[i].is_some() {
+                i += 1;
+                continue;
+            }
+            let ep = frames.episode_index[i] as usize;
+            let mut j = i;
+            while j < n && frames.episode_index[j] as usize == ep && out[j].is_none() {
+                j += 1;
+            }
+            let path = self.video_file(&feat.name, ep)?;
+            let span = &self.episodes[ep].videos[&feat.name];
+            let times: Vec<f64> = (i..j)
+                .map(|k| span.from_timestamp + f64::from(frames.timestamp[k]))
+                .collect();
+            if times.windows(2).any(|t| t[1] <= t[0]) {
+                return Err(Error::format(
+                    self.root.join(&self.files[self.episode_file[ep]].rel),
+                    "timestamp",
+                    format!("episode {ep}'s timestamps do not increase"),
+                ));
+            }
+            let reader = pool.get(&path, &feat.name, self.video_threads)?;
+            let imgs = reader.frames_at(&times, tolerance)?;
+            let mut c = self.lock_cache();
+            for (k, img) in (i..j).zip(imgs) {
+                if (img.height() as usize, img.width() as usize) != (h, w) {
+                    return Err(Error::format(
+                        &path,
+                        &feat.name,
+                        format!(
+                            "decoded frames are {}x{} (HxW), info.json's shape is {:?}",
+                            img.height(),
+                            img.width(),
+                            feat.shape
+                        ),
+                    ));
+                }
+                c.insert(
+                    (key.clone(), frames.index[k] as usize),
+                    std::sync::Arc::new(img.clone()),
+                );
+                out[k] = Some(img);
+            }
+            i = j;
+        }
+        Ok(out
+            .into_iter()
+            .map(|o| o.expect("every row filled"))
+            .collect())
     }
 
     /// The data file (relative path) holding an episode.
@@ -403,10 +689,7 @@ impl Dataset {
                         return Err(Error::unsupported(
                             &self.root,
                             *n,
-                            format!(
-                                "reading {} features of shape {:?} (videos are issue #6)",
-                                f.dtype, f.shape
-                            ),
+                            format!("reading {} features of shape {:?}", f.dtype, f.shape),
                         ));
                     }
                     Ok(f.clone())
@@ -496,16 +779,17 @@ impl Dataset {
     }
 }
 
-/// Whether this crate can read the feature's column: images and 1-D
-/// numeric/string features. Videos (issue #6), other dtypes and 2-D+
-/// numeric arrays (HF `Array2D`…) open fine but are not read yet.
+/// Whether this crate can read the feature: images, videos (decoded from
+/// their mp4) and 1-D numeric/string features. Other dtypes and 2-D+
+/// numeric arrays (HF `Array2D`…) open fine but are not read.
 fn readable(f: &FeatureSpec) -> bool {
     match f.dtype {
         Dtype::Image => true,
+        Dtype::Video => f.image_hw().is_some(),
         Dtype::Float32 | Dtype::Float64 | Dtype::Int64 | Dtype::Bool | Dtype::String => {
             f.shape.len() == 1
         }
-        Dtype::Video | Dtype::Other(_) => false,
+        Dtype::Other(_) => false,
     }
 }
 
@@ -897,8 +1181,15 @@ fn episode_files(root: &Path) -> Result<Vec<PathBuf>> {
     Ok(out)
 }
 
-fn read_episodes(root: &Path, info: &Info, tasks: &[String]) -> Result<Vec<Episode>> {
+type EpisodeFields = Vec<serde_json::Map<String, Json>>;
+
+fn read_episodes(
+    root: &Path,
+    info: &Info,
+    tasks: &[String],
+) -> Result<(Vec<Episode>, EpisodeFields)> {
     let mut episodes: Vec<Episode> = Vec::new();
+    let mut fields: EpisodeFields = Vec::new();
     for path in episode_files(root)? {
         let (schema, batches) = read_all(&path, "episode metadata")?;
         for c in [
@@ -1036,11 +1327,52 @@ fn read_episodes(root: &Path, info: &Info, tasks: &[String]) -> Result<Vec<Episo
                         ));
                     }
                 }
+                let mut extra = serde_json::Map::new();
+                for (j, fld) in schema.fields().iter().enumerate() {
+                    let n = fld.name();
+                    let known = [
+                        "episode_index",
+                        "tasks",
+                        "length",
+                        "dataset_from_index",
+                        "dataset_to_index",
+                    ]
+                    .contains(&n.as_str())
+                        || ["stats/", "videos/", "data/", "meta/"]
+                            .iter()
+                            .any(|p| n.starts_with(p));
+                    if !known && let Some(v) = scalar_json(b.column(j).as_ref(), i) {
+                        extra.insert(n.clone(), v);
+                    }
+                }
+                fields.push(extra);
                 episodes.push(ep);
             }
         }
     }
-    Ok(episodes)
+    Ok((episodes, fields))
+}
+
+/// A scalar cell (bool, integer, float, string) as JSON; `None` for other
+/// types and nulls.
+fn scalar_json(a: &dyn Array, i: usize) -> Option<Json> {
+    if a.is_null(i) {
+        return None;
+    }
+    match a.data_type() {
+        DataType::Boolean => Some(Json::Bool(a.as_boolean().value(i))),
+        DataType::Int8 | DataType::Int16 | DataType::Int32 | DataType::Int64 => {
+            int_at(a, i).ok().map(Json::from)
+        }
+        DataType::UInt8 | DataType::UInt16 | DataType::UInt32 | DataType::UInt64 => {
+            int_at(a, i).ok().map(Json::from)
+        }
+        DataType::Float32 | DataType::Float64 => float_at(a, i).ok().map(Json::from),
+        DataType::Utf8 | DataType::LargeUtf8 | DataType::Utf8View => {
+            str_at(a, i).ok().map(Json::from)
+        }
+        _ => None,
+    }
 }
 
 fn episode_stats(
@@ -1097,7 +1429,7 @@ fn check_data_files(
     }
     let mut files = Vec::new();
     for ((c, f), eps) in &by_file {
-        let rel = info.data_file(*c, *f);
+        let rel = data_rel(info, *c, *f);
         let path = root.join(&rel);
         // Episodes of a file are consecutive: one frame range.
         let first = episodes[eps[0]].dataset_from_index;
@@ -1150,16 +1482,26 @@ fn check_data_files(
     let episode_file = episodes
         .iter()
         .map(|e| {
-            let rel = info.data_file(e.data_chunk_index, e.data_file_index);
+            let rel = data_rel(info, e.data_chunk_index, e.data_file_index);
             files.iter().position(|f| f.rel == rel).unwrap_or(0)
         })
         .collect();
     Ok((files, episode_file))
 }
 
+/// The data file of `(chunk, file)`: v3.0 `(chunk_index, file_index)`,
+/// v2.1 `(episode_chunk, episode_index)`.
+fn data_rel(info: &Info, chunk: usize, file: usize) -> String {
+    if info.is_v21() {
+        info.data_file_v21(file)
+    } else {
+        info.data_file(chunk, file)
+    }
+}
+
 /// A data file's column for `feat` has the type and shape `info.json` says.
 fn check_column(path: &Path, feat: &FeatureSpec, schema: &SchemaRef) -> Result<()> {
-    if !readable(feat) {
+    if !readable(feat) || feat.dtype == Dtype::Video {
         return Ok(());
     }
     let Some((_, fld)) = schema.column_with_name(&feat.name) else {

@@ -122,7 +122,7 @@ fn missing_meta_files() {
 fn bad_info_json() {
     let mut fx = Fixture::new();
     let root = fx.copy();
-    edit_info(&root, |v| v["codebase_version"] = "v2.1".into());
+    edit_info(&root, |v| v["codebase_version"] = "v1.6".into());
     let m = assert_format(Dataset::open(&root), "meta/info.json", "codebase_version");
     assert!(m.contains("v2.1"), "{m}");
 
