@@ -217,7 +217,7 @@ impl FeatureSpec {
                 return Err(Error::unsupported(
                     "",
                     &self.name,
-                    "writing video features (the writer stores images in parquet)",
+                    "declare cameras as image features; WriterOptions::video stores them as mp4",
                 ));
             }
             Dtype::Other(s) => {

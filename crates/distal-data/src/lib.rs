@@ -41,6 +41,7 @@ pub mod stats;
 mod v21;
 mod value;
 mod video;
+mod videoenc;
 mod writer;
 
 pub use error::{Error, Result};
@@ -56,6 +57,7 @@ pub use reader::{Dataset, Episode, FrameStream, Frames, VideoSpan};
 pub use stats::FeatureStats;
 pub use value::{Column, Frame, RgbImage, Value};
 pub use video::{DEFAULT_FRAME_CACHE_BYTES, decode_all_frames};
+pub use videoenc::VideoCodec;
 pub use writer::{DatasetWriter, WriterOptions};
 
 #[cfg(test)]

@@ -24,7 +24,7 @@ use crate::value::RgbImage;
 /// reached by decoding on instead of seeking (seconds).
 const DECODE_ON_S: f64 = 2.0;
 
-fn init() {
+pub(crate) fn init() {
     static INIT: Once = Once::new();
     INIT.call_once(|| {
         // Registers nothing on FFmpeg >= 4 but is the documented entry

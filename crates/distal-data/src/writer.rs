@@ -23,15 +23,24 @@ use crate::feature::{Dtype, FeatureSpec, default_feature_specs};
 use crate::imagecodec::{PngCompression, decode_png, encode_png};
 use crate::info::{
     CODEBASE_VERSION, DEFAULT_CHUNKS_SIZE, DEFAULT_DATA_FILE_SIZE_IN_MB, DEFAULT_DATA_PATH,
-    DEFAULT_VIDEO_FILE_SIZE_IN_MB, EPISODES_PATH, INFO_PATH, Info, PathArg, STATS_PATH, TASKS_PATH,
-    format_path, to_json_4,
+    DEFAULT_VIDEO_FILE_SIZE_IN_MB, DEFAULT_VIDEO_PATH, EPISODES_PATH, INFO_PATH, Info, PathArg,
+    STATS_PATH, TASKS_PATH, format_path, to_json_4,
 };
 use crate::sidecar::{SIDECAR_PATH, sidecar_text};
 use crate::stats::{
     FeatureStats, MinMaxKind, aggregate, image_sample_indices, image_stats, numeric_stats,
     stats_json,
 };
-use crate::value::{Frame, Value};
+use crate::value::{Frame, RgbImage, Value};
+use crate::videoenc::{VideoCodec, VideoEncoder};
+
+/// One video feature's output: the mp4 being written and where it is.
+struct VideoOut {
+    name: String,
+    encoder: Option<VideoEncoder>,
+    /// `(chunk_index, file_index)` of the open (or next) file.
+    at: (usize, usize),
+}
 
 /// How the writer lays out files. The defaults are LeRobot's.
 #[derive(Clone, Debug)]
@@ -44,6 +53,10 @@ pub struct WriterOptions {
     pub chunks_size: usize,
     /// PNG effort for image features.
     pub png_compression: PngCompression,
+    /// Store image features as mp4 video (LeRobot's `video` dtype, one
+    /// mp4 per camera shared by many episodes) instead of PNG in the
+    /// parquet. `None` (the default): PNG in parquet.
+    pub video: Option<VideoCodec>,
 }
 
 impl Default for WriterOptions {
@@ -52,6 +65,7 @@ impl Default for WriterOptions {
             data_files_size_in_mb: DEFAULT_DATA_FILE_SIZE_IN_MB,
             chunks_size: DEFAULT_CHUNKS_SIZE,
             png_compression: PngCompression::default(),
+            video: None,
         }
     }
 }
@@ -64,6 +78,8 @@ enum Buf {
     Bool(Vec<bool>),
     Str(Vec<String>),
     Png(Vec<Vec<u8>>),
+    /// Frames of a feature stored as video, encoded at save time.
+    Raw(Vec<RgbImage>),
 }
 
 impl Buf {
@@ -87,6 +103,7 @@ impl Buf {
             Buf::Bool(v) => v.clear(),
             Buf::Str(v) => v.clear(),
             Buf::Png(v) => v.clear(),
+            Buf::Raw(v) => v.clear(),
         }
     }
 }
@@ -105,6 +122,8 @@ struct EpisodeRecord {
     from: usize,
     /// In `info.features` order, features with stats only.
     stats: Vec<(String, FeatureStats, MinMaxKind)>,
+    /// Per video feature (in `videos` order): chunk, file, from, to.
+    videos: Vec<(usize, usize, f64, f64)>,
 }
 
 /// Writes a LeRobot v3.0 dataset (images in parquet).
@@ -161,6 +180,7 @@ pub struct DatasetWriter {
     extras: Vec<Option<Json>>,
     total_frames: usize,
     failed: bool,
+    videos: Vec<VideoOut>,
 }
 
 impl std::fmt::Debug for DatasetWriter {
@@ -236,9 +256,49 @@ impl DatasetWriter {
         }
         let tmp = make_temp_dir(&root)?;
 
-        let mut all = features.clone();
+        let as_video = |f: &FeatureSpec| options.video.is_some() && f.dtype == Dtype::Image;
+        let mut all: Vec<FeatureSpec> = features
+            .iter()
+            .map(|f| {
+                let Some(codec) = options.video.filter(|_| as_video(f)) else {
+                    return f.clone();
+                };
+                let (h, w) = f.image_hw().expect("validated image shape");
+                let mut v = f.clone();
+                v.dtype = Dtype::Video;
+                v.extra.retain(|(k, _)| k != "info");
+                v.extra.push((
+                    "info".into(),
+                    serde_json::json!({
+                        "video.height": h,
+                        "video.width": w,
+                        "video.codec": codec.info_name(),
+                        "video.pix_fmt": "yuv420p",
+                        "video.is_depth_map": false,
+                        "video.fps": fps,
+                        "video.channels": 3,
+                        "has_audio": false,
+                    }),
+                ));
+                v
+            })
+            .collect();
         all.extend(default_feature_specs());
-        let fields: Vec<Field> = all
+        let in_parquet: Vec<FeatureSpec> = all
+            .iter()
+            .filter(|f| f.dtype != Dtype::Video)
+            .cloned()
+            .collect();
+        let videos: Vec<VideoOut> = all
+            .iter()
+            .filter(|f| f.dtype == Dtype::Video)
+            .map(|f| VideoOut {
+                name: f.name.clone(),
+                encoder: None,
+                at: (0, 0),
+            })
+            .collect();
+        let fields: Vec<Field> = in_parquet
             .iter()
             .map(|f| {
                 Field::new(
@@ -249,14 +309,14 @@ impl DatasetWriter {
             })
             .collect();
         let mut md = HashMap::new();
-        md.insert("huggingface".to_string(), hf_features_json(&all));
+        md.insert("huggingface".to_string(), hf_features_json(&in_parquet));
         let schema = Arc::new(Schema::new_with_metadata(fields, md));
 
         let mut props = WriterProperties::builder()
             .set_compression(Compression::SNAPPY)
             .set_created_by(format!("distal-data {}", env!("CARGO_PKG_VERSION")));
         for f in &features {
-            if f.dtype == Dtype::Image {
+            if f.dtype == Dtype::Image && !as_video(f) {
                 props = props.set_column_dictionary_enabled(
                     ColumnPath::new(vec![f.name.clone(), "bytes".into()]),
                     false,
@@ -276,13 +336,23 @@ impl DatasetWriter {
             fps,
             splits: Default::default(),
             data_path: DEFAULT_DATA_PATH.to_string(),
-            video_path: None,
+            video_path: (!videos.is_empty()).then(|| DEFAULT_VIDEO_PATH.to_string()),
             features: all,
             extra: Default::default(),
         };
         tracing::debug!(root = %root.display(), tmp = %tmp.display(), "creating LeRobot v3.0 dataset");
         Ok(DatasetWriter {
-            bufs: features.iter().map(Buf::for_feature).collect(),
+            bufs: features
+                .iter()
+                .map(|f| {
+                    if as_video(f) {
+                        Buf::Raw(Vec::new())
+                    } else {
+                        Buf::for_feature(f)
+                    }
+                })
+                .collect(),
+            videos,
             user: features,
             root,
             tmp: Some(tmp),
@@ -301,6 +371,18 @@ impl DatasetWriter {
             total_frames: 0,
             failed: false,
         })
+    }
+
+    /// Roll video files over at this size (LeRobot's
+    /// `video_files_size_in_mb`, 200); before the first episode only.
+    pub fn set_video_files_size_in_mb(&mut self, mb: f64) -> Result<()> {
+        if !self.episodes.is_empty() || mb.is_nan() || mb <= 0.0 {
+            return Err(Error::Usage(
+                "video_files_size_in_mb: a positive size, before the first episode".into(),
+            ));
+        }
+        self.info.video_files_size_in_mb = mb;
+        Ok(())
     }
 
     /// The features as they will appear in `info.json` (yours, then
@@ -395,10 +477,11 @@ impl DatasetWriter {
                             ),
                         ));
                     }
-                    png =
-                        Some(encode_png(img, self.options.png_compression).map_err(|e| {
+                    if self.options.video.is_none() {
+                        png = Some(encode_png(img, self.options.png_compression).map_err(|e| {
                             Error::input(&f.name, format!("PNG encoding failed: {e}"))
                         })?);
+                    }
                 }
                 _ => return Err(mismatch()),
             }
@@ -427,6 +510,7 @@ impl DatasetWriter {
                 (Buf::Bool(b), Value::Bool(x)) => b.extend_from_slice(&x),
                 (Buf::Str(b), Value::String(x)) => b.push(x),
                 (Buf::Png(b), Value::Image(_)) => b.push(png.expect("encoded above")),
+                (Buf::Raw(b), Value::Image(img)) => b.push(img),
                 _ => unreachable!("types checked above"),
             }
         }
@@ -574,6 +658,16 @@ impl DatasetWriter {
                         Some((image_stats(&sampled), MinMaxKind::Float)),
                     )
                 }
+                Buf::Raw(v) => {
+                    // LeRobot's video stats: the sampled frames before
+                    // encoding, as for images.
+                    let sampled: Vec<RgbImage> = image_sample_indices(v.len())
+                        .into_iter()
+                        .map(|i| v[i].clone())
+                        .collect();
+                    stats.push((f.name.clone(), image_stats(&sampled), MinMaxKind::Float));
+                    continue;
+                }
             };
             cols.push(arr);
             if let Some((s, k)) = st {
@@ -652,6 +746,7 @@ impl DatasetWriter {
             .and_then(|_| open.writer.flush())
             .map_err(|e| Error::parquet(&open.path, e))?;
         open.frames += len;
+        let videos = self.encode_videos(len)?;
 
         self.episodes.push(EpisodeRecord {
             tasks: ep_tasks,
@@ -660,12 +755,62 @@ impl DatasetWriter {
             file,
             from,
             stats,
+            videos,
         });
         self.extras.push(extra);
         self.total_frames += len;
         self.clear_episode();
         tracing::debug!(episode = ep, frames = len, "saved episode");
         Ok(ep)
+    }
+
+    /// Append the episode's frames of every video feature to its mp4
+    /// (rolling over to a new file at `video_files_size_in_mb`, as LeRobot
+    /// does); returns each feature's (chunk, file, from, to).
+    fn encode_videos(&mut self, len: usize) -> Result<Vec<(usize, usize, f64, f64)>> {
+        let fps = self.info.fps;
+        let limit = self.info.video_files_size_in_mb * 1024.0 * 1024.0;
+        let tmp = self.tmp_path().to_path_buf();
+        let mut out = Vec::with_capacity(self.videos.len());
+        for (f, buf) in self.user.iter().zip(&self.bufs) {
+            let Buf::Raw(frames) = buf else { continue };
+            let vo = self
+                .videos
+                .iter_mut()
+                .find(|v| v.name == f.name)
+                .expect("a video output per video feature");
+            if let Some(enc) = &vo.encoder
+                && enc.frames() > 0
+                && enc.bytes() as f64 >= limit
+            {
+                vo.encoder.take().expect("checked").finish()?;
+                vo.at = next_file(vo.at, self.options.chunks_size);
+            }
+            if vo.encoder.is_none() {
+                let rel = self
+                    .info
+                    .video_file(&f.name, vo.at.0, vo.at.1)
+                    .expect("video_path set when there are videos");
+                let (h, w) = f.image_hw().expect("validated image shape");
+                vo.encoder = Some(VideoEncoder::create(
+                    &tmp.join(rel),
+                    &f.name,
+                    self.options
+                        .video
+                        .expect("video features only with a codec"),
+                    w as u32,
+                    h as u32,
+                    fps,
+                )?);
+            }
+            let enc = vo.encoder.as_mut().expect("opened above");
+            let from = enc.frames() as f64 / f64::from(fps);
+            for img in frames {
+                enc.push(img)?;
+            }
+            out.push((vo.at.0, vo.at.1, from, from + len as f64 / f64::from(fps)));
+        }
+        Ok(out)
     }
 
     fn tmp_path(&self) -> &Path {
@@ -706,6 +851,11 @@ impl DatasetWriter {
 
     fn finish_inner(&mut self) -> Result<PathBuf> {
         self.close_data_file()?;
+        for v in &mut self.videos {
+            if let Some(enc) = v.encoder.take() {
+                enc.finish()?;
+            }
+        }
         let tmp = self.tmp_path().to_path_buf();
 
         // meta/tasks.parquet
@@ -798,6 +948,16 @@ impl DatasetWriter {
             Field::new("dataset_from_index", DataType::Int64, true),
             Field::new("dataset_to_index", DataType::Int64, true),
         ];
+        for v in &self.videos {
+            for (k, t) in [
+                ("chunk_index", DataType::Int64),
+                ("file_index", DataType::Int64),
+                ("from_timestamp", DataType::Float64),
+                ("to_timestamp", DataType::Float64),
+            ] {
+                fields.push(Field::new(format!("videos/{}/{k}", v.name), t, true));
+            }
+        }
         let nested_type = |shape: &[usize], leaf: DataType| {
             let mut t = leaf;
             for _ in shape {
@@ -912,6 +1072,16 @@ impl DatasetWriter {
                 ints(&|_, e| e.from),
                 ints(&|_, e| e.from + e.length),
             ];
+            for vi in 0..self.videos.len() {
+                cols.push(ints(&|_, e| e.videos[vi].0));
+                cols.push(ints(&|_, e| e.videos[vi].1));
+                cols.push(Arc::new(Float64Array::from(
+                    group.iter().map(|e| e.videos[vi].2).collect::<Vec<_>>(),
+                )));
+                cols.push(Arc::new(Float64Array::from(
+                    group.iter().map(|e| e.videos[vi].3).collect::<Vec<_>>(),
+                )));
+            }
             for (si, (_, shape, kind)) in stat_names.iter().enumerate() {
                 fn pick(e: &EpisodeRecord, si: usize) -> &FeatureStats {
                     &e.stats[si].1
@@ -961,8 +1131,9 @@ impl DatasetWriter {
 impl Drop for DatasetWriter {
     fn drop(&mut self) {
         if let Some(tmp) = self.tmp.take() {
-            // Close the open file handle before removing the directory.
+            // Close the open file handles before removing the directory.
             self.open = None;
+            self.videos.clear();
             if let Err(e) = std::fs::remove_dir_all(&tmp) {
                 tracing::warn!(tmp = %tmp.display(), error = %e, "could not remove the unfinished dataset");
             } else {
