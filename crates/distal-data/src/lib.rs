@@ -71,5 +71,6 @@ mod tests {
         send_sync::<crate::Dataset>();
         send_sync::<crate::Error>();
         send::<crate::DatasetWriter>();
+        send::<crate::FrameStream<'static>>();
     }
 }

@@ -35,6 +35,17 @@ pub(crate) fn init() {
     });
 }
 
+/// An RGB/YUV converter that may move between threads.
+pub(crate) struct Scaler(pub(crate) scaling::Context);
+
+// SAFETY: `scaling::Context` wraps an `SwsContext*` that this value owns
+// exclusively (created by `sws_getContext`, freed on drop, never shared or
+// aliased). libswscale keeps no thread-local or thread-affine state in it;
+// FFmpeg only forbids *concurrent* use of one context, and `Scaler` is not
+// `Sync`, so it is only ever used through `&mut` from one thread at a time.
+// Moving it to another thread is therefore sound.
+unsafe impl Send for Scaler {}
+
 /// An open mp4: demuxer, decoder and RGB converter for its first video
 /// stream, with the decode position kept so that consecutive requests
 /// decode on without seeking.
@@ -45,7 +56,7 @@ pub(crate) struct VideoReader {
     stream: usize,
     time_base: f64,
     decoder: ff::decoder::Video,
-    scaler: Option<(Pixel, u32, u32, scaling::Context)>,
+    scaler: Option<(Pixel, u32, u32, Scaler)>,
     /// Decoded frames not consumed yet, in presentation order.
     pending: VecDeque<(f64, RgbImage)>,
     /// Presentation time of the last decoded frame.
@@ -182,11 +193,11 @@ impl VideoReader {
         if !matches!(&self.scaler, Some((f, ww, hh, _)) if *f == fmt && *ww == w && *hh == h) {
             let sc = scaling::Context::get(fmt, w, h, Pixel::RGB24, w, h, scaling::Flags::BILINEAR)
                 .map_err(|e| self.err(format!("cannot convert {fmt:?} to RGB: {e}")))?;
-            self.scaler = Some((fmt, w, h, sc));
+            self.scaler = Some((fmt, w, h, Scaler(sc)));
         }
         let mut rgb = ff::frame::Video::empty();
         let (_, _, _, sc) = self.scaler.as_mut().expect("set above");
-        sc.run(frame, &mut rgb).map_err(|e| {
+        sc.0.run(frame, &mut rgb).map_err(|e| {
             Error::format(
                 &self.path,
                 &self.field,

@@ -54,7 +54,7 @@ pub(crate) struct VideoEncoder {
     field: String,
     octx: ff::format::context::Output,
     enc: ff::encoder::video::Encoder,
-    scaler: scaling::Context,
+    scaler: crate::video::Scaler,
     stream: usize,
     enc_tb: Rational,
     st_tb: Rational,
@@ -174,7 +174,7 @@ impl VideoEncoder {
             field: field.to_string(),
             octx,
             enc,
-            scaler,
+            scaler: crate::video::Scaler(scaler),
             stream,
             enc_tb,
             st_tb,
@@ -223,6 +223,7 @@ impl VideoEncoder {
         }
         let mut yuv = ff::frame::Video::empty();
         self.scaler
+            .0
             .run(&rgb, &mut yuv)
             .map_err(|e| Error::format(&self.path, &self.field, format!("RGB to yuv420p: {e}")))?;
         yuv.set_pts(Some(self.frames));
