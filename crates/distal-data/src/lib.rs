@@ -29,6 +29,7 @@
 #![warn(missing_docs)]
 
 mod arrowutil;
+pub mod copy;
 mod error;
 mod feature;
 pub mod frametable;
@@ -44,6 +45,7 @@ mod video;
 mod videoenc;
 mod writer;
 
+pub use copy::{ColumnNaming, write_copy_with_columns, write_copy_with_sidecar};
 pub use error::{Error, Result};
 pub use feature::{DEFAULT_FEATURES, Dtype, FeatureSpec};
 pub use frametable::{TableColumn, write_frame_table};

@@ -662,6 +662,15 @@ impl Dataset {
             .collect())
     }
 
+    /// Every data file: (relative path, global index of its first row,
+    /// rows), in frame order.
+    pub(crate) fn data_file_ranges(&self) -> Vec<(String, usize, usize)> {
+        self.files
+            .iter()
+            .map(|f| (f.rel.clone(), f.first, f.rows))
+            .collect()
+    }
+
     /// The data file (relative path) holding an episode.
     pub fn episode_data_file(&self, episode_index: usize) -> Result<&str> {
         self.episode(episode_index)?;

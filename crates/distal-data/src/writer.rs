@@ -1161,7 +1161,7 @@ fn next_file((chunk, file): (usize, usize), chunks_size: usize) -> (usize, usize
     }
 }
 
-fn make_temp_dir(root: &Path) -> Result<PathBuf> {
+pub(crate) fn make_temp_dir(root: &Path) -> Result<PathBuf> {
     let parent = match root.parent() {
         Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
         _ => PathBuf::from("."),
