@@ -68,6 +68,9 @@ enum Command {
     /// Benchmarks against the reference implementations.
     #[command(subcommand)]
     Bench(cmd::bench::BenchCommand),
+    /// LeRobot datasets (v3.0, v2.1): info, frames.
+    #[command(subcommand)]
+    Dataset(cmd::dataset::DatasetCommand),
 }
 
 /// candle sizes its matmul parallelism from `RAYON_NUM_THREADS` (falling
@@ -112,6 +115,7 @@ fn main() -> std::process::ExitCode {
         Command::Auroc(a) => cmd::auroc::run(a),
         Command::Sim(c) => cmd::sim::run(c),
         Command::Bench(c) => cmd::bench::run(c),
+        Command::Dataset(c) => cmd::dataset::run(c),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
