@@ -11,6 +11,7 @@ then decodes every frame of each file:
     lerobot 0.4.4 (torchcodec; its VideoDecoder runs 1 FFmpeg thread) and
     for "pyav"; torch.set_num_threads(1). A fresh decoder cache each run, so
     opening the file is timed, as on distal's side.
+  - torchcodec alone (uint8, no conversion to float), for reference.
   - distal: `distal dataset bench-decode FILE --decoder-threads 1 --repeat 1`
     (decode + conversion to RGB8; it times itself, excluding process start).
 
@@ -80,6 +81,19 @@ def lerobot_fps(path: pathlib.Path, backend: str) -> float:
     return N / dt
 
 
+def torchcodec_raw_fps(path: pathlib.Path) -> float:
+    """torchcodec alone (the decoder under LeRobot's default backend), uint8
+    frames, no float conversion: decode + RGB only, as distal's side."""
+    from torchcodec.decoders import VideoDecoder
+
+    t = time.perf_counter()
+    dec = VideoDecoder(str(path), num_ffmpeg_threads=1, seek_mode="approximate")
+    frames = dec.get_frames_at(indices=list(range(N))).data
+    dt = time.perf_counter() - t
+    assert tuple(frames.shape) == (N, 3, H, W) and frames.dtype == torch.uint8, frames.shape
+    return N / dt
+
+
 def distal_fps(path: pathlib.Path) -> float:
     r = subprocess.run(
         [str(DISTAL), "dataset", "bench-decode", str(path), "--decoder-threads", "1", "--repeat", "1"],
@@ -97,20 +111,22 @@ def main() -> None:
         vids = make_videos(pathlib.Path(d))
         rows = []
         for codec, p in vids.items():
-            best = {"distal": 0.0, "torchcodec": 0.0, "pyav": 0.0}
+            best = {"distal": 0.0, "torchcodec": 0.0, "pyav": 0.0, "raw": 0.0}
             lerobot_fps(p, "torchcodec")  # warm-up (page cache, library init)
             distal_fps(p)
             for _ in range(rounds):
                 best["distal"] = max(best["distal"], distal_fps(p))
                 best["torchcodec"] = max(best["torchcodec"], lerobot_fps(p, "torchcodec"))
                 best["pyav"] = max(best["pyav"], lerobot_fps(p, "pyav"))
+                best["raw"] = max(best["raw"], torchcodec_raw_fps(p))
             rows.append((codec, p.stat().st_size, best))
     print(f"{W}x{H}, {N} frames, 1 decoder thread, best of {rounds} interleaved rounds")
+    print("frames/s:")
     print(f"{'codec':<10} {'MB':>6} {'distal':>9} {'lerobot(torchcodec)':>20} {'lerobot(pyav)':>14} "
-          f"{'ratio vs default':>17}")
+          f"{'torchcodec uint8':>17} {'distal/lerobot':>15} {'distal/torchcodec uint8':>24}")
     for codec, size, b in rows:
         print(f"{codec:<10} {size / 1e6:6.2f} {b['distal']:9.1f} {b['torchcodec']:20.1f} {b['pyav']:14.1f} "
-              f"{b['distal'] / b['torchcodec']:16.2f}x")
+              f"{b['raw']:17.1f} {b['distal'] / b['torchcodec']:14.2f}x {b['distal'] / b['raw']:23.2f}x")
 
 
 if __name__ == "__main__":

@@ -1190,7 +1190,7 @@ fn episode_files(root: &Path) -> Result<Vec<PathBuf>> {
     Ok(out)
 }
 
-type EpisodeFields = Vec<serde_json::Map<String, Json>>;
+pub(crate) type EpisodeFields = Vec<serde_json::Map<String, Json>>;
 
 fn read_episodes(
     root: &Path,

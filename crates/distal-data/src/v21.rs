@@ -105,7 +105,7 @@ pub(crate) fn read_episodes(
     root: &Path,
     info: &Info,
     tasks: &[String],
-) -> Result<(Vec<Episode>, Vec<serde_json::Map<String, Json>>)> {
+) -> Result<(Vec<Episode>, crate::reader::EpisodeFields)> {
     let path = root.join(EPISODES_JSONL_PATH);
     let mut episodes: Vec<Episode> = Vec::new();
     let mut extra = Vec::new();

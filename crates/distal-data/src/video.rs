@@ -57,6 +57,9 @@ pub(crate) struct VideoReader {
     time_base: f64,
     decoder: ff::decoder::Video,
     scaler: Option<(Pixel, u32, u32, Scaler)>,
+    /// Reused decoder output and RGB buffers (no allocation per frame).
+    frame: ff::frame::Video,
+    rgb: ff::frame::Video,
     /// Decoded frames not consumed yet, in presentation order.
     pending: VecDeque<(f64, RgbImage)>,
     /// Presentation time of the last decoded frame.
@@ -117,6 +120,8 @@ impl VideoReader {
             time_base,
             decoder,
             scaler: None,
+            frame: ff::frame::Video::empty(),
+            rgb: ff::frame::Video::empty(),
             pending: VecDeque::new(),
             position: None,
             eof: false,
@@ -143,16 +148,16 @@ impl VideoReader {
 
     /// Decode one more frame into `pending`; false at the end of the file.
     fn decode_one(&mut self) -> Result<bool> {
-        let mut frame = ff::frame::Video::empty();
         loop {
-            match self.decoder.receive_frame(&mut frame) {
+            match self.decoder.receive_frame(&mut self.frame) {
                 Ok(()) => {
-                    let pts = frame
+                    let pts = self
+                        .frame
                         .timestamp()
-                        .or(frame.pts())
+                        .or(self.frame.pts())
                         .ok_or_else(|| self.err("decoded frame has no timestamp".into()))?;
                     let t = pts as f64 * self.time_base;
-                    let img = self.to_rgb(&frame)?;
+                    let img = self.convert_rgb()?;
                     self.decoded += 1;
                     self.position = Some(t);
                     self.pending.push_back((t, img));
@@ -185,7 +190,8 @@ impl VideoReader {
         }
     }
 
-    fn to_rgb(&mut self, frame: &ff::frame::Video) -> Result<RgbImage> {
+    fn convert_rgb(&mut self) -> Result<RgbImage> {
+        let frame = &self.frame;
         let (fmt, w, h) = (frame.format(), frame.width(), frame.height());
         if w == 0 || h == 0 {
             return Err(self.err("decoded an empty frame".into()));
@@ -194,10 +200,11 @@ impl VideoReader {
             let sc = scaling::Context::get(fmt, w, h, Pixel::RGB24, w, h, scaling::Flags::BILINEAR)
                 .map_err(|e| self.err(format!("cannot convert {fmt:?} to RGB: {e}")))?;
             self.scaler = Some((fmt, w, h, Scaler(sc)));
+            self.rgb = ff::frame::Video::empty();
         }
-        let mut rgb = ff::frame::Video::empty();
         let (_, _, _, sc) = self.scaler.as_mut().expect("set above");
-        sc.0.run(frame, &mut rgb).map_err(|e| {
+        let rgb = &mut self.rgb;
+        sc.0.run(&self.frame, rgb).map_err(|e| {
             Error::format(
                 &self.path,
                 &self.field,
@@ -207,10 +214,15 @@ impl VideoReader {
         let stride = rgb.stride(0);
         let row = w as usize * 3;
         let src = rgb.data(0);
-        let mut data = Vec::with_capacity(row * h as usize);
-        for y in 0..h as usize {
-            data.extend_from_slice(&src[y * stride..y * stride + row]);
-        }
+        let data = if stride == row {
+            src[..row * h as usize].to_vec()
+        } else {
+            let mut data = Vec::with_capacity(row * h as usize);
+            for y in 0..h as usize {
+                data.extend_from_slice(&src[y * stride..y * stride + row]);
+            }
+            data
+        };
         RgbImage::new(w, h, data)
     }
 

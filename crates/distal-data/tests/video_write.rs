@@ -113,7 +113,7 @@ fn check(codec: VideoCodec, video_mb: Option<f64>) {
                 .iter()
                 .map(|e| e.videos["observation.images.cam"].from_timestamp)
                 .collect();
-            assert_eq!(t, vec![0.0, 6.0 / 15.0, 15.0 / 15.0]);
+            assert_eq!(t, vec![0.0, 6.0 / 15.0, 1.0]);
         }
         Some(_) => assert_eq!(files.len(), 3, "{files:?}"),
     }
