@@ -425,8 +425,9 @@ impl Dataset {
     }
 
     /// Read one episode's frames. `columns`: feature names to read, or
-    /// `None` for every feature stored in the data files (the default
-    /// columns always come).
+    /// `None` for every readable feature, video features included (the
+    /// default columns always come). Video frames are decoded (see
+    /// [`read_frames`](Self::read_frames)).
     pub fn read_episode(&self, episode_index: usize, columns: Option<&[&str]>) -> Result<Frames> {
         let ep = self.episode(episode_index)?;
         self.read_frames(ep.frames(), columns)
