@@ -296,6 +296,23 @@ impl Dataset {
                 })?;
                 Some(parse_stats_json(&v).map_err(|(f, m)| Error::format(&stats_path, f, m))?)
             }
+            // v2.1 keeps only per-episode stats: aggregate them as LeRobot
+            // does when it loads such a dataset.
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound && v21 => {
+                let mut agg = BTreeMap::new();
+                for f in &info.features {
+                    let parts: Vec<&FeatureStats> = episodes
+                        .iter()
+                        .filter_map(|e| e.stats.get(&f.name))
+                        .collect();
+                    if parts.len() == episodes.len()
+                        && let Some(s) = crate::stats::aggregate(&parts)
+                    {
+                        agg.insert(f.name.clone(), s);
+                    }
+                }
+                (!agg.is_empty()).then_some(agg)
+            }
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
             Err(e) => return Err(Error::io(&stats_path, e)),
         };

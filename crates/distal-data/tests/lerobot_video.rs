@@ -203,4 +203,58 @@ fn v21_images_in_parquet_exact() {
         f.column("action"),
         Some(Column::Float32 { width: 2, .. })
     ));
+    // No meta/stats.json in v2.1: aggregated from the episodes, as LeRobot does.
+    let agg = &ds.stats().unwrap()["observation.state"];
+    assert_eq!(agg.count, 16);
+    assert_eq!(agg.min, vec![0.0, -1.5, 0.0]);
+    assert_eq!(agg.max, vec![4.0, 0.0, 0.75]);
+    let want_mean0 = (1.0 * 5.0 + 2.5 * 7.0 + 2.75 * 4.0) / 16.0;
+    assert!((agg.mean[0] - want_mean0).abs() < 1e-12, "{:?}", agg.mean);
+}
+
+#[test]
+fn frame_cache_stays_within_its_bound_and_serves_hits() {
+    // A private copy, so that its mp4 can be destroyed after decoding.
+    let tmp = tempfile::tempdir().unwrap();
+    let src = dir().join("lerobot_v30_h264");
+    for e in walk(&src) {
+        let to = tmp.path().join(e.strip_prefix(&src).unwrap());
+        std::fs::create_dir_all(to.parent().unwrap()).unwrap();
+        std::fs::copy(&e, &to).unwrap();
+    }
+    let ds = Dataset::open(tmp.path()).unwrap();
+    let frame = 32 * 32 * 3;
+    ds.set_frame_cache_bytes(5 * frame);
+    let cam = CAMS[0];
+    let all = ds.read_frames(0..16, Some(&[cam])).unwrap();
+    let (n, bytes) = ds.frame_cache_usage();
+    assert_eq!(
+        (n, bytes),
+        (5, 5 * frame),
+        "the 5 most recent frames are kept"
+    );
+    // With the mp4 gone, the cached frames (11..16) still come back, equal,
+    // also through a clone (the cache is shared); others fail.
+    std::fs::write(ds.video_file(cam, 0).unwrap(), b"gone").unwrap();
+    let again = ds.clone().read_frames(11..16, Some(&[cam])).unwrap();
+    assert_eq!(
+        again.column(cam).unwrap().as_images().unwrap(),
+        &all.column(cam).unwrap().as_images().unwrap()[11..16]
+    );
+    assert!(ds.read_frames(0..1, Some(&[cam])).is_err());
+    ds.set_frame_cache_bytes(0);
+    assert_eq!(ds.frame_cache_usage(), (0, 0));
+}
+
+fn walk(d: &std::path::Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(d).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_dir() {
+            out.extend(walk(&p));
+        } else {
+            out.push(p);
+        }
+    }
+    out
 }
