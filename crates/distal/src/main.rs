@@ -84,6 +84,9 @@ enum Command {
     Bench(cmd::bench::BenchCommand),
     /// Serve a policy over openpi's websocket protocol (LIBERO, robots).
     Serve(cmd::serve::ServeArgs),
+    /// LeRobot datasets (v3.0, v2.1): info, frames.
+    #[command(subcommand)]
+    Dataset(cmd::dataset::DatasetCommand),
 }
 
 /// candle sizes its matmul parallelism from `RAYON_NUM_THREADS` (falling
@@ -129,6 +132,7 @@ fn main() -> std::process::ExitCode {
         Command::Sim(c) => cmd::sim::run(c),
         Command::Bench(c) => cmd::bench::run(c),
         Command::Serve(a) => cmd::serve::run(a),
+        Command::Dataset(c) => cmd::dataset::run(c),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
