@@ -152,17 +152,7 @@ fn demos(a: &DemosArgs) -> Result<()> {
             bail!("{flag} must be between 8 and 512 pixels");
         }
     }
-    let mut variants = Vec::new();
-    for t in &a.task {
-        if t == "all" {
-            variants.extend(TaskKind::ALL.iter().map(|&k| Variant::clean(k)));
-        } else {
-            variants.push(
-                t.parse::<Variant>()
-                    .map_err(|e| anyhow::anyhow!("--task: {e}"))?,
-            );
-        }
-    }
+    let variants = parse_variants(&a.task)?;
     let cfg = record::recording_config(a.image_size, a.wrist_size);
     let mut writer = DatasetWriter::create_with(
         &a.out,
@@ -308,4 +298,21 @@ fn bench(a: &SimBenchArgs) -> Result<()> {
     }
     println!("\nslowest task with rendering: {worst:.0} steps/s on one thread (target ≥ 5000)");
     Ok(())
+}
+
+/// `--task` values: variants (`push_block`, `push_block/camera/2`) or `all`
+/// (every clean task).
+pub(crate) fn parse_variants(tasks: &[String]) -> Result<Vec<Variant>> {
+    let mut variants = Vec::new();
+    for t in tasks {
+        if t == "all" {
+            variants.extend(TaskKind::ALL.iter().map(|&k| Variant::clean(k)));
+        } else {
+            variants.push(
+                t.parse::<Variant>()
+                    .map_err(|e| anyhow::anyhow!("--task: {e}"))?,
+            );
+        }
+    }
+    Ok(variants)
 }

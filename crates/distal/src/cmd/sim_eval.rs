@@ -7,7 +7,7 @@ use clap::Args;
 use distal::pipeline::remote::RemotePolicy;
 use distal::pipeline::rollout::{RolloutConfig, run_episodes_with};
 use distal::progress;
-use distal_sim::{EnvConfig, TaskKind, Variant};
+use distal_sim::{EnvConfig, Variant};
 
 /// Run benchmark episodes through an openpi-protocol policy server.
 ///
@@ -85,17 +85,7 @@ pub fn run(a: &EvalArgs) -> Result<()> {
     if !(8..=512).contains(&a.image_size) {
         bail!("--image-size must be between 8 and 512 pixels");
     }
-    let mut variants = Vec::new();
-    for t in &a.task {
-        if t == "all" {
-            variants.extend(TaskKind::ALL.iter().map(|&k| Variant::clean(k)));
-        } else {
-            variants.push(
-                t.parse::<Variant>()
-                    .map_err(|e| anyhow::anyhow!("--task: {e}"))?,
-            );
-        }
-    }
+    let variants = super::sim::parse_variants(&a.task)?;
     let episodes: Vec<(Variant, u64)> = variants
         .iter()
         .flat_map(|&v| (0..a.episodes as u64).map(move |i| (v, a.seed + i)))
