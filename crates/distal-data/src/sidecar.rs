@@ -37,9 +37,14 @@ pub(crate) fn sidecar_text(extras: &[Option<Json>]) -> String {
     out
 }
 
-pub(crate) fn parse_sidecar(text: &str, path: &Path, episodes: usize) -> Result<Vec<Json>> {
+/// The lines of JSONL `bytes` (from `path`, for errors) as JSON values with
+/// their 1-based line numbers; blank lines are skipped.
+pub(crate) fn parse_jsonl(bytes: &[u8], path: &Path) -> Result<Vec<(usize, Json)>> {
     let mut out = Vec::new();
-    for (i, line) in text.lines().enumerate() {
+    for (i, line) in bytes.split(|&b| b == b'\n').enumerate() {
+        let line = std::str::from_utf8(line).map_err(|e| {
+            Error::format(path, "", format!("line {} is not valid UTF-8 ({e})", i + 1))
+        })?;
         if line.trim().is_empty() {
             continue;
         }
@@ -48,6 +53,15 @@ pub(crate) fn parse_sidecar(text: &str, path: &Path, episodes: usize) -> Result<
             line: Some(i + 1),
             source: e,
         })?;
+        out.push((i + 1, v));
+    }
+    Ok(out)
+}
+
+pub(crate) fn parse_sidecar(text: &str, path: &Path, episodes: usize) -> Result<Vec<Json>> {
+    let mut out = Vec::new();
+    for (line, v) in parse_jsonl(text.as_bytes(), path)? {
+        let i = line - 1;
         let ep = out.len();
         match v.get("episode_index").and_then(Json::as_u64) {
             Some(x) if x == ep as u64 => {}

@@ -31,22 +31,7 @@ fn read_jsonl(path: &Path, what: &'static str) -> Result<Vec<(usize, Json)>> {
         }
         Err(e) => return Err(Error::io(path, e)),
     };
-    let mut out = Vec::new();
-    for (i, line) in bytes.split(|&b| b == b'\n').enumerate() {
-        let line = std::str::from_utf8(line).map_err(|e| {
-            Error::format(path, "", format!("line {} is not valid UTF-8 ({e})", i + 1))
-        })?;
-        if line.trim().is_empty() {
-            continue;
-        }
-        let v: Json = serde_json::from_str(line).map_err(|e| Error::Json {
-            path: path.to_path_buf(),
-            line: Some(i + 1),
-            source: e,
-        })?;
-        out.push((i + 1, v));
-    }
-    Ok(out)
+    crate::sidecar::parse_jsonl(&bytes, path)
 }
 
 fn get_usize(v: &Json, key: &str, path: &Path, line: usize) -> Result<usize> {

@@ -1,22 +1,12 @@
 //! Broken v2.1 and video datasets (copies of the LeRobot-written
 //! fixtures): every error names the file and the field; nothing panics.
 
+mod common;
+
+use common::copy_dir;
 use std::path::{Path, PathBuf};
 
 use distal_data::{Dataset, Error};
-
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap() {
-        let e = e.unwrap();
-        let t = to.join(e.file_name());
-        if e.file_type().unwrap().is_dir() {
-            copy_dir(&e.path(), &t);
-        } else {
-            std::fs::copy(e.path(), t).unwrap();
-        }
-    }
-}
 
 fn copy(name: &str, tmp: &tempfile::TempDir, tag: &str) -> PathBuf {
     let src = PathBuf::from(env!("CARGO_MANIFEST_DIR"))

@@ -4,6 +4,20 @@
 use distal_data::{DatasetWriter, FeatureSpec, Frame, RgbImage, WriterOptions};
 use std::path::Path;
 
+/// Copies the directory tree `from` to `to` (for broken copies of fixtures).
+pub fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let t = to.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &t);
+        } else {
+            std::fs::copy(e.path(), t).unwrap();
+        }
+    }
+}
+
 pub const H: u32 = 12;
 pub const W: u32 = 16;
 
