@@ -11,6 +11,7 @@
 
 pub mod cnn;
 pub mod fused;
+pub mod gemma;
 pub mod nn;
 pub mod policy;
 pub mod tokenizer;

@@ -384,8 +384,21 @@ impl AttnProj {
 /// value where not.
 pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
     let dh = q.dim(D::Minus1)?;
+    attention_scaled(q, k, v, mask, 1.0 / (dh as f64).sqrt())
+}
+
+/// [`attention`] with an explicit query scale (`softmax(scale·q·kᵀ + mask)·v`),
+/// for models whose scale is not `1/√head_dim` (Gemma3's
+/// `query_pre_attn_scalar`).
+pub fn attention_scaled(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    mask: Option<&Tensor>,
+    scale: f64,
+) -> Result<Tensor> {
     // Scaling the queries costs `Tq·Dh` per head rather than `Tq·Tk`.
-    let q = (q * (1.0 / (dh as f64).sqrt()))?;
+    let q = (q * scale)?;
     let scores = q.matmul(&k.transpose(2, 3)?)?;
     let scores = match mask {
         Some(m) => scores.broadcast_add(m)?,
