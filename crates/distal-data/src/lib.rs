@@ -51,7 +51,7 @@ mod writer;
 pub use copy::{ColumnNaming, write_copy_with_columns, write_copy_with_sidecar};
 pub use error::{Error, Result};
 pub use feature::{DEFAULT_FEATURES, Dtype, FeatureSpec};
-pub use frametable::{TableColumn, write_frame_table};
+pub use frametable::{FrameTable, TableColumn, read_frame_table, write_frame_table};
 pub use imagecodec::PngCompression;
 
 /// Encode an image as PNG (LeRobot's default compression).

@@ -76,6 +76,10 @@ enum Command {
     Knn(cmd::knn::KnnArgs),
     /// AUROC of per-frame scores as failure predictors (JSON out).
     Auroc(cmd::auroc::AurocArgs),
+    /// Per-frame rewards and returns of a deployment dataset (DistAL or RECAP).
+    Reward(cmd::reward::RewardArgs),
+    /// Advantages and per-task positive/negative labels from returns and values.
+    Advantage(cmd::advantage::AdvantageArgs),
     /// The embedded tabletop benchmark: list, render, bench, eval.
     #[command(subcommand)]
     Sim(cmd::sim::SimCommand),
@@ -129,6 +133,8 @@ fn main() -> std::process::ExitCode {
         Command::Experiment(a) => cmd::experiment::run(a),
         Command::Knn(a) => cmd::knn::run(a),
         Command::Auroc(a) => cmd::auroc::run(a),
+        Command::Reward(a) => cmd::reward::run(a),
+        Command::Advantage(a) => cmd::advantage::run(a),
         Command::Sim(c) => cmd::sim::run(c),
         Command::Bench(c) => cmd::bench::run(c),
         Command::Serve(a) => cmd::serve::run(a),

@@ -6,10 +6,10 @@
 use anyhow::{Result, bail};
 use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
-use distal_core::advantage::{AdvantageKind, AdvantageLabels, advantages, label_advantages};
+use distal_core::advantage::{AdvantageKind, AdvantageLabels};
 use distal_core::bins::TargetKind;
-use distal_core::returns::{ReturnConfig, Returns, normalised_returns};
-use distal_core::reward::{DistalRewardConfig, distal_rewards, recap_rewards};
+use distal_core::returns::{ReturnConfig, Returns};
+use distal_core::reward::DistalRewardConfig;
 use distal_nn::tokenizer::WordTokenizer;
 use distal_nn::train::{StepStats, TrainConfig, Trainer};
 use distal_nn::value::{ValueConfig, ValueNet};
@@ -113,13 +113,9 @@ pub fn label_frames(
     if tasks.contains(&usize::MAX) {
         bail!("an episode's task is not one of the benchmark's tasks");
     }
-    let rewards = match source {
-        RewardSource::Distance { distances, cfg } => {
-            distal_rewards(distances, layout, &success, cfg)?.rewards
-        }
-        RewardSource::Binary { c_fail } => recap_rewards(layout, &success, *c_fail)?,
-    };
-    let returns = normalised_returns(&rewards, layout, &tasks, &cfg.returns)?;
+    let super::rewards::RewardRun {
+        rewards, returns, ..
+    } = super::rewards::frame_rewards(source, layout, &success, &tasks, &cfg.returns)?;
 
     // The value net reads the frozen tower's tokens, the instruction and the state.
     let dev = Device::Cpu;
@@ -165,8 +161,14 @@ pub fn label_frames(
     .flatten()
     .map(f64::from)
     .collect();
-    let adv = advantages(cfg.advantage, &returns, &values, layout)?;
-    let labels = label_advantages(&adv, layout, &tasks, cfg.percentile)?;
+    let (adv, labels) = super::rewards::frame_labels(
+        &returns,
+        &values,
+        layout,
+        &tasks,
+        cfg.advantage,
+        cfg.percentile,
+    )?;
     Ok(LabelRun {
         rewards,
         returns,

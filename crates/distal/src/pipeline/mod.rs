@@ -7,4 +7,5 @@ pub mod par;
 pub mod perception;
 pub mod policy_train;
 pub mod remote;
+pub mod rewards;
 pub mod rollout;
