@@ -65,6 +65,23 @@ fn layout() -> Layout {
     }
 }
 
+fn advantage(rewards: &Path, values: &Path, out: &Path, extra: &[&str]) -> Output {
+    let ds = dataset();
+    let mut args = vec![
+        "advantage",
+        "--dataset",
+        p(&ds),
+        "--rewards",
+        p(rewards),
+        "--values",
+        p(values),
+        "--out",
+        p(out),
+    ];
+    args.extend_from_slice(extra);
+    distal(&args)
+}
+
 fn recap_rewards(dir: &Path) -> PathBuf {
     let rewards = dir.join("r.parquet");
     ok(&distal(&[
@@ -182,19 +199,12 @@ fn advantage_labels_thirty_percent_per_task_and_writes_a_labelled_copy() {
     .unwrap();
     let out = tmp.path().join("l.parquet");
     let copy = tmp.path().join("labelled");
-    let s = ok(&distal(&[
-        "advantage",
-        "--dataset",
-        p(&dataset()),
-        "--rewards",
-        p(&rewards),
-        "--values",
-        p(&values),
-        "--out",
-        p(&out),
-        "--write-dataset",
-        p(&copy),
-    ]));
+    let s = ok(&advantage(
+        &rewards,
+        &values,
+        &out,
+        &["--write-dataset", p(&copy)],
+    ));
     let r = read_frame_table(&rewards).unwrap();
     let g = r.f64_column("return").unwrap();
     let t = read_frame_table(&out).unwrap();
@@ -232,19 +242,7 @@ fn advantage_labels_thirty_percent_per_task_and_writes_a_labelled_copy() {
 
     // N-step with N = 1: A_t = r̃_t + V_{t+1} - V_t inside an episode.
     let out1 = tmp.path().join("l1.parquet");
-    ok(&distal(&[
-        "advantage",
-        "--dataset",
-        p(&dataset()),
-        "--rewards",
-        p(&rewards),
-        "--values",
-        p(&values),
-        "--n-step",
-        "1",
-        "--out",
-        p(&out1),
-    ]));
+    ok(&advantage(&rewards, &values, &out1, &["--n-step", "1"]));
     let rs = r.f64_column("scaled_reward").unwrap();
     let a1 = read_frame_table(&out1).unwrap();
     let a1 = a1.f64_column("advantage").unwrap();
@@ -294,33 +292,13 @@ fn mismatched_inputs_are_named() {
     )
     .unwrap();
     let l_out = tmp.path().join("l.parquet");
-    let e = err(&distal(&[
-        "advantage",
-        "--dataset",
-        p(&dataset()),
-        "--rewards",
-        p(&rewards),
-        "--values",
-        p(&values),
-        "--out",
-        p(&l_out),
-    ]));
+    let e = err(&advantage(&rewards, &values, &l_out, &[]));
     assert!(
         e.contains("other.parquet") && e.contains("another dataset"),
         "{e}"
     );
     // A missing value column is named with the columns that exist.
-    let e = err(&distal(&[
-        "advantage",
-        "--dataset",
-        p(&dataset()),
-        "--rewards",
-        p(&rewards),
-        "--values",
-        p(&rewards),
-        "--out",
-        p(&l_out),
-    ]));
+    let e = err(&advantage(&rewards, &rewards, &l_out, &[]));
     assert!(e.contains("value") && e.contains("reward, return"), "{e}");
     assert!(!l_out.exists());
     let _ = l;
