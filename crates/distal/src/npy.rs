@@ -54,6 +54,83 @@ fn read_all<T: npyz::Deserialize>(
         .with_context(|| format!("{}: truncated or unreadable data", path.display()))
 }
 
+/// Embeddings `(N, d)` from a float32 `.npy` file or from a `.safetensors`
+/// file as `distal embed` writes it (the tensor `features`; a file with a
+/// single 2-D tensor may name it anything). `what` names it in errors.
+pub fn read_embeddings(path: &Path, what: &str) -> Result<Array<f32>> {
+    if path.extension().is_none_or(|e| e != "safetensors") {
+        return read_f32_matrix(path, what);
+    }
+    let tensors =
+        candle_core::safetensors::load(path, &candle_core::Device::Cpu).with_context(|| {
+            format!(
+                "{} ({what}): not a readable safetensors file",
+                path.display()
+            )
+        })?;
+    let t = match tensors.get("features") {
+        Some(t) => t,
+        None => {
+            let two_d: Vec<&String> = tensors
+                .iter()
+                .filter(|(_, t)| t.rank() == 2)
+                .map(|(k, _)| k)
+                .collect();
+            match two_d.as_slice() {
+                [only] => &tensors[*only],
+                _ => {
+                    let mut names: Vec<&String> = tensors.keys().collect();
+                    names.sort();
+                    bail!(
+                        "{} ({what}): no tensor `features` (tensors: {})",
+                        path.display(),
+                        names
+                            .iter()
+                            .map(|s| s.as_str())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    );
+                }
+            }
+        }
+    };
+    if t.dtype() != candle_core::DType::F32 {
+        bail!(
+            "{} ({what}): dtype is {:?}, expected F32",
+            path.display(),
+            t.dtype()
+        );
+    }
+    let (n, d) = t.dims2().with_context(|| {
+        format!(
+            "{} ({what}): expected a 2-D (rows, dim) tensor",
+            path.display()
+        )
+    })?;
+    if n == 0 || d == 0 {
+        bail!("{} ({what}): empty (shape [{n}, {d}])", path.display());
+    }
+    let data = t.flatten_all()?.to_vec1::<f32>()?;
+    check_finite_matrix(path, what, &data, d)?;
+    Ok(Array {
+        data,
+        shape: vec![n, d],
+    })
+}
+
+fn check_finite_matrix(path: &Path, what: &str, data: &[f32], cols: usize) -> Result<()> {
+    if let Some(i) = data.iter().position(|v| !v.is_finite()) {
+        bail!(
+            "{} ({what}): non-finite value ({}) at row {}, column {}",
+            path.display(),
+            data[i],
+            i / cols,
+            i % cols
+        );
+    }
+    Ok(())
+}
+
 /// A 2-D float32 matrix, e.g. (N, d) embeddings. `what` names it in errors.
 pub fn read_f32_matrix(path: &Path, what: &str) -> Result<Array<f32>> {
     let npy = open(path)?;
@@ -75,15 +152,7 @@ pub fn read_f32_matrix(path: &Path, what: &str) -> Result<Array<f32>> {
         bail!("{} ({what}): empty (shape {shape:?})", path.display());
     }
     let data = read_all::<f32>(path, npy)?;
-    if let Some(i) = data.iter().position(|v| !v.is_finite()) {
-        bail!(
-            "{} ({what}): non-finite value ({}) at row {}, column {}",
-            path.display(),
-            data[i],
-            i / shape[1],
-            i % shape[1]
-        );
-    }
+    check_finite_matrix(path, what, &data, shape[1])?;
     Ok(Array { data, shape })
 }
 

@@ -176,6 +176,71 @@ fn knn_saved_index_gives_identical_scores() {
 }
 
 #[test]
+fn knn_reads_the_safetensors_of_distal_embed() {
+    use candle_core::{Device, Tensor};
+    let dir = tempfile::tempdir().unwrap();
+    let x = core_fixture("knn/gauss.x.npy");
+    let q = core_fixture("knn/gauss.q.npy");
+    let as_safetensors = |npy: &Path, out: &Path, name: &str, extra: bool| {
+        let bytes = std::fs::read(npy).unwrap();
+        let f = npyz::NpyFile::new(&bytes[..]).unwrap();
+        let shape: Vec<usize> = f.shape().iter().map(|&s| s as usize).collect();
+        let data: Vec<f32> = f.into_vec().unwrap();
+        let mut map = std::collections::HashMap::new();
+        map.insert(
+            name.to_string(),
+            Tensor::from_vec(data, shape.clone(), &Device::Cpu).unwrap(),
+        );
+        if extra {
+            map.insert(
+                "other".to_string(),
+                Tensor::zeros((2, 2), candle_core::DType::F32, &Device::Cpu).unwrap(),
+            );
+        }
+        let idx: Vec<i64> = (0..shape[0] as i64).collect();
+        map.insert(
+            "index".to_string(),
+            Tensor::from_vec(idx, shape[0], &Device::Cpu).unwrap(),
+        );
+        candle_core::safetensors::save(&map, out).unwrap();
+    };
+    let (xs, qs) = (
+        dir.path().join("x.safetensors"),
+        dir.path().join("q.safetensors"),
+    );
+    as_safetensors(&x, &xs, "features", false);
+    as_safetensors(&q, &qs, "anything", false);
+    let run = |t: &Path, qq: &Path, out: &Path| {
+        distal(&[
+            "knn",
+            "--index-features",
+            p(t),
+            "--query",
+            p(qq),
+            "--out",
+            p(out),
+        ])
+    };
+    let (a, b) = (dir.path().join("a.npy"), dir.path().join("b.npy"));
+    let o = run(&x, &q, &a);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = run(&xs, &qs, &b);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(read::<f32>(&a), read::<f32>(&b));
+    // Two 2-D tensors and none named `features`: the error lists them.
+    let bad = dir.path().join("bad.safetensors");
+    as_safetensors(&q, &bad, "emb", true);
+    let o = run(&xs, &bad, &dir.path().join("c.npy"));
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert!(
+        e.contains("bad.safetensors") && e.contains("emb, index, other"),
+        "{e}"
+    );
+    assert!(!dir.path().join("c.npy").exists());
+}
+
+#[test]
 fn knn_bad_input_fails_cleanly_without_output() {
     let dir = tempfile::tempdir().unwrap();
     let path = |n: &str| dir.path().join(n);

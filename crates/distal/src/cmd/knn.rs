@@ -23,7 +23,8 @@ use crate::{npy, progress};
     distal knn --index-features train.npy --max-frames 50000 --save-index train.index --query deploy.npy --out dist.npy\n  \
     distal knn --index train.index --query deploy.npy --out dist.npy")]
 pub struct KnnArgs {
-    /// (N, d) float32 .npy of the indexed (training) embeddings.
+    /// (N, d) float32 .npy, or the .safetensors of `distal embed`, of the
+    /// indexed (training) embeddings.
     #[arg(
         long,
         value_name = "T.npy",
@@ -34,7 +35,8 @@ pub struct KnnArgs {
     /// A saved index (from --save-index) to use instead of --index-features.
     #[arg(long, value_name = "FILE")]
     pub index: Option<PathBuf>,
-    /// (M, d) float32 .npy of the query (deployment) embeddings.
+    /// (M, d) float32 .npy, or the .safetensors of `distal embed`, of the
+    /// query (deployment) embeddings.
     #[arg(long, value_name = "Q.npy")]
     pub query: PathBuf,
     /// Number of neighbours.
@@ -82,7 +84,7 @@ pub fn run(args: &KnnArgs) -> Result<()> {
     if args.k == 0 {
         bail!("--k must be at least 1");
     }
-    let query = npy::read_f32_matrix(&args.query, "the query embeddings")?;
+    let query = npy::read_embeddings(&args.query, "the query embeddings")?;
     let (m, qd) = (query.shape[0], query.shape[1]);
     let query_groups = match &args.query_groups {
         Some(p) => {
@@ -120,7 +122,7 @@ pub fn run(args: &KnnArgs) -> Result<()> {
             index
         }
         (None, Some(path)) => {
-            let t = npy::read_f32_matrix(path, "the index embeddings")?;
+            let t = npy::read_embeddings(path, "the index embeddings")?;
             let (n, d) = (t.shape[0], t.shape[1]);
             if d != qd {
                 bail!(
