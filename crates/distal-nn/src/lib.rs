@@ -12,7 +12,9 @@
 pub mod cnn;
 pub mod fused;
 pub mod gemma;
+pub mod hf_tokenizer;
 pub mod nn;
+pub mod pi05;
 pub mod policy;
 pub mod tokenizer;
 pub mod train;

@@ -1,0 +1,578 @@
+//! The pi0.5 network: SigLIP + projector, PaliGemma's Gemma LM over the
+//! prefix, and the Gemma action expert over the action tokens, sharing
+//! attention with the LM layer by layer.
+//!
+//! Parameter names are openpi-pytorch's (LeRobot's without the `model.`
+//! prefix), so a checkpoint loads by name.
+
+use candle_core::{D, DType, Device, IndexOp, Module, Result, Tensor};
+use candle_nn::{Init, VarBuilder};
+
+use super::config::{GemmaSizes, Pi05Config};
+use crate::gemma::{GemmaMlp, GqaProj, RmsNorm, apply_rope, gqa_attention, rope_cos_sin};
+use crate::nn::{Linear, rms};
+use crate::vit::Vit;
+
+/// The name prefix of the vision tower.
+pub const VISION_PREFIX: &str = "paligemma_with_expert.paligemma.model.vision_tower.vision_model";
+/// The name prefix of the projector.
+pub const PROJECTOR_PREFIX: &str =
+    "paligemma_with_expert.paligemma.model.multi_modal_projector.linear";
+/// The name prefix of the PaliGemma LM.
+pub const LM_PREFIX: &str = "paligemma_with_expert.paligemma.model.language_model";
+/// The name prefix of the action expert.
+pub const EXPERT_PREFIX: &str = "paligemma_with_expert.gemma_expert.model";
+/// Everything frozen by `train_expert_only` (vision tower, projector, LM).
+pub const BACKBONE_PREFIX: &str = "paligemma_with_expert.paligemma.";
+
+/// The additive mask value for keys a query must not see.
+const MASKED: f64 = -1e30;
+
+/// One batch of pi0.5 observations.
+#[derive(Debug, Clone)]
+pub struct Pi05Obs {
+    /// Images `(B, slots, 3, H, W)` in [-1, 1] (a missing slot: any image,
+    /// LeRobot uses −1, with its mask 0).
+    pub images: Tensor,
+    /// Slot validity `(B, slots)` (1 = present).
+    pub image_masks: Tensor,
+    /// Prompt token ids `(B, L)` (u32).
+    pub tokens: Tensor,
+    /// Prompt validity `(B, L)` (1 = token, 0 = padding).
+    pub token_mask: Tensor,
+}
+
+impl Pi05Obs {
+    /// Batch size.
+    pub fn batch(&self) -> Result<usize> {
+        self.tokens.dim(0)
+    }
+
+    /// Concatenates two batches (the conditional and unconditional CFG
+    /// branches).
+    pub fn cat(&self, other: &Self) -> Result<Self> {
+        Ok(Self {
+            images: Tensor::cat(&[&self.images, &other.images], 0)?,
+            image_masks: Tensor::cat(&[&self.image_masks, &other.image_masks], 0)?,
+            tokens: Tensor::cat(&[&self.tokens, &other.tokens], 0)?,
+            token_mask: Tensor::cat(&[&self.token_mask, &other.token_mask], 0)?,
+        })
+    }
+}
+
+/// The prefix embeddings and their validity, before the LM.
+#[derive(Debug, Clone)]
+pub struct PrefixEmbeddings {
+    /// `(B, T, width)`: projected image tokens of every slot, then the
+    /// language embeddings scaled by √width.
+    pub embs: Tensor,
+    /// `(B, T)` f32 validity (1 = attended).
+    pub pad: Tensor,
+}
+
+/// The LM's per-layer keys (after RoPE) and values over the prefix, computed
+/// once per observation and reused by every Euler step.
+#[derive(Debug, Clone)]
+pub struct Pi05Cache {
+    kv: Vec<(Tensor, Tensor)>,
+    /// `(B, T)` f32 prefix validity.
+    pub pad: Tensor,
+    /// `(B,)` valid prefix tokens (the first action token's position).
+    offsets: Tensor,
+    /// LM output after the final norm `(B, T, width)`.
+    pub hidden: Tensor,
+}
+
+impl Pi05Cache {
+    /// The same cache cut from the autograd graph (a frozen backbone).
+    pub fn detach(&self) -> Self {
+        Self {
+            kv: self
+                .kv
+                .iter()
+                .map(|(k, v)| (k.detach(), v.detach()))
+                .collect(),
+            pad: self.pad.clone(),
+            offsets: self.offsets.clone(),
+            hidden: self.hidden.detach(),
+        }
+    }
+
+    /// Batch size.
+    pub fn batch(&self) -> Result<usize> {
+        self.pad.dim(0)
+    }
+
+    /// Mean of the LM outputs over the valid prefix tokens `(B, width)`: the
+    /// paper's "post-LM" features.
+    pub fn pooled(&self) -> Result<Tensor> {
+        let m = self.pad.unsqueeze(D::Minus1)?;
+        self.hidden
+            .broadcast_mul(&m)?
+            .sum(1)?
+            .broadcast_div(&m.sum(1)?)
+    }
+}
+
+/// adaRMS: `rms(x)·(1 + scale) + shift` with `(scale, shift, gate)` from a
+/// dense layer on the time conditioning; computed in f32.
+#[derive(Debug, Clone)]
+struct AdaRms {
+    dense: Linear,
+    eps: f64,
+}
+
+impl AdaRms {
+    fn new(vb: &VarBuilder, dim: usize, eps: f64) -> Result<Self> {
+        Ok(Self {
+            dense: Linear::zeros(&vb.pp("dense"), dim, 3 * dim)?,
+            eps,
+        })
+    }
+
+    /// `(normed, gate)` for `x` `(B, T, D)` and `cond` `(B, D)`.
+    fn forward(&self, x: &Tensor, cond: &Tensor) -> Result<(Tensor, Tensor)> {
+        let d = x.dim(D::Minus1)?;
+        let dtype = x.dtype();
+        let m = self
+            .dense
+            .forward(cond)?
+            .to_dtype(DType::F32)?
+            .unsqueeze(1)?;
+        let scale = m.narrow(D::Minus1, 0, d)?;
+        let shift = m.narrow(D::Minus1, d, d)?;
+        let gate = m.narrow(D::Minus1, 2 * d, d)?;
+        let y = rms(&x.to_dtype(DType::F32)?, self.eps)?
+            .broadcast_mul(&(scale + 1.0)?)?
+            .broadcast_add(&shift)?;
+        Ok((y.to_dtype(dtype)?, gate.to_dtype(dtype)?))
+    }
+}
+
+#[derive(Debug, Clone)]
+struct LmLayer {
+    input_layernorm: RmsNorm,
+    self_attn: GqaProj,
+    post_attention_layernorm: RmsNorm,
+    mlp: GemmaMlp,
+}
+
+#[derive(Debug, Clone)]
+struct ExpertLayer {
+    input_layernorm: AdaRms,
+    self_attn: GqaProj,
+    post_attention_layernorm: AdaRms,
+    mlp: GemmaMlp,
+}
+
+fn gqa(vb: &VarBuilder, s: &GemmaSizes) -> Result<GqaProj> {
+    GqaProj::new(vb, s.width, s.num_heads, s.num_kv_heads, s.head_dim, false)
+}
+
+/// The pi0.5 network.
+#[derive(Debug, Clone)]
+pub struct Pi05 {
+    cfg: Pi05Config,
+    vision: Vit,
+    projector: Linear,
+    embed_tokens: Tensor,
+    lm_layers: Vec<LmLayer>,
+    lm_norm: RmsNorm,
+    expert_layers: Vec<ExpertLayer>,
+    expert_norm: AdaRms,
+    action_in_proj: Linear,
+    action_out_proj: Linear,
+    time_mlp_in: Linear,
+    time_mlp_out: Linear,
+    dtype: DType,
+}
+
+impl Pi05 {
+    /// A network reading (or creating) its parameters through `vb` under the
+    /// openpi-pytorch names; it computes in `vb`'s dtype (norms in f32).
+    pub fn new(vb: &VarBuilder, cfg: &Pi05Config) -> Result<Self> {
+        cfg.validate()
+            .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        let (p, e) = (&cfg.paligemma, &cfg.action_expert);
+        let vision = Vit::new(&vb.pp(VISION_PREFIX), &cfg.vision)?;
+        let projector = Linear::new(
+            &vb.pp(PROJECTOR_PREFIX),
+            cfg.vision.hidden_size,
+            p.width,
+            true,
+        )?;
+        let lm = vb.pp(LM_PREFIX);
+        let embed_tokens = lm.pp("embed_tokens").get_with_hints(
+            (cfg.vocab_size, p.width),
+            "weight",
+            Init::Randn {
+                mean: 0.0,
+                stdev: 1.0 / (p.width as f64).sqrt(),
+            },
+        )?;
+        let eps = cfg.rms_norm_eps;
+        let lm_layers = (0..p.depth)
+            .map(|i| {
+                let l = lm.pp("layers").pp(i.to_string());
+                Ok(LmLayer {
+                    input_layernorm: RmsNorm::new(&l.pp("input_layernorm"), p.width, eps)?,
+                    self_attn: gqa(&l.pp("self_attn"), p)?,
+                    post_attention_layernorm: RmsNorm::new(
+                        &l.pp("post_attention_layernorm"),
+                        p.width,
+                        eps,
+                    )?,
+                    mlp: GemmaMlp::new(&l.pp("mlp"), p.width, p.mlp_dim)?,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let lm_norm = RmsNorm::new(&lm.pp("norm"), p.width, eps)?;
+        let ex = vb.pp(EXPERT_PREFIX);
+        let expert_layers = (0..e.depth)
+            .map(|i| {
+                let l = ex.pp("layers").pp(i.to_string());
+                Ok(ExpertLayer {
+                    input_layernorm: AdaRms::new(&l.pp("input_layernorm"), e.width, eps)?,
+                    self_attn: gqa(&l.pp("self_attn"), e)?,
+                    post_attention_layernorm: AdaRms::new(
+                        &l.pp("post_attention_layernorm"),
+                        e.width,
+                        eps,
+                    )?,
+                    mlp: GemmaMlp::new(&l.pp("mlp"), e.width, e.mlp_dim)?,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let expert_norm = AdaRms::new(&ex.pp("norm"), e.width, eps)?;
+        Ok(Self {
+            cfg: cfg.clone(),
+            vision,
+            projector,
+            embed_tokens,
+            lm_layers,
+            lm_norm,
+            expert_layers,
+            expert_norm,
+            action_in_proj: Linear::new(
+                &vb.pp("action_in_proj"),
+                cfg.max_action_dim,
+                e.width,
+                true,
+            )?,
+            action_out_proj: Linear::new(
+                &vb.pp("action_out_proj"),
+                e.width,
+                cfg.max_action_dim,
+                true,
+            )?,
+            time_mlp_in: Linear::new(&vb.pp("time_mlp_in"), e.width, e.width, true)?,
+            time_mlp_out: Linear::new(&vb.pp("time_mlp_out"), e.width, e.width, true)?,
+            dtype: vb.dtype(),
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &Pi05Config {
+        &self.cfg
+    }
+
+    /// The compute dtype.
+    pub fn dtype(&self) -> DType {
+        self.dtype
+    }
+
+    /// The device of the parameters.
+    pub fn device(&self) -> &Device {
+        self.embed_tokens.device()
+    }
+
+    /// SigLIP final-LayerNorm tokens of images `(N, 3, H, W)` →
+    /// `(N, patches, vision width)`.
+    pub fn siglip_tokens(&self, images: &Tensor) -> Result<Tensor> {
+        self.vision.forward(&images.to_dtype(self.dtype)?)
+    }
+
+    /// The paper's pre-LM features: SigLIP tokens mean-pooled over all
+    /// patches of the present slots, `(B, vision width)`, for images
+    /// `(B, slots, 3, H, W)` and slot masks `(B, slots)` (`None`: all present).
+    pub fn siglip_features(&self, images: &Tensor, masks: Option<&Tensor>) -> Result<Tensor> {
+        let (b, s, c, h, w) = images.dims5()?;
+        let tok = self.siglip_tokens(&images.reshape((b * s, c, h, w))?)?;
+        let (_, p, d) = tok.dims3()?;
+        let per_slot = tok.to_dtype(DType::F32)?.reshape((b, s, p, d))?.mean(2)?; // (B, S, D)
+        match masks {
+            None => per_slot.mean(1),
+            Some(m) => {
+                let m = m.to_dtype(DType::F32)?.unsqueeze(D::Minus1)?; // (B, S, 1)
+                let n = m.sum(1)?;
+                if n.flatten_all()?.min(0)?.to_scalar::<f32>()? <= 0.0 {
+                    candle_core::bail!("siglip features: a sample has no present image slot");
+                }
+                per_slot.broadcast_mul(&m)?.sum(1)?.broadcast_div(&n)
+            }
+        }
+    }
+
+    /// Token embeddings `(B, L, width)`, scaled by √width as pi0.5 does.
+    fn embed_language(&self, tokens: &Tensor) -> Result<Tensor> {
+        let (b, l) = tokens.dims2()?;
+        let ids = tokens.to_dtype(DType::U32)?.flatten_all()?;
+        let max = ids.max(0)?.to_scalar::<u32>()? as usize;
+        if max >= self.cfg.vocab_size {
+            candle_core::bail!(
+                "token id {max} is outside the vocabulary of {} (wrong tokenizer for this checkpoint?)",
+                self.cfg.vocab_size
+            );
+        }
+        let w = self.cfg.paligemma.width;
+        let e = self
+            .embed_tokens
+            .index_select(&ids, 0)?
+            .reshape((b, l, w))?;
+        e * (w as f64).sqrt()
+    }
+
+    /// The prefix embeddings (image tokens of every slot, then the prompt)
+    /// and their validity.
+    pub fn embed_prefix(&self, obs: &Pi05Obs) -> Result<PrefixEmbeddings> {
+        let (b, s, c, h, w) = obs.images.dims5()?;
+        if s != self.cfg.image_keys.len() {
+            candle_core::bail!(
+                "pi0.5 was configured for {} image slots ({:?}), the batch has {s}",
+                self.cfg.image_keys.len(),
+                self.cfg.image_keys
+            );
+        }
+        let tok = self.siglip_tokens(&obs.images.reshape((b * s, c, h, w))?)?;
+        let img = self.projector.forward(&tok)?; // (B·S, P, width)
+        let (_, p, width) = img.dims3()?;
+        let img = img.reshape((b, s * p, width))?;
+        let lang = self.embed_language(&obs.tokens)?;
+        let embs = Tensor::cat(&[&img, &lang], 1)?;
+        let img_pad = obs
+            .image_masks
+            .to_dtype(DType::F32)?
+            .unsqueeze(D::Minus1)?
+            .broadcast_as((b, s, p))?
+            .reshape((b, s * p))?;
+        let pad = Tensor::cat(&[&img_pad, &obs.token_mask.to_dtype(DType::F32)?], 1)?;
+        Ok(PrefixEmbeddings { embs, pad })
+    }
+
+    /// Additive key mask `(B, 1, 1, T)` from validity `(B, T)`.
+    fn key_mask(&self, valid: &Tensor) -> Result<Tensor> {
+        let (b, t) = valid.dims2()?;
+        ((valid - 1.0)? * -MASKED)?
+            .to_dtype(self.dtype)?
+            .reshape((b, 1, 1, t))
+    }
+
+    fn scale(&self) -> f64 {
+        1.0 / (self.cfg.paligemma.head_dim as f64).sqrt()
+    }
+
+    /// Runs the LM over the prefix: per-layer keys/values and the final
+    /// hidden states.
+    pub fn prefix(&self, obs: &Pi05Obs) -> Result<Pi05Cache> {
+        let pe = self.embed_prefix(obs)?;
+        self.prefix_from_embeddings(&pe)
+    }
+
+    /// [`Self::prefix`] from embeddings already computed.
+    pub fn prefix_from_embeddings(&self, pe: &PrefixEmbeddings) -> Result<Pi05Cache> {
+        let pad = &pe.pad;
+        // Positions: cumsum(pad) − 1.
+        let pos = (pad.cumsum(1)? - 1.0)?;
+        let (cos, sin) = rope_cos_sin(&pos, self.cfg.paligemma.head_dim, self.cfg.rope_theta)?;
+        let mask = self.key_mask(pad)?;
+        let mut x = pe.embs.to_dtype(self.dtype)?;
+        let mut kv = Vec::with_capacity(self.lm_layers.len());
+        for layer in &self.lm_layers {
+            let xn = layer.input_layernorm.forward(&x)?;
+            let q = apply_rope(&layer.self_attn.q(&xn)?, &cos, &sin)?;
+            let k = apply_rope(&layer.self_attn.k(&xn)?, &cos, &sin)?;
+            let v = layer.self_attn.v(&xn)?;
+            let a = gqa_attention(&q, &k, &v, Some(&mask), self.scale())?;
+            x = (x + layer.self_attn.out(&a)?)?;
+            x = (&x
+                + layer
+                    .mlp
+                    .forward(&layer.post_attention_layernorm.forward(&x)?)?)?;
+            kv.push((k, v));
+        }
+        let hidden = self.lm_norm.forward(&x)?;
+        Ok(Pi05Cache {
+            kv,
+            pad: pad.clone(),
+            offsets: pad.sum(1)?,
+            hidden,
+        })
+    }
+
+    /// The time conditioning `(B, expert width)`: the sin-cos embedding of
+    /// `t` (computed in f64, as LeRobot does on CPU), `time_mlp_in`, swish,
+    /// `time_mlp_out`, swish.
+    pub fn time_cond(&self, t: &Tensor) -> Result<Tensor> {
+        let tv = t.to_dtype(DType::F64)?.to_vec1::<f64>()?;
+        let dim = self.cfg.action_expert.width;
+        let half = dim / 2;
+        let (lo, hi) = (self.cfg.min_period, self.cfg.max_period);
+        let mut emb = vec![0f32; tv.len() * dim];
+        for (row, &ti) in emb.chunks_exact_mut(dim).zip(&tv) {
+            for i in 0..half {
+                let frac = if half > 1 {
+                    i as f64 / (half - 1) as f64
+                } else {
+                    0.0
+                };
+                let period = lo * (hi / lo).powf(frac);
+                let a = ti * (std::f64::consts::TAU / period);
+                row[i] = a.sin() as f32;
+                row[half + i] = a.cos() as f32;
+            }
+        }
+        let e = Tensor::from_vec(emb, (tv.len(), dim), t.device())?.to_dtype(self.dtype)?;
+        let e = candle_nn::ops::silu(&self.time_mlp_in.forward(&e)?)?;
+        candle_nn::ops::silu(&self.time_mlp_out.forward(&e)?)
+    }
+
+    /// The velocity `v(x_t, t | prefix)` `(B, H, max_action_dim)` for
+    /// `x_t` `(B, H, max_action_dim)` and `t` `(B,)`.
+    pub fn velocity(&self, cache: &Pi05Cache, x_t: &Tensor, t: &Tensor) -> Result<Tensor> {
+        let (b, h, a) = x_t.dims3()?;
+        if b != cache.batch()? {
+            candle_core::bail!(
+                "prefix batch {} differs from the action batch {b}",
+                cache.batch()?
+            );
+        }
+        if a != self.cfg.max_action_dim {
+            candle_core::bail!(
+                "actions have {a} dims, the model takes max_action_dim = {}",
+                self.cfg.max_action_dim
+            );
+        }
+        let dev = x_t.device();
+        let cond = self.time_cond(t)?;
+        let mut x = self.action_in_proj.forward(&x_t.to_dtype(self.dtype)?)?;
+        let steps = Tensor::arange(0f32, h as f32, dev)?.unsqueeze(0)?;
+        let pos = cache.offsets.unsqueeze(1)?.broadcast_add(&steps)?; // (B, H)
+        let (cos, sin) = rope_cos_sin(&pos, self.cfg.paligemma.head_dim, self.cfg.rope_theta)?;
+        let valid = Tensor::cat(&[&cache.pad, &Tensor::ones((b, h), DType::F32, dev)?], 1)?;
+        let mask = self.key_mask(&valid)?;
+        for (layer, (pk, pv)) in self.expert_layers.iter().zip(&cache.kv) {
+            let (xn, gate) = layer.input_layernorm.forward(&x, &cond)?;
+            let q = apply_rope(&layer.self_attn.q(&xn)?, &cos, &sin)?;
+            let k = apply_rope(&layer.self_attn.k(&xn)?, &cos, &sin)?;
+            let v = layer.self_attn.v(&xn)?;
+            let k = Tensor::cat(&[pk, &k], 2)?;
+            let v = Tensor::cat(&[pv, &v], 2)?;
+            let o = gqa_attention(&q, &k, &v, Some(&mask), self.scale())?;
+            x = (x + layer.self_attn.out(&o)?.broadcast_mul(&gate)?)?;
+            let (xn, gate) = layer.post_attention_layernorm.forward(&x, &cond)?;
+            x = (&x + layer.mlp.forward(&xn)?.broadcast_mul(&gate)?)?;
+        }
+        let (xn, _) = self.expert_norm.forward(&x, &cond)?;
+        self.action_out_proj.forward(&xn)?.to_dtype(DType::F32)
+    }
+
+    /// Samples chunks `(B, H, max_action_dim)` from `noise` by `steps` Euler
+    /// steps from t = 1 to 0, with the prefix computed once. With `uncond`
+    /// and `w ≠ 1`, both branches run as one batch of 2B sharing `x_t`, and
+    /// every step uses `v_u + w·(v_c − v_u)`.
+    pub fn sample_actions(
+        &self,
+        cond: &Pi05Obs,
+        uncond: Option<&Pi05Obs>,
+        w: f64,
+        noise: &Tensor,
+        steps: usize,
+    ) -> Result<Tensor> {
+        let guided = uncond.is_some() && w != 1.0;
+        let cache = match uncond {
+            Some(u) if guided => self.prefix(&cond.cat(u)?)?,
+            _ => self.prefix(cond)?,
+        };
+        self.sample_with_cache(&cache, guided, w, noise, steps)
+    }
+
+    /// [`Self::sample_actions`] from a prefix already computed (of batch 2B,
+    /// conditional first, when `guided`).
+    pub fn sample_with_cache(
+        &self,
+        cache: &Pi05Cache,
+        guided: bool,
+        w: f64,
+        noise: &Tensor,
+        steps: usize,
+    ) -> Result<Tensor> {
+        let steps = steps.max(1);
+        let b = noise.dim(0)?;
+        let dt = -1.0 / steps as f64;
+        let mut x = noise.to_dtype(DType::F32)?;
+        for s in 0..steps {
+            let t = 1.0 + s as f64 * dt;
+            let v = if guided {
+                let xx = Tensor::cat(&[&x, &x], 0)?;
+                let tt = Tensor::full(t as f32, 2 * b, x.device())?;
+                let vv = self.velocity(cache, &xx, &tt)?;
+                crate::policy::guide(&vv.i(0..b)?, &vv.i(b..2 * b)?, w)?
+            } else {
+                let tt = Tensor::full(t as f32, b, x.device())?;
+                self.velocity(cache, &x, &tt)?
+            };
+            x = (x + (v * dt)?)?;
+        }
+        Ok(x)
+    }
+
+    /// The flow-matching loss for `actions` `(B, H, max_action_dim)` (padded
+    /// with zeros), `noise` of the same shape and times `t` `(B,)`:
+    /// `x_t = t·noise + (1 − t)·a`, target `noise − a`, the MSE over the
+    /// first `action_dim` dims (`None`: all padded dims, `PI05Pytorch`'s raw
+    /// loss; LeRobot's policy loss uses the real action dims). With
+    /// `train_expert_only` in the config, the prefix runs without gradient.
+    pub fn loss(
+        &self,
+        obs: &Pi05Obs,
+        actions: &Tensor,
+        noise: &Tensor,
+        t: &Tensor,
+        action_dim: Option<usize>,
+    ) -> Result<Tensor> {
+        let cache = self.prefix(obs)?;
+        let cache = if self.cfg.train_expert_only {
+            cache.detach()
+        } else {
+            cache
+        };
+        self.loss_with_cache(&cache, actions, noise, t, action_dim)
+    }
+
+    /// [`Self::loss`] from a prefix already computed.
+    pub fn loss_with_cache(
+        &self,
+        cache: &Pi05Cache,
+        actions: &Tensor,
+        noise: &Tensor,
+        t: &Tensor,
+        action_dim: Option<usize>,
+    ) -> Result<Tensor> {
+        let tb = t.to_dtype(DType::F32)?.unsqueeze(1)?.unsqueeze(2)?;
+        let x_t = (noise.broadcast_mul(&tb)? + actions.broadcast_mul(&(1.0 - &tb)?)?)?;
+        let target = (noise - actions)?;
+        let v = self.velocity(cache, &x_t, t)?;
+        let err = (v - target)?.sqr()?;
+        let err = match action_dim {
+            Some(d) if d < self.cfg.max_action_dim => err.narrow(D::Minus1, 0, d)?,
+            _ => err,
+        };
+        err.mean_all()
+    }
+
+    /// The paper's post-LM features `(B, width)`: LM outputs mean-pooled over
+    /// the valid prefix tokens (images and prompt).
+    pub fn post_lm_features(&self, obs: &Pi05Obs) -> Result<Tensor> {
+        self.prefix(obs)?.pooled()?.to_dtype(DType::F32)
+    }
+}
