@@ -457,3 +457,167 @@ fn normalisation_matches_lerobot_processors() {
         "{err}"
     );
 }
+
+fn trainable(expert_only: bool) -> (Pi05, candle_nn::VarMap, Pi05Config) {
+    let mut cfg = config();
+    cfg.train_expert_only = expert_only;
+    let w = Weights::read(&fixtures().join("lerobot/model.safetensors"), &Device::Cpu).unwrap();
+    let (m, vm) = load::build_trainable(&w, &cfg, &Device::Cpu).unwrap();
+    (m, vm, cfg)
+}
+
+#[test]
+fn expert_only_gradients_reach_every_expert_parameter_and_no_frozen_one() {
+    let (m, vm, cfg) = trainable(true);
+    let inp = Inputs::load();
+    let c = inp.obs("cond");
+    let loss = m
+        .loss(
+            &c,
+            &inp.get("actions"),
+            &inp.get("train_noise"),
+            &inp.get("train_time"),
+            Some(cfg.action_dim),
+        )
+        .unwrap();
+    // The trainable model computes the same loss as the reference.
+    assert_close(
+        "trainable loss",
+        &loss.reshape(1).unwrap(),
+        &outputs()["loss"],
+    );
+    let freeze = pi05::train::freeze_prefixes(&cfg);
+    assert_eq!(freeze, vec![pi05::model::BACKBONE_PREFIX]);
+    let report = distal_nn::train::gradient_report(&vm, &freeze, &loss).unwrap();
+    assert!(report.is_ok(), "{report:?}");
+    // 2 layers × 11 expert tensors (2 adaRMS denses with bias, q/k/v/o, 3
+    // MLP) + the final adaRMS dense (2) + action in/out and the time MLPs (8).
+    assert_eq!(
+        report.trainable_ok.len(),
+        2 * 11 + 2 + 8,
+        "{:?}",
+        report.trainable_ok
+    );
+    assert!(
+        report
+            .trainable_ok
+            .iter()
+            .all(|n| !n.starts_with("paligemma_with_expert.paligemma."))
+    );
+    assert!(report.frozen_ok.iter().any(|n| n.contains("vision_tower")));
+    assert!(
+        report
+            .frozen_ok
+            .iter()
+            .any(|n| n.contains("language_model.layers.0"))
+    );
+}
+
+#[test]
+fn full_fine_tuning_reaches_the_vision_tower_and_the_lm() {
+    let (m, vm, cfg) = trainable(false);
+    let inp = Inputs::load();
+    let loss = m
+        .loss(
+            &inp.obs("cond"),
+            &inp.get("actions"),
+            &inp.get("train_noise"),
+            &inp.get("train_time"),
+            Some(cfg.action_dim),
+        )
+        .unwrap();
+    let report = distal_nn::train::gradient_report(&vm, &[], &loss).unwrap();
+    assert!(report.non_finite.is_empty(), "{report:?}");
+    let ok = |s: &str| report.trainable_ok.iter().any(|n| n.contains(s));
+    assert!(ok("vision_model.embeddings.patch_embedding.weight"));
+    assert!(ok("multi_modal_projector.linear.weight"));
+    assert!(ok("language_model.embed_tokens.weight"));
+    assert!(ok("language_model.layers.1.self_attn.k_proj.weight"));
+    // As in the reference, the expert reads each LM layer's keys and values
+    // only: the last LM layer's queries, output path and final norm cannot
+    // reach the action loss.
+    let unreached: Vec<&String> = report.missing.iter().chain(&report.zero).collect();
+    for n in &unreached {
+        assert!(
+            n.contains("language_model.layers.1.self_attn.o_proj")
+                || n.contains("language_model.layers.1.self_attn.q_proj")
+                || n.contains("language_model.layers.1.mlp")
+                || n.contains("language_model.layers.1.post_attention_layernorm")
+                || n.contains("language_model.norm"),
+            "unexpectedly without gradient: {n}"
+        );
+    }
+    assert_eq!(unreached.len(), 7, "{unreached:?}");
+}
+
+#[test]
+fn expert_fine_tuning_runs_through_the_trainer() {
+    use distal_nn::pi05::train::{TrainSample, batch_loss, freeze_prefixes};
+    use distal_nn::train::{TrainConfig, Trainer};
+    let (m, vm, cfg) = trainable(true);
+    let inp = Inputs::load();
+    let p = prompts();
+    let obs = inp.obs("uncond");
+    let actions = inp.get("actions").narrow(2, 0, cfg.action_dim).unwrap();
+    let samples: Vec<TrainSample> = (0..2)
+        .map(|i| TrainSample {
+            images: obs.images.get(i).unwrap(),
+            image_mask: obs.image_masks.get(i).unwrap().to_vec1::<u8>().unwrap(),
+            task: p.lerobot[2 * i].task.clone(),
+            state: Some(p.normalized_state[i].clone()),
+            advantage: Some(i == 0),
+            actions: actions.get(i).unwrap(),
+        })
+        .collect();
+    let tok = HfTokenizer::from_file(&fixtures().join("tokenizer.json")).unwrap();
+    let prompts = PromptBuilder::new(
+        tok,
+        PromptFormat::LeRobotState,
+        p.max_len,
+        cfg.max_state_dim,
+    );
+    let frozen_before = vm
+        .data()
+        .lock()
+        .unwrap()
+        .get("paligemma_with_expert.paligemma.model.language_model.layers.0.mlp.up_proj.weight")
+        .unwrap()
+        .as_tensor()
+        .copy()
+        .unwrap();
+    let tc = TrainConfig {
+        steps: 20,
+        lr: 3e-3,
+        warmup_steps: 0,
+        batch_size: 2,
+        ema_decay: Some(0.9),
+        ..Default::default()
+    };
+    let mut trainer = Trainer::new(&vm, tc, &freeze_prefixes(&cfg), samples.len()).unwrap();
+    let mut losses = Vec::new();
+    trainer
+        .run(
+            20,
+            |idx, rng| {
+                let batch: Vec<&TrainSample> = idx.iter().map(|&i| &samples[i]).collect();
+                batch_loss(&m, &prompts, &batch, 0.3, rng)
+            },
+            &mut |s| losses.push(s.loss),
+        )
+        .unwrap();
+    assert_eq!(losses.len(), 20);
+    assert!(losses.iter().all(|l| l.is_finite()));
+    let head: f64 = losses[..5].iter().sum::<f64>() / 5.0;
+    let tail: f64 = losses[15..].iter().sum::<f64>() / 5.0;
+    assert!(tail < head, "the loss should fall: {losses:?}");
+    let frozen_after = vm
+        .data()
+        .lock()
+        .unwrap()
+        .get("paligemma_with_expert.paligemma.model.language_model.layers.0.mlp.up_proj.weight")
+        .unwrap()
+        .as_tensor()
+        .copy()
+        .unwrap();
+    assert_eq!(rel(&frozen_after, &frozen_before), 0.0);
+}
