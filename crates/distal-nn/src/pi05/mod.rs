@@ -147,6 +147,9 @@ impl crate::traits::FlowPolicy for Pi05 {
         self.config().chunk_size
     }
 
+    /// The padded action width the model samples (`max_action_dim`); the
+    /// real dimensions are the first `config().action_dim`.
+    #[allow(clippy::misnamed_getters)]
     fn action_dim(&self) -> usize {
         self.config().max_action_dim
     }

@@ -123,18 +123,17 @@ fn read_json(path: &Path) -> Result<serde_json::Value> {
     serde_json::from_str(&text).map_err(|e| format_err(path, "json", e.to_string()))
 }
 
+/// What a LeRobot (un)normalizer step holds.
+struct LeRobotStep {
+    eps: f32,
+    modes: HashMap<String, NormMode>,
+    stats: HashMap<String, Vec<f32>>,
+    stats_path: PathBuf,
+}
+
 /// The `normalizer_processor` / `unnormalizer_processor` step of a LeRobot
 /// pipeline file: its eps, norm map and stats file.
-fn lerobot_step(
-    dir: &Path,
-    file: &str,
-    registry: &str,
-) -> Result<(
-    f32,
-    HashMap<String, NormMode>,
-    HashMap<String, Vec<f32>>,
-    PathBuf,
-)> {
+fn lerobot_step(dir: &Path, file: &str, registry: &str) -> Result<LeRobotStep> {
     let path = dir.join(file);
     if !path.is_file() {
         return Err(format_err(
@@ -191,7 +190,12 @@ fn lerobot_step(
             .map_err(|e| format_err(&stats_path, &k, e.to_string()))?;
         stats.insert(k, v);
     }
-    Ok((eps, modes, stats, stats_path))
+    Ok(LeRobotStep {
+        eps,
+        modes,
+        stats,
+        stats_path,
+    })
 }
 
 fn feature(
@@ -242,24 +246,33 @@ impl Normalizer {
     /// `policy_preprocessor.json`, the action map from
     /// `policy_postprocessor.json` (its unnormalizer).
     pub fn from_lerobot_dir(dir: &Path) -> Result<Self> {
-        let (eps, modes, stats, spath) =
-            lerobot_step(dir, "policy_preprocessor.json", "normalizer_processor")?;
-        let state = match modes.get("STATE") {
-            Some(&m) if stats.keys().any(|k| k.starts_with("observation.state.")) => {
-                Some(feature("observation.state", m, eps, &stats, &spath)?)
+        let pre = lerobot_step(dir, "policy_preprocessor.json", "normalizer_processor")?;
+        let state = match pre.modes.get("STATE") {
+            Some(&m)
+                if pre
+                    .stats
+                    .keys()
+                    .any(|k| k.starts_with("observation.state.")) =>
+            {
+                Some(feature(
+                    "observation.state",
+                    m,
+                    pre.eps,
+                    &pre.stats,
+                    &pre.stats_path,
+                )?)
             }
             _ => None,
         };
-        let (aeps, amodes, astats, apath) =
-            lerobot_step(dir, "policy_postprocessor.json", "unnormalizer_processor")?;
-        let amode = *amodes.get("ACTION").ok_or_else(|| {
+        let post = lerobot_step(dir, "policy_postprocessor.json", "unnormalizer_processor")?;
+        let amode = *post.modes.get("ACTION").ok_or_else(|| {
             format_err(
                 dir.join("policy_postprocessor.json"),
                 "norm_map.ACTION",
                 "missing",
             )
         })?;
-        let action = feature("action", amode, aeps, &astats, &apath)?;
+        let action = feature("action", amode, post.eps, &post.stats, &post.stats_path)?;
         Ok(Self {
             source: dir.to_path_buf(),
             state,
