@@ -87,6 +87,11 @@ enum Command {
     /// LeRobot datasets (v3.0, v2.1): info, frames.
     #[command(subcommand)]
     Dataset(cmd::dataset::DatasetCommand),
+    /// pi0.5 features (SigLIP or post-LM) of every frame of a dataset.
+    Embed(cmd::embed::EmbedArgs),
+    /// pi0.5 checkpoints: sample one frame, benchmark sampling.
+    #[command(subcommand)]
+    Policy(cmd::policy::PolicyCommand),
 }
 
 /// candle sizes its matmul parallelism from `RAYON_NUM_THREADS` (falling
@@ -133,6 +138,8 @@ fn main() -> std::process::ExitCode {
         Command::Bench(c) => cmd::bench::run(c),
         Command::Serve(a) => cmd::serve::run(a),
         Command::Dataset(c) => cmd::dataset::run(c),
+        Command::Embed(a) => cmd::embed::run(a),
+        Command::Policy(c) => cmd::policy::run(c),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -1,0 +1,466 @@
+//! `distal policy`: pi0.5 checkpoints on single observations: `sample`
+//! (debugging a checkpoint: the action chunk for one dataset frame) and
+//! `bench` (sample latency at a given size with random weights).
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use candle_core::{DType, Device, Tensor};
+use clap::{Args, Subcommand, ValueEnum};
+use distal_data::{Column, Dataset, Frames};
+use distal_nn::hf_tokenizer::HfTokenizer;
+use distal_nn::pi05::normalize::Normalizer;
+use distal_nn::pi05::prompt::{PromptBuilder, PromptFormat};
+use distal_nn::pi05::{self, Pi05, Pi05Config, Pi05Obs};
+use rand::SeedableRng;
+
+use crate::progress;
+
+/// pi0.5 checkpoints: sample one observation, benchmark sampling.
+#[derive(Subcommand, Debug)]
+pub enum PolicyCommand {
+    /// The action chunk of a pi0.5 checkpoint for one dataset frame.
+    Sample(SampleArgs),
+    /// Sample latency of pi0.5 at a given size, random weights.
+    Bench(BenchArgs),
+}
+
+/// Runs a `distal policy` subcommand.
+pub fn run(c: &PolicyCommand) -> Result<()> {
+    match c {
+        PolicyCommand::Sample(a) => sample(a),
+        PolicyCommand::Bench(a) => bench(a),
+    }
+}
+
+/// The prompt format (`--prompt-format`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum FormatArg {
+    /// LeRobot's discrete-state prompt ("Task: …, State: …;\nAction: ").
+    Lerobot,
+    /// openpi's no-state prompt (pi05_libero).
+    Openpi,
+}
+
+impl From<FormatArg> for PromptFormat {
+    fn from(f: FormatArg) -> Self {
+        match f {
+            FormatArg::Lerobot => PromptFormat::LeRobotState,
+            FormatArg::Openpi => PromptFormat::OpenpiNoState,
+        }
+    }
+}
+
+/// The advantage suffix (`--advantage`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum AdvantageArg {
+    /// "Advantage: positive".
+    Positive,
+    /// "Advantage: negative".
+    Negative,
+    /// Nothing appended (the unconditional prompt).
+    None,
+}
+
+impl AdvantageArg {
+    fn label(self) -> Option<bool> {
+        match self {
+            Self::Positive => Some(true),
+            Self::Negative => Some(false),
+            Self::None => None,
+        }
+    }
+}
+
+/// Where the checkpoint and its inputs are.
+#[derive(Args, Debug, Clone)]
+pub struct ModelArgs {
+    /// A LeRobot pi0.5 checkpoint directory (config.json, model.safetensors,
+    /// the policy_*processor files; sizes.json for non-standard sizes).
+    #[arg(long, value_name = "DIR")]
+    pub model: PathBuf,
+    /// The PaliGemma tokenizer.json [default: DIR/tokenizer.json].
+    #[arg(long, value_name = "FILE")]
+    pub tokenizer: Option<PathBuf>,
+    /// The prompt the checkpoint was trained with.
+    #[arg(long, value_enum, default_value = "lerobot")]
+    pub prompt_format: FormatArg,
+    /// Compute dtype: f32 or bf16 (norms always in f32).
+    #[arg(long, default_value = "f32", value_parser = ["f32", "bf16"])]
+    pub dtype: String,
+    /// Dataset camera → image slot, e.g. `observation.images.image=observation.images.base_0_rgb`
+    /// (repeatable). Cameras named like a slot map to it; slots left without
+    /// a camera are empty (masked out).
+    #[arg(long = "camera", value_name = "KEY=SLOT")]
+    pub cameras: Vec<String>,
+}
+
+impl ModelArgs {
+    /// The compute dtype.
+    pub fn dtype(&self) -> DType {
+        if self.dtype == "bf16" {
+            DType::BF16
+        } else {
+            DType::F32
+        }
+    }
+
+    /// Loads the checkpoint.
+    pub fn load(&self, device: &Device) -> Result<Pi05> {
+        let sp = progress::spinner("loading pi0.5");
+        let m = pi05::load_dir(&self.model, self.dtype(), device)
+            .with_context(|| format!("loading the pi0.5 checkpoint {}", self.model.display()))?;
+        sp.finish_and_clear();
+        Ok(m)
+    }
+
+    /// The prompt builder over the tokenizer.
+    pub fn prompts(&self, cfg: &Pi05Config) -> Result<PromptBuilder> {
+        let path = self
+            .tokenizer
+            .clone()
+            .unwrap_or_else(|| self.model.join("tokenizer.json"));
+        let tok = HfTokenizer::from_file(&path)
+            .context("pass the PaliGemma tokenizer.json with --tokenizer")?;
+        Ok(PromptBuilder::new(
+            tok,
+            self.prompt_format.into(),
+            cfg.tokenizer_max_length,
+            cfg.max_state_dim,
+        ))
+    }
+
+    /// For each image slot of `cfg`, the dataset camera feeding it.
+    pub fn slot_cameras(&self, ds: &Dataset, cfg: &Pi05Config) -> Result<Vec<Option<String>>> {
+        let cams: Vec<String> = ds.cameras().iter().map(|f| f.name.clone()).collect();
+        let mut slots: Vec<Option<String>> = cfg
+            .image_keys
+            .iter()
+            .map(|k| cams.iter().find(|c| *c == k).cloned())
+            .collect();
+        for m in &self.cameras {
+            let Some((cam, slot)) = m.split_once('=') else {
+                bail!("--camera {m:?}: expected DATASET_KEY=SLOT_KEY");
+            };
+            if !cams.iter().any(|c| c == cam) {
+                bail!("--camera {m:?}: the dataset has no camera {cam:?} (it has {cams:?})");
+            }
+            let Some(i) = cfg.image_keys.iter().position(|k| k == slot) else {
+                bail!(
+                    "--camera {m:?}: the checkpoint has no image slot {slot:?} (it has {:?})",
+                    cfg.image_keys
+                );
+            };
+            slots[i] = Some(cam.to_string());
+        }
+        if slots.iter().all(Option::is_none) {
+            bail!(
+                "no dataset camera maps to an image slot of the checkpoint (cameras {cams:?}, slots {:?}); use --camera KEY=SLOT",
+                cfg.image_keys
+            );
+        }
+        Ok(slots)
+    }
+}
+
+/// Resizes an RGB8 HWC image to `size`×`size` keeping its aspect ratio
+/// (bilinear, `align_corners=False`, as openpi's `resize_with_pad`), pads
+/// with black, and returns CHW floats in [-1, 1].
+pub fn resize_with_pad(rgb: &[u8], w: usize, h: usize, size: usize) -> Vec<f32> {
+    let mut out = vec![-1f32; 3 * size * size];
+    if w == 0 || h == 0 {
+        return out;
+    }
+    let ratio = (w as f64 / size as f64).max(h as f64 / size as f64);
+    let (rw, rh) = ((w as f64 / ratio) as usize, (h as f64 / ratio) as usize);
+    let (pw, ph) = ((size - rw) / 2, (size - rh) / 2);
+    let (sx, sy) = (w as f64 / rw.max(1) as f64, h as f64 / rh.max(1) as f64);
+    for y in 0..rh {
+        let fy = ((y as f64 + 0.5) * sy - 0.5).max(0.0);
+        let y0 = (fy.floor() as usize).min(h - 1);
+        let y1 = (y0 + 1).min(h - 1);
+        let ty = fy - y0 as f64;
+        for x in 0..rw {
+            let fx = ((x as f64 + 0.5) * sx - 0.5).max(0.0);
+            let x0 = (fx.floor() as usize).min(w - 1);
+            let x1 = (x0 + 1).min(w - 1);
+            let tx = fx - x0 as f64;
+            for c in 0..3 {
+                let p = |yy: usize, xx: usize| f64::from(rgb[(yy * w + xx) * 3 + c]);
+                let v = (1.0 - ty) * ((1.0 - tx) * p(y0, x0) + tx * p(y0, x1))
+                    + ty * ((1.0 - tx) * p(y1, x0) + tx * p(y1, x1));
+                let v = (v / 255.0).clamp(0.0, 1.0) * 2.0 - 1.0;
+                out[(c * size + ph + y) * size + pw + x] = v as f32;
+            }
+        }
+    }
+    out
+}
+
+/// The images `(B, slots, 3, S, S)` and slot masks `(B, slots)` of the
+/// frames read with the slots' cameras.
+pub fn frame_images(
+    frames: &Frames,
+    slots: &[Option<String>],
+    size: usize,
+    device: &Device,
+) -> Result<(Tensor, Tensor)> {
+    let b = frames.len();
+    let s = slots.len();
+    let mut data = vec![-1f32; b * s * 3 * size * size];
+    let mut mask = vec![0u8; b * s];
+    for (j, cam) in slots.iter().enumerate() {
+        let Some(cam) = cam else { continue };
+        let Some(Column::Image(imgs)) = frames.column(cam) else {
+            bail!("camera {cam:?}: not read as images");
+        };
+        for (i, img) in imgs.iter().enumerate() {
+            let px = resize_with_pad(
+                img.as_bytes(),
+                img.width() as usize,
+                img.height() as usize,
+                size,
+            );
+            let off = (i * s + j) * 3 * size * size;
+            data[off..off + px.len()].copy_from_slice(&px);
+            mask[i * s + j] = 1;
+        }
+    }
+    Ok((
+        Tensor::from_vec(data, (b, s, 3, size, size), device)?,
+        Tensor::from_vec(mask, (b, s), device)?,
+    ))
+}
+
+/// Sample one frame's action chunk.
+///
+/// Reads the frame's cameras, state and task from a LeRobot dataset,
+/// normalises the state with the checkpoint's statistics, builds the prompt
+/// (with the advantage suffix if asked), samples with CFG if asked, and
+/// prints the unnormalised chunk (H × action_dim) as JSON.
+#[derive(Args, Debug)]
+#[command(after_help = "Examples:\n  \
+    distal policy sample --model pi05_libero --dataset libero --frame 0\n  \
+    distal policy sample --model ckpt --dataset d --frame 120 --advantage positive --cfg-weight 1.5 --out a.json")]
+pub struct SampleArgs {
+    #[command(flatten)]
+    pub model: ModelArgs,
+    /// The LeRobot dataset.
+    #[arg(long, value_name = "PATH")]
+    pub dataset: PathBuf,
+    /// Global frame index.
+    #[arg(long, default_value_t = 0)]
+    pub frame: usize,
+    /// The task prompt [default: the frame's task].
+    #[arg(long)]
+    pub task: Option<String>,
+    /// The advantage suffix of the conditional prompt.
+    #[arg(long, value_enum, default_value = "none")]
+    pub advantage: AdvantageArg,
+    /// CFG weight w: v = v_u + w·(v_c − v_u) against the prompt without the
+    /// suffix (1: conditional only).
+    #[arg(long, default_value_t = 1.0)]
+    pub cfg_weight: f64,
+    /// Euler steps [default: the checkpoint's num_inference_steps].
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// Noise seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Write the JSON here (atomically) instead of stdout.
+    #[arg(long, value_name = "FILE")]
+    pub out: Option<PathBuf>,
+}
+
+fn sample(a: &SampleArgs) -> Result<()> {
+    let device = Device::Cpu;
+    let model = a.model.load(&device)?;
+    let cfg = model.config().clone();
+    let prompts = a.model.prompts(&cfg)?;
+    let norm = Normalizer::from_lerobot_dir(&a.model.model)?;
+    let ds = Dataset::open(&a.dataset)?;
+    if a.frame >= ds.num_frames() {
+        bail!(
+            "{}: frame {} out of range (the dataset has {})",
+            a.dataset.display(),
+            a.frame,
+            ds.num_frames()
+        );
+    }
+    let slots = a.model.slot_cameras(&ds, &cfg)?;
+    let mut cols: Vec<&str> = slots.iter().flatten().map(String::as_str).collect();
+    let has_state = ds.feature("observation.state").is_some();
+    if has_state {
+        cols.push("observation.state");
+    }
+    let frames = ds.read_frames(a.frame..a.frame + 1, Some(&cols))?;
+    let (images, image_masks) = frame_images(&frames, &slots, cfg.vision.image_size, &device)?;
+    let task = match &a.task {
+        Some(t) => t.clone(),
+        None => ds
+            .task(frames.task_index[0])
+            .with_context(|| format!("frame {} has no task; pass --task", a.frame))?
+            .to_string(),
+    };
+    let state = if has_state {
+        let raw = frames
+            .column("observation.state")
+            .and_then(Column::as_f32)
+            .context("observation.state is not float32")?;
+        Some(norm.normalize_state(raw))
+    } else {
+        None
+    };
+    let build = |adv: Option<bool>| -> Result<Pi05Obs> {
+        let p = prompts.build(&task, state.as_deref(), adv)?;
+        let (tokens, token_mask) = distal_nn::hf_tokenizer::to_tensors(&[p], &device)?;
+        Ok(Pi05Obs {
+            images: images.clone(),
+            image_masks: image_masks.clone(),
+            tokens,
+            token_mask,
+        })
+    };
+    let cond = build(a.advantage.label())?;
+    let uncond = (a.cfg_weight != 1.0 && a.advantage != AdvantageArg::None)
+        .then(|| build(None))
+        .transpose()?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(a.seed);
+    let noise =
+        distal_nn::policy::sample_noise(&mut rng, 1, cfg.chunk_size, cfg.max_action_dim, &device)?;
+    let steps = a.steps.unwrap_or(cfg.num_inference_steps);
+    let t0 = Instant::now();
+    let actions = model.sample_actions(&cond, uncond.as_ref(), a.cfg_weight, &noise, steps)?;
+    let ms = t0.elapsed().as_secs_f64() * 1e3;
+    let mut flat = actions
+        .narrow(2, 0, cfg.action_dim)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    norm.unnormalize_actions(&mut flat, cfg.action_dim);
+    let chunk: Vec<&[f32]> = flat.chunks(cfg.action_dim).collect();
+    let json = serde_json::json!({
+        "task": task,
+        "advantage": a.advantage.label(),
+        "cfg_weight": a.cfg_weight,
+        "steps": steps,
+        "sample_ms": ms,
+        "actions": chunk,
+    });
+    let text = serde_json::to_string_pretty(&json)? + "\n";
+    match &a.out {
+        Some(p) => distal_core::atomic::write(p, text.as_bytes())?,
+        None => print!("{text}"),
+    }
+    Ok(())
+}
+
+/// Time `sample_actions` of a pi0.5 at the given sizes with random weights.
+///
+/// Builds the model from `--sizes` (a sizes.json) and `--config` (a LeRobot
+/// config.json: chunk size, prompt length, cameras, resolution) with seeded
+/// random weights, then samples `--runs` times after a warm-up, with and
+/// without CFG (a batch of 2), and prints the median milliseconds as JSON.
+#[derive(Args, Debug)]
+pub struct BenchArgs {
+    /// A LeRobot config.json.
+    #[arg(long, value_name = "FILE")]
+    pub config: PathBuf,
+    /// The sizes (sizes.json); without it, the config's variants (full size).
+    #[arg(long, value_name = "FILE")]
+    pub sizes: Option<PathBuf>,
+    /// Present image slots (the rest masked) [default: all].
+    #[arg(long)]
+    pub views: Option<usize>,
+    /// Euler steps.
+    #[arg(long, default_value_t = 10)]
+    pub steps: usize,
+    /// Timed runs (after one warm-up).
+    #[arg(long, default_value_t = 5)]
+    pub runs: usize,
+    /// Compute dtype.
+    #[arg(long, default_value = "f32", value_parser = ["f32", "bf16"])]
+    pub dtype: String,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn bench(a: &BenchArgs) -> Result<()> {
+    let device = Device::Cpu;
+    let sizes = match &a.sizes {
+        Some(p) => Some(
+            serde_json::from_str::<pi05::Sizes>(
+                &std::fs::read_to_string(p).with_context(|| p.display().to_string())?,
+            )
+            .with_context(|| format!("{}: not a sizes.json", p.display()))?,
+        ),
+        None => None,
+    };
+    let cfg = Pi05Config::from_lerobot_json(&a.config, sizes.as_ref())?;
+    let dtype = if a.dtype == "bf16" {
+        DType::BF16
+    } else {
+        DType::F32
+    };
+    let varmap = candle_nn::VarMap::new();
+    let vb = distal_nn::nn::seeded_var_builder(&varmap, 0, dtype, &device);
+    let model = Pi05::new(&vb, &cfg)?;
+    let obs = random_obs(&cfg, a.views.unwrap_or(cfg.image_keys.len()), &device)?;
+    let uncond = obs.clone();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    let noise =
+        distal_nn::policy::sample_noise(&mut rng, 1, cfg.chunk_size, cfg.max_action_dim, &device)?;
+    let time = |guided: bool| -> Result<f64> {
+        let mut ms = Vec::new();
+        for r in 0..=a.runs {
+            let t0 = Instant::now();
+            let u = guided.then_some(&uncond);
+            let x = model.sample_actions(&obs, u, 1.5, &noise, a.steps)?;
+            x.flatten_all()?.to_vec1::<f32>()?;
+            if r > 0 {
+                ms.push(t0.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+        Ok(median(ms))
+    };
+    let plain = time(false)?;
+    let cfg_ms = time(true)?;
+    let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "?".into());
+    println!(
+        "{}",
+        serde_json::json!({
+            "median_ms_batch1": plain,
+            "median_ms_cfg_batch2": cfg_ms,
+            "steps": a.steps,
+            "runs": a.runs,
+            "dtype": a.dtype,
+            "threads": threads,
+            "prefix_len": cfg.prefix_len(),
+            "chunk_size": cfg.chunk_size,
+        })
+    );
+    Ok(())
+}
+
+/// A random observation: `views` present slots, a prompt of half the
+/// maximum length.
+fn random_obs(cfg: &Pi05Config, views: usize, device: &Device) -> Result<Pi05Obs> {
+    let s = cfg.image_keys.len();
+    let size = cfg.vision.image_size;
+    let images = Tensor::rand(-1f32, 1.0, (1, s, 3, size, size), device)?;
+    let mask: Vec<u8> = (0..s).map(|i| u8::from(i < views)).collect();
+    let l = cfg.tokenizer_max_length;
+    let ids: Vec<u32> = (0..l)
+        .map(|i| (i as u32 * 7 + 2) % cfg.vocab_size as u32)
+        .collect();
+    let tm: Vec<u8> = (0..l).map(|i| u8::from(i < l / 2)).collect();
+    Ok(Pi05Obs {
+        images,
+        image_masks: Tensor::from_vec(mask, (1, s), device)?,
+        tokens: Tensor::from_vec(ids, (1, l), device)?,
+        token_mask: Tensor::from_vec(tm, (1, l), device)?,
+    })
+}
