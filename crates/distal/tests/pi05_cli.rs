@@ -1,0 +1,255 @@
+//! `distal embed` and `distal policy sample` end to end with the tiny
+//! pi0.5 checkpoint of distal-nn's fixtures (written by LeRobot's own
+//! `save_pretrained`, see `tools/fixtures/gen_pi05.py`) on distal-data's
+//! v2.1 image dataset (3 episodes, 16 frames, one 32×32 camera).
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use candle_core::Device;
+
+fn distal(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_distal"))
+        .args(args)
+        .env("RUST_BACKTRACE", "0")
+        .output()
+        .expect("the distal binary runs")
+}
+
+fn repo(rel: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(rel)
+}
+
+fn p(path: &Path) -> &str {
+    path.to_str().unwrap()
+}
+
+fn ok(o: &Output) {
+    assert!(
+        o.status.success(),
+        "distal failed: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+/// The fixture checkpoint with its `sizes.json` beside it, as a user's
+/// checkpoint directory of a non-standard size looks.
+fn checkpoint(dir: &Path) -> PathBuf {
+    let src = repo("distal-nn/tests/fixtures/pi05");
+    let dst = dir.join("ckpt");
+    std::fs::create_dir_all(&dst).unwrap();
+    for e in std::fs::read_dir(src.join("lerobot")).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), dst.join(e.file_name())).unwrap();
+    }
+    std::fs::copy(src.join("sizes.json"), dst.join("sizes.json")).unwrap();
+    dst
+}
+
+fn tokenizer() -> PathBuf {
+    repo("distal-nn/tests/fixtures/pi05/tokenizer.json")
+}
+
+fn dataset() -> PathBuf {
+    repo("distal-data/tests/fixtures/lerobot_v21_image")
+}
+
+const CAMERA: &str = "observation.images.top=observation.images.base_0_rgb";
+
+fn embed(ckpt: &Path, out: &Path, extra: &[&str]) -> Output {
+    let (tok, ds) = (tokenizer(), dataset());
+    let mut args = vec![
+        "embed",
+        "--model",
+        p(ckpt),
+        "--tokenizer",
+        p(&tok),
+        "--dataset",
+        p(&ds),
+        "--camera",
+        CAMERA,
+        "--out",
+        p(out),
+    ];
+    args.extend_from_slice(extra);
+    distal(&args)
+}
+
+#[test]
+fn embed_writes_features_per_frame_and_caches_them() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ckpt = checkpoint(tmp.path());
+    let full = tmp.path().join("siglip.safetensors");
+    ok(&embed(
+        &ckpt,
+        &full,
+        &["--features", "siglip", "--batch", "5"],
+    ));
+    let t = candle_core::safetensors::load(&full, &Device::Cpu).unwrap();
+    // 16 frames × the tower's width (32 in the tiny config).
+    assert_eq!(t["features"].dims(), &[16, 32]);
+    let index = t["index"].to_vec1::<i64>().unwrap();
+    assert_eq!(index, (0..16).collect::<Vec<i64>>());
+    let episodes = t["episode_index"].to_vec1::<i64>().unwrap();
+    assert_eq!(episodes.first(), Some(&0));
+    assert_eq!(episodes.last(), Some(&2));
+    let features = t["features"].to_vec2::<f32>().unwrap();
+    assert!(features.iter().flatten().all(|x| x.is_finite()));
+    // Different frames embed differently.
+    assert_ne!(features[0], features[15]);
+
+    // The batch size does not change the features (rows are independent).
+    let b1 = tmp.path().join("b1.safetensors");
+    ok(&embed(
+        &ckpt,
+        &b1,
+        &["--features", "siglip", "--batch", "1", "--no-cache"],
+    ));
+    let f1 = candle_core::safetensors::load(&b1, &Device::Cpu).unwrap()["features"]
+        .to_vec2::<f32>()
+        .unwrap();
+    for (a, b) in features.iter().flatten().zip(f1.iter().flatten()) {
+        assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "{a} vs {b}");
+    }
+
+    // A second run is a cache hit with the same bytes.
+    let again = tmp.path().join("again.safetensors");
+    ok(&embed(
+        &ckpt,
+        &again,
+        &["--features", "siglip", "--batch", "5"],
+    ));
+    assert_eq!(
+        std::fs::read(&full).unwrap(),
+        std::fs::read(&again).unwrap()
+    );
+
+    // A subsample keeps frame order and equals the full run's rows.
+    let sub = tmp.path().join("sub.safetensors");
+    ok(&embed(
+        &ckpt,
+        &sub,
+        &["--features", "siglip", "--max-frames", "6", "--seed", "0"],
+    ));
+    let s = candle_core::safetensors::load(&sub, &Device::Cpu).unwrap();
+    let si = s["index"].to_vec1::<i64>().unwrap();
+    assert_eq!(si.len(), 6);
+    assert!(si.windows(2).all(|w| w[0] < w[1]));
+    let sf = s["features"].to_vec2::<f32>().unwrap();
+    for (row, &i) in sf.iter().zip(&si) {
+        for (a, b) in row.iter().zip(&features[i as usize]) {
+            assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()));
+        }
+    }
+
+    // Post-LM features have the LM's width (64) and feed `distal knn`.
+    let post = tmp.path().join("post.safetensors");
+    ok(&embed(&ckpt, &post, &["--features", "post-lm"]));
+    let pt = candle_core::safetensors::load(&post, &Device::Cpu).unwrap();
+    assert_eq!(pt["features"].dims(), &[16, 64]);
+    let d = tmp.path().join("d.npy");
+    ok(&distal(&[
+        "knn",
+        "--index-features",
+        p(&full),
+        "--query",
+        p(&sub),
+        "--k",
+        "1",
+        "--out",
+        p(&d),
+    ]));
+    // Each subsampled frame is in the index: its nearest distance is 0.
+    let bytes = std::fs::read(&d).unwrap();
+    let dist: Vec<f32> = npyz::NpyFile::new(&bytes[..]).unwrap().into_vec().unwrap();
+    assert!(dist.iter().all(|&x| x.abs() < 1e-4), "{dist:?}");
+}
+
+#[test]
+fn embed_errors_name_what_is_missing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ckpt = checkpoint(tmp.path());
+    let (tok, ds) = (tokenizer(), dataset());
+    let out = tmp.path().join("e.safetensors");
+    // No camera maps to a slot of the checkpoint.
+    let o = distal(&[
+        "embed",
+        "--model",
+        p(&ckpt),
+        "--tokenizer",
+        p(&tok),
+        "--dataset",
+        p(&ds),
+        "--out",
+        p(&out),
+    ]);
+    assert!(!o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("--camera") && e.contains("observation.images.top"),
+        "{e}"
+    );
+    assert!(!out.exists());
+    // A checkpoint without its weights.
+    std::fs::remove_file(ckpt.join("model.safetensors")).unwrap();
+    let o = embed(&ckpt, &out, &[]);
+    assert!(!o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("model.safetensors"), "{e}");
+    assert!(!out.exists());
+}
+
+#[test]
+fn policy_sample_gives_one_seeded_chunk_that_guidance_changes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ckpt = checkpoint(tmp.path());
+    let (tok, ds) = (tokenizer(), dataset());
+    let sample = |w: &str, out: &Path| {
+        ok(&distal(&[
+            "policy",
+            "sample",
+            "--model",
+            p(&ckpt),
+            "--tokenizer",
+            p(&tok),
+            "--dataset",
+            p(&ds),
+            "--camera",
+            CAMERA,
+            "--frame",
+            "3",
+            "--advantage",
+            "positive",
+            "--cfg-weight",
+            w,
+            "--seed",
+            "7",
+            "--out",
+            p(out),
+        ]));
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out).unwrap()).unwrap();
+        v["actions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|row| {
+                row.as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|x| x.as_f64().unwrap())
+                    .collect::<Vec<f64>>()
+            })
+            .collect::<Vec<_>>()
+    };
+    let a = sample("1.0", &tmp.path().join("a.json"));
+    let b = sample("1.0", &tmp.path().join("b.json"));
+    let c = sample("2.5", &tmp.path().join("c.json"));
+    assert!(!a.is_empty());
+    assert!(
+        a.iter()
+            .all(|row| !row.is_empty() && row.len() == a[0].len())
+    );
+    assert_eq!(a, b, "the same seed gives the same chunk");
+    assert_ne!(a, c, "guidance changes the chunk");
+}
