@@ -458,6 +458,28 @@ pub fn image_chw(a: &NdArray, s: usize, range: FloatRange) -> Result<Vec<f32>, S
             vals[(c * h + y) * w + x]
         }
     };
+    Ok(resize_with_pad(px, h, w, s))
+}
+
+/// An RGB8 image (rows top to bottom, HWC) → `3 × S × S` floats in
+/// [-1, 1], resized with padding as [`image_chw`] does.
+pub fn rgb8_chw(rgb: &[u8], w: usize, h: usize, s: usize) -> Vec<f32> {
+    if w == 0 || h == 0 || rgb.len() < w * h * 3 {
+        return vec![-1f32; 3 * s * s];
+    }
+    resize_with_pad(|y, x, c| f32::from(rgb[(y * w + x) * 3 + c]), h, w, s)
+}
+
+/// openpi's `resize_with_pad` on pixels `px(y, x, c)` in [0, 255] of an
+/// `h × w` image: the longer side becomes `s` (the other
+/// `⌊side·s/longer⌋`, as openpi's `int(cur / ratio)`), bilinear with
+/// half-pixel centres, centred on black, as CHW floats in [-1, 1].
+fn resize_with_pad(
+    px: impl Fn(usize, usize, usize) -> f32,
+    h: usize,
+    w: usize,
+    s: usize,
+) -> Vec<f32> {
     let mut out = vec![-1f32; 3 * s * s];
     if h == s && w == s {
         for y in 0..s {
@@ -467,12 +489,12 @@ pub fn image_chw(a: &NdArray, s: usize, range: FloatRange) -> Result<Vec<f32>, S
                 }
             }
         }
-        return Ok(out);
+        return out;
     }
     // Keep the aspect ratio: the longer side becomes s.
-    let scale = s as f64 / h.max(w) as f64;
-    let nh = ((h as f64 * scale).round() as usize).clamp(1, s);
-    let nw = ((w as f64 * scale).round() as usize).clamp(1, s);
+    let ratio = (w as f64 / s as f64).max(h as f64 / s as f64);
+    let nh = ((h as f64 / ratio) as usize).clamp(1, s);
+    let nw = ((w as f64 / ratio) as usize).clamp(1, s);
     let (oy, ox) = ((s - nh) / 2, (s - nw) / 2);
     for y in 0..nh {
         let sy = ((y as f64 + 0.5) * h as f64 / nh as f64 - 0.5).clamp(0.0, (h - 1) as f64);
@@ -490,7 +512,7 @@ pub fn image_chw(a: &NdArray, s: usize, range: FloatRange) -> Result<Vec<f32>, S
             }
         }
     }
-    Ok(out)
+    out
 }
 
 #[cfg(test)]
@@ -549,6 +571,18 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn resized_sides_truncate_as_openpi() {
+        // 7 wide, 5 high into 4: the height becomes ⌊5/1.75⌋ = 2 (not 3),
+        // centred at row 1.
+        let out = rgb8_chw(&[255; 7 * 5 * 3], 7, 5, 4);
+        let white: Vec<usize> = (0..4)
+            .filter(|&y| (0..4).all(|x| (out[y * 4 + x] - 1.0).abs() < 1e-5))
+            .collect();
+        assert_eq!(white, vec![1, 2]);
+        assert!(out[0..4].iter().chain(&out[12..16]).all(|&v| v == -1.0));
     }
 
     #[test]

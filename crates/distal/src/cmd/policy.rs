@@ -164,40 +164,6 @@ impl ModelArgs {
     }
 }
 
-/// Resizes an RGB8 HWC image to `size`×`size` keeping its aspect ratio
-/// (bilinear, `align_corners=False`, as openpi's `resize_with_pad`), pads
-/// with black, and returns CHW floats in [-1, 1].
-pub fn resize_with_pad(rgb: &[u8], w: usize, h: usize, size: usize) -> Vec<f32> {
-    let mut out = vec![-1f32; 3 * size * size];
-    if w == 0 || h == 0 {
-        return out;
-    }
-    let ratio = (w as f64 / size as f64).max(h as f64 / size as f64);
-    let (rw, rh) = ((w as f64 / ratio) as usize, (h as f64 / ratio) as usize);
-    let (pw, ph) = ((size - rw) / 2, (size - rh) / 2);
-    let (sx, sy) = (w as f64 / rw.max(1) as f64, h as f64 / rh.max(1) as f64);
-    for y in 0..rh {
-        let fy = ((y as f64 + 0.5) * sy - 0.5).max(0.0);
-        let y0 = (fy.floor() as usize).min(h - 1);
-        let y1 = (y0 + 1).min(h - 1);
-        let ty = fy - y0 as f64;
-        for x in 0..rw {
-            let fx = ((x as f64 + 0.5) * sx - 0.5).max(0.0);
-            let x0 = (fx.floor() as usize).min(w - 1);
-            let x1 = (x0 + 1).min(w - 1);
-            let tx = fx - x0 as f64;
-            for c in 0..3 {
-                let p = |yy: usize, xx: usize| f64::from(rgb[(yy * w + xx) * 3 + c]);
-                let v = (1.0 - ty) * ((1.0 - tx) * p(y0, x0) + tx * p(y0, x1))
-                    + ty * ((1.0 - tx) * p(y1, x0) + tx * p(y1, x1));
-                let v = (v / 255.0).clamp(0.0, 1.0) * 2.0 - 1.0;
-                out[(c * size + ph + y) * size + pw + x] = v as f32;
-            }
-        }
-    }
-    out
-}
-
 /// The images `(B, slots, 3, S, S)` and slot masks `(B, slots)` of the
 /// frames read with the slots' cameras.
 pub fn frame_images(
@@ -216,7 +182,7 @@ pub fn frame_images(
             bail!("camera {cam:?}: not read as images");
         };
         for (i, img) in imgs.iter().enumerate() {
-            let px = resize_with_pad(
+            let px = distal_serve::mapping::rgb8_chw(
                 img.as_bytes(),
                 img.width() as usize,
                 img.height() as usize,
