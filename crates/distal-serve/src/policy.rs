@@ -6,8 +6,11 @@
 use std::time::Duration;
 
 use candle_core::{Device, Tensor};
+use distal_nn::pi05::normalize::Normalizer;
+use distal_nn::pi05::prompt::PromptBuilder;
+use distal_nn::pi05::{Pi05, Pi05Obs};
 use distal_nn::policy::ObsBatch;
-use distal_nn::tokenizer::{WordTokenizer, prompt};
+use distal_nn::tokenizer::{AdvantageLabel, WordTokenizer, prompt};
 use distal_nn::traits::FlowPolicy;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -187,36 +190,185 @@ impl<P: FlowPolicy + Send + 'static> ServePolicy for FlowServePolicy<P> {
 
     fn infer(&mut self, batch: &[PolicyInput]) -> Result<Vec<Chunk>, String> {
         let (h, a) = self.action_shape();
-        let mut out: Vec<Option<Chunk>> = vec![None; batch.len()];
-        // Group by conditioning, keeping arrival order within a group.
-        let mut groups: Vec<(crate::mapping::Conditioning, Vec<usize>)> = Vec::new();
-        for (i, it) in batch.iter().enumerate() {
-            if it.images.len() != self.spec.cameras * 3 * self.spec.image_size.pow(2)
-                || it.state.len() != self.spec.state_dim
-            {
-                return Err("input does not match the policy's spec".into());
-            }
-            match groups.iter_mut().find(|(c, _)| *c == it.cond) {
-                Some((_, v)) => v.push(i),
-                None => groups.push((it.cond, vec![i])),
-            }
+        let spec = self.spec;
+        infer_by_conditioning(batch, &spec, (h, a), |items| self.sample_group(items))
+    }
+}
+
+/// Samples `batch` one conditioning group at a time (requests with the same
+/// CFG weight and label share a policy call; arrival order is kept within a
+/// group) and puts the chunks back in request order. `sample` returns one
+/// row-major `(h, a)` chunk per item of its group.
+fn infer_by_conditioning(
+    batch: &[PolicyInput],
+    spec: &InputSpec,
+    (h, a): (usize, usize),
+    mut sample: impl FnMut(&[&PolicyInput]) -> candle_core::Result<Vec<Vec<f32>>>,
+) -> Result<Vec<Chunk>, String> {
+    let mut out: Vec<Option<Chunk>> = vec![None; batch.len()];
+    let mut groups: Vec<(crate::mapping::Conditioning, Vec<usize>)> = Vec::new();
+    for (i, it) in batch.iter().enumerate() {
+        if it.images.len() != spec.cameras * 3 * spec.image_size.pow(2)
+            || it.state.len() != spec.state_dim
+        {
+            return Err("input does not match the policy's spec".into());
         }
-        for (_, idx) in groups {
-            let items: Vec<&PolicyInput> = idx.iter().map(|&i| &batch[i]).collect();
-            let chunks = self
-                .sample_group(&items)
-                .map_err(|e| format!("policy: {e}"))?;
-            for (&i, values) in idx.iter().zip(chunks) {
-                out[i] = Some(Chunk {
-                    horizon: h,
-                    dim: a,
-                    values,
-                });
-            }
+        match groups.iter_mut().find(|(c, _)| *c == it.cond) {
+            Some((_, v)) => v.push(i),
+            None => groups.push((it.cond, vec![i])),
         }
-        out.into_iter()
-            .map(|c| c.ok_or_else(|| "policy returned too few chunks".to_string()))
-            .collect()
+    }
+    for (_, idx) in groups {
+        let items: Vec<&PolicyInput> = idx.iter().map(|&i| &batch[i]).collect();
+        let chunks = sample(&items).map_err(|e| format!("policy: {e}"))?;
+        for (&i, values) in idx.iter().zip(chunks) {
+            out[i] = Some(Chunk {
+                horizon: h,
+                dim: a,
+                values,
+            });
+        }
+    }
+    out.into_iter()
+        .map(|c| c.ok_or_else(|| "policy returned too few chunks".to_string()))
+        .collect()
+}
+
+/// pi0.5 behind the server: the request's cameras fill the checkpoint's
+/// first image slots in order (the rest are masked out), the state is
+/// normalised with the checkpoint's statistics for the discrete-state
+/// prompt, the prompt goes through the PaliGemma tokenizer with the
+/// request's advantage label, CFG runs both branches as one batch, and the
+/// chunk is cut to the real action dimension and unnormalised.
+pub struct Pi05ServePolicy {
+    model: Pi05,
+    prompts: PromptBuilder,
+    norm: Normalizer,
+    spec: InputSpec,
+    steps: usize,
+    rng: ChaCha8Rng,
+}
+
+impl Pi05ServePolicy {
+    /// Serves `model` with `cameras` of its image slots fed, `steps` Euler
+    /// steps and noise seeded by `seed`. The state width is the
+    /// checkpoint's state statistics' (an error without them).
+    pub fn new(
+        model: Pi05,
+        prompts: PromptBuilder,
+        norm: Normalizer,
+        cameras: usize,
+        steps: usize,
+        seed: u64,
+    ) -> Result<Self, String> {
+        let cfg = model.config();
+        let slots = cfg.image_keys.len();
+        if cameras == 0 || cameras > slots {
+            return Err(format!(
+                "{cameras} cameras requested; the checkpoint has {slots} image slots ({:?})",
+                cfg.image_keys
+            ));
+        }
+        let Some(state) = &norm.state else {
+            return Err(format!(
+                "{}: no observation.state statistics, so the state width the server expects is unknown",
+                norm.source.display()
+            ));
+        };
+        let spec = InputSpec {
+            cameras,
+            image_size: cfg.vision.image_size,
+            state_dim: state.a.len(),
+        };
+        Ok(Self {
+            model,
+            prompts,
+            norm,
+            spec,
+            steps: steps.max(1),
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        })
+    }
+
+    fn obs(&self, items: &[&PolicyInput], labelled: bool) -> candle_core::Result<Pi05Obs> {
+        let dev = self.model.device().clone();
+        let slots = self.model.config().image_keys.len();
+        let (b, s, c) = (items.len(), self.spec.image_size, self.spec.cameras);
+        let per = 3 * s * s;
+        let mut images = vec![-1f32; b * slots * per];
+        let mut masks = vec![0u8; b * slots];
+        let mut rows = Vec::with_capacity(b);
+        for (i, it) in items.iter().enumerate() {
+            let at = i * slots * per;
+            images[at..at + c * per].copy_from_slice(&it.images);
+            masks[i * slots..i * slots + c].fill(1);
+            let state = self.norm.normalize_state(&it.state);
+            let adv = if labelled {
+                it.cond.label.map(|l| l == AdvantageLabel::Positive)
+            } else {
+                None
+            };
+            rows.push(
+                self.prompts
+                    .build(&it.prompt, Some(&state), adv)
+                    .map_err(|e| candle_core::Error::Msg(e.to_string()))?,
+            );
+        }
+        let (tokens, token_mask) = distal_nn::hf_tokenizer::to_tensors(&rows, &dev)?;
+        Ok(Pi05Obs {
+            images: Tensor::from_vec(images, (b, slots, 3, s, s), &dev)?
+                .to_dtype(self.model.dtype())?,
+            image_masks: Tensor::from_vec(masks, (b, slots), &dev)?,
+            tokens,
+            token_mask,
+        })
+    }
+
+    fn sample_group(&mut self, items: &[&PolicyInput]) -> candle_core::Result<Vec<Vec<f32>>> {
+        let cfg = self.model.config().clone();
+        let c = items[0].cond;
+        let cond = self.obs(items, true)?;
+        let uncond = if c.label.is_some() && c.cfg_weight != 1.0 {
+            Some(self.obs(items, false)?)
+        } else {
+            None
+        };
+        let noise = distal_nn::policy::sample_noise(
+            &mut self.rng,
+            items.len(),
+            cfg.chunk_size,
+            cfg.max_action_dim,
+            self.model.device(),
+        )?;
+        let out =
+            self.model
+                .sample_actions(&cond, uncond.as_ref(), c.cfg_weight, &noise, self.steps)?;
+        let out = out.narrow(2, 0, cfg.action_dim)?.to_vec3::<f32>()?;
+        Ok(out
+            .into_iter()
+            .map(|rows| {
+                let mut flat = rows.concat();
+                self.norm.unnormalize_actions(&mut flat, cfg.action_dim);
+                flat
+            })
+            .collect())
+    }
+}
+
+impl ServePolicy for Pi05ServePolicy {
+    fn input_spec(&self) -> Option<InputSpec> {
+        Some(self.spec)
+    }
+
+    fn action_shape(&self) -> (usize, usize) {
+        let cfg = self.model.config();
+        (cfg.chunk_size, cfg.action_dim)
+    }
+
+    fn infer(&mut self, batch: &[PolicyInput]) -> Result<Vec<Chunk>, String> {
+        let shape = self.action_shape();
+        let spec = self.spec;
+        infer_by_conditioning(batch, &spec, shape, |items| self.sample_group(items))
     }
 }
 

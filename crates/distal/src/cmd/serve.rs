@@ -7,7 +7,7 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use distal::experiment::PolicyFiles;
 use distal_serve::mapping::InputSpec;
-use distal_serve::policy::{ConstantPolicy, FlowServePolicy, ServePolicy};
+use distal_serve::policy::{ConstantPolicy, FlowServePolicy, Pi05ServePolicy, ServePolicy};
 use distal_serve::{ServeConfig, run_until_signal};
 
 /// Serve a policy over openpi's websocket protocol.
@@ -26,10 +26,18 @@ use distal_serve::{ServeConfig, run_until_signal};
     distal serve --policy runs/x/base --config libero.toml --host 0.0.0.0 --api-key $KEY")]
 pub struct ServeArgs {
     /// A checkpoint directory (policy.safetensors, policy.json and
-    /// tokenizer.json, e.g. runs/NAME/base), or `constant:H,D` (zeros of
-    /// shape (H, D), for wiring checks and protocol benchmarks).
+    /// tokenizer.json, e.g. runs/NAME/base), `pi05:DIR` (a LeRobot pi0.5
+    /// checkpoint: config.json, model.safetensors, the policy_*processor
+    /// files), or `constant:H,D` (zeros of shape (H, D), for wiring checks
+    /// and protocol benchmarks).
     #[arg(long)]
     pub policy: String,
+    /// pi0.5: the PaliGemma tokenizer.json [default: DIR/tokenizer.json].
+    #[arg(long, value_name = "FILE")]
+    pub tokenizer: Option<PathBuf>,
+    /// pi0.5: the prompt the checkpoint was trained with.
+    #[arg(long, value_enum, default_value = "lerobot")]
+    pub prompt_format: super::policy::FormatArg,
     /// Address to bind [default: 127.0.0.1; 0.0.0.0 exposes the server].
     #[arg(long)]
     pub host: Option<String>,
@@ -142,6 +150,9 @@ pub fn load_policy(a: &ServeArgs, c: &ServeConfig) -> Result<Box<dyn ServePolicy
         p.cost_per_item = millis(a.constant_cost_per_item_ms, "--constant-cost-per-item-ms")?;
         return Ok(Box::new(p));
     }
+    if let Some(dir) = a.policy.strip_prefix("pi05:") {
+        return load_pi05(a, c, Path::new(dir));
+    }
     let dir = Path::new(&a.policy);
     if !dir.join("policy.json").is_file() {
         bail!(
@@ -171,6 +182,33 @@ pub fn load_policy(a: &ServeArgs, c: &ServeConfig) -> Result<Box<dyn ServePolicy
         c.euler_steps,
         c.seed,
     )))
+}
+
+/// A pi0.5 checkpoint: the mapping's cameras (`[mapping] images`) fill its
+/// first image slots.
+fn load_pi05(a: &ServeArgs, c: &ServeConfig, dir: &Path) -> Result<Box<dyn ServePolicy>> {
+    let m = super::policy::ModelArgs {
+        model: dir.to_path_buf(),
+        tokenizer: a.tokenizer.clone(),
+        prompt_format: a.prompt_format,
+        dtype: "f32".into(),
+        cameras: Vec::new(),
+    };
+    let model = m.load(&candle_core::Device::Cpu)?;
+    let cfg = model.config().clone();
+    let prompts = m.prompts(&cfg)?;
+    let norm = distal_nn::pi05::normalize::Normalizer::from_lerobot_dir(dir)?;
+    let cameras = c.mapping.images.len().min(cfg.image_keys.len());
+    let p = Pi05ServePolicy::new(model, prompts, norm, cameras, c.euler_steps, c.seed)
+        .map_err(anyhow::Error::msg)
+        .with_context(|| format!("serving the pi0.5 checkpoint {}", dir.display()))?;
+    tracing::info!(
+        spec = ?p.input_spec(),
+        shape = ?p.action_shape(),
+        slots = ?cfg.image_keys,
+        "pi0.5 loaded"
+    );
+    Ok(Box::new(p))
 }
 
 pub fn run(a: &ServeArgs) -> Result<()> {
