@@ -12,6 +12,7 @@
 pub mod cnn;
 pub mod fused;
 pub mod gemma;
+pub mod gemma3;
 pub mod nn;
 pub mod policy;
 pub mod tokenizer;
@@ -19,5 +20,6 @@ pub mod train;
 pub mod traits;
 pub mod vae;
 pub mod value;
+pub mod value_vlm;
 pub mod variance;
 pub mod vit;
