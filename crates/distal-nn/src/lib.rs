@@ -13,6 +13,7 @@ pub mod cnn;
 pub mod fused;
 pub mod gemma;
 pub mod gemma3;
+pub mod gguf;
 pub mod nn;
 pub mod policy;
 pub mod tokenizer;
