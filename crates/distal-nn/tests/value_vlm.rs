@@ -365,3 +365,16 @@ fn pretrained_weights_are_assigned_by_prefix() -> Result<()> {
     assert!(e.contains("lm.norm.weight"), "{e}");
     Ok(())
 }
+
+#[test]
+fn the_siglip_tower_matches_transformers() -> Result<()> {
+    // The tower of the value net on its own (HF config.json → VitConfig).
+    let text = std::fs::read_to_string(fixture("vision_config.json")).unwrap();
+    let cfg: distal_nn::vit::VitConfig = serde_json::from_str(&text).unwrap();
+    let vb = VarBuilder::from_tensors(load("vision_model.safetensors"), DType::F32, &Device::Cpu);
+    let tower = distal_nn::vit::Vit::new(&vb.pp("vision_model"), &cfg)?;
+    let io = load("vision_io.safetensors");
+    let h = tower.forward(&io["pixel_values"])?;
+    assert_close(&h, &io["last_hidden_state"], 1e-4, "SigLIP last_hidden_state");
+    Ok(())
+}

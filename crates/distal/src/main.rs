@@ -87,6 +87,10 @@ enum Command {
     /// LeRobot datasets (v3.0, v2.1): info, frames.
     #[command(subcommand)]
     Dataset(cmd::dataset::DatasetCommand),
+    /// The paper's value net (SigLIP + Gemma3 + MLP head over return bins):
+    /// train on per-frame returns, predict values. See docs/VALUE.md.
+    #[command(subcommand)]
+    Value(cmd::value::ValueCommand),
 }
 
 /// candle sizes its matmul parallelism from `RAYON_NUM_THREADS` (falling
@@ -133,6 +137,7 @@ fn main() -> std::process::ExitCode {
         Command::Bench(c) => cmd::bench::run(c),
         Command::Serve(a) => cmd::serve::run(a),
         Command::Dataset(c) => cmd::dataset::run(c),
+        Command::Value(c) => cmd::value::run(c),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -8,3 +8,4 @@ pub mod knn;
 pub mod serve;
 pub mod sim;
 pub mod sim_eval;
+pub mod value;
