@@ -375,6 +375,11 @@ fn the_siglip_tower_matches_transformers() -> Result<()> {
     let tower = distal_nn::vit::Vit::new(&vb.pp("vision_model"), &cfg)?;
     let io = load("vision_io.safetensors");
     let h = tower.forward(&io["pixel_values"])?;
-    assert_close(&h, &io["last_hidden_state"], 1e-4, "SigLIP last_hidden_state");
+    assert_close(
+        &h,
+        &io["last_hidden_state"],
+        1e-4,
+        "SigLIP last_hidden_state",
+    );
     Ok(())
 }

@@ -99,21 +99,40 @@ fn value_train_resume_and_predict() {
     let tmp = tempfile::tempdir().unwrap();
     let ds = fixture("lerobot_v30_h264");
     let rewards = tmp.path().join("R.parquet");
-    write_frame_table(&rewards, &LENGTHS, 0, &[("return", TableColumn::F64(returns()))]).unwrap();
+    write_frame_table(
+        &rewards,
+        &LENGTHS,
+        0,
+        &[("return", TableColumn::F64(returns()))],
+    )
+    .unwrap();
     let cfg = tmp.path().join("value.toml");
     std::fs::write(&cfg, config(20)).unwrap();
     let out = tmp.path().join("value");
     let train = |cfg: &Path, extra: &[&str]| {
         let mut a = vec![
-            "value", "train", "--dataset", p(&ds), "--rewards", p(&rewards), "--config", p(cfg),
-            "--out", p(&out),
+            "value",
+            "train",
+            "--dataset",
+            p(&ds),
+            "--rewards",
+            p(&rewards),
+            "--config",
+            p(cfg),
+            "--out",
+            p(&out),
         ];
         a.extend(extra);
         distal(&a)
     };
     let o = train(&cfg, &[]);
     assert!(o.status.success(), "{}", stderr(&o));
-    for f in ["model.safetensors", "value.json", "train.json", "checkpoints/step-00000020"] {
+    for f in [
+        "model.safetensors",
+        "value.json",
+        "train.json",
+        "checkpoints/step-00000020",
+    ] {
         assert!(out.join(f).exists(), "{f} missing");
     }
     // A second run does not silently overwrite the first.
@@ -132,12 +151,24 @@ fn value_train_resume_and_predict() {
 
     let v = tmp.path().join("V.parquet");
     let o = distal(&[
-        "value", "predict", "--model", p(&out), "--dataset", p(&ds), "--out", p(&v), "--batch", "5",
+        "value",
+        "predict",
+        "--model",
+        p(&out),
+        "--dataset",
+        p(&ds),
+        "--out",
+        p(&v),
+        "--batch",
+        "5",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let values = read_values(&v);
     assert_eq!(values.len(), 16);
-    assert!(values.iter().all(|x| (-1.0..=0.0).contains(x)), "{values:?}");
+    assert!(
+        values.iter().all(|x| (-1.0..=0.0).contains(x)),
+        "{values:?}"
+    );
     assert!(!tmp.path().join("V.parquet.partial.json").exists());
 }
 
@@ -150,21 +181,44 @@ fn mismatched_rewards_and_datasets_are_refused() {
     let out = tmp.path().join("value");
     let run = |rewards: &Path| {
         distal(&[
-            "value", "train", "--dataset", p(&ds), "--rewards", p(rewards), "--config", p(&cfg),
-            "--out", p(&out),
+            "value",
+            "train",
+            "--dataset",
+            p(&ds),
+            "--rewards",
+            p(rewards),
+            "--config",
+            p(&cfg),
+            "--out",
+            p(&out),
         ])
     };
     // Too few rows: a table for another dataset.
     let short = tmp.path().join("short.parquet");
     let r = returns();
-    write_frame_table(&short, &[5, 5, 5], 0, &[("return", TableColumn::F64(r[..15].to_vec()))])
-        .unwrap();
+    write_frame_table(
+        &short,
+        &[5, 5, 5],
+        0,
+        &[("return", TableColumn::F64(r[..15].to_vec()))],
+    )
+    .unwrap();
     let o = run(&short);
     assert!(!o.status.success());
-    assert!(stderr(&o).contains("has 15 rows") && stderr(&o).contains("16 frames"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("has 15 rows") && stderr(&o).contains("16 frames"),
+        "{}",
+        stderr(&o)
+    );
     // Shifted index.
     let shifted = tmp.path().join("shifted.parquet");
-    write_frame_table(&shifted, &LENGTHS, 100, &[("return", TableColumn::F64(r.clone()))]).unwrap();
+    write_frame_table(
+        &shifted,
+        &LENGTHS,
+        100,
+        &[("return", TableColumn::F64(r.clone()))],
+    )
+    .unwrap();
     let o = run(&shifted);
     assert!(stderr(&o).contains("row 0 has index 100"), "{}", stderr(&o));
     // Not normalised.
@@ -178,13 +232,27 @@ fn mismatched_rewards_and_datasets_are_refused() {
     let other = tmp.path().join("other.parquet");
     write_frame_table(&other, &LENGTHS, 0, &[("value", TableColumn::F64(r))]).unwrap();
     let o = run(&other);
-    assert!(stderr(&o).contains("`return` or a `reward`"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("`return` or a `reward`"),
+        "{}",
+        stderr(&o)
+    );
     // A camera the dataset lacks.
     std::fs::write(&cfg, config(2).replace("images.wrist", "images.side")).unwrap();
     let good = tmp.path().join("good.parquet");
-    write_frame_table(&good, &LENGTHS, 0, &[("return", TableColumn::F64(returns()))]).unwrap();
+    write_frame_table(
+        &good,
+        &LENGTHS,
+        0,
+        &[("return", TableColumn::F64(returns()))],
+    )
+    .unwrap();
     let o = run(&good);
-    assert!(stderr(&o).contains("no camera `observation.images.side`"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("no camera `observation.images.side`"),
+        "{}",
+        stderr(&o)
+    );
     // A typo in the config.
     std::fs::write(&cfg, config(2).replace("targets", "target")).unwrap();
     let o = run(&good);
@@ -194,8 +262,14 @@ fn mismatched_rewards_and_datasets_are_refused() {
     let o = run(&good);
     assert!(o.status.success(), "{}", stderr(&o));
     let o = distal(&[
-        "value", "predict", "--model", p(&out), "--dataset", p(&fixture("lerobot_v21_image")),
-        "--out", p(&tmp.path().join("v.parquet")),
+        "value",
+        "predict",
+        "--model",
+        p(&out),
+        "--dataset",
+        p(&fixture("lerobot_v21_image")),
+        "--out",
+        p(&tmp.path().join("v.parquet")),
     ]);
     assert!(!o.status.success());
     assert!(stderr(&o).contains("no camera"), "{}", stderr(&o));

@@ -360,7 +360,10 @@ fn load_frames(
             .and_then(|c| c.as_f32())
             .with_context(|| format!("{root}: episode {e}: `{state_key}` is not float32"))?;
         if st.len() != n * state_dim {
-            bail!("{root}: episode {e}: `{state_key}` has {} values for {n} frames", st.len());
+            bail!(
+                "{root}: episode {e}: `{state_key}` has {} values for {n} frames",
+                st.len()
+            );
         }
         out.state.extend_from_slice(st);
         for t in 0..n {
@@ -416,8 +419,16 @@ fn resize_rgb(img: &distal_data::RgbImage, size: usize) -> Vec<u8> {
     out
 }
 
+/// The columns of a per-frame returns table: `index`, then `return` and
+/// `reward` where present.
+struct ReturnsTable {
+    index: Vec<i64>,
+    ret: Option<Vec<f64>>,
+    rew: Option<Vec<f64>>,
+}
+
 /// Reads the `index` and `return` (or `reward`) columns of a per-frame table.
-fn read_returns_table(path: &Path) -> Result<(Vec<i64>, Option<Vec<f64>>, Option<Vec<f64>>)> {
+fn read_returns_table(path: &Path) -> Result<ReturnsTable> {
     use arrow_array::{Array, Float32Array, Float64Array, Int64Array};
     use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
     let p = path.display();
@@ -467,7 +478,11 @@ fn read_returns_table(path: &Path) -> Result<(Vec<i64>, Option<Vec<f64>>, Option
             bail!("{p}: needs a `return` or a `reward` column (found {names:?})");
         }
     }
-    Ok((index, has_ret.then_some(ret), has_rew.then_some(rew)))
+    Ok(ReturnsTable {
+        index,
+        ret: has_ret.then_some(ret),
+        rew: has_rew.then_some(rew),
+    })
 }
 
 /// The normalised return of every frame of `frames`, from the table at
@@ -478,7 +493,7 @@ fn returns_for(
     frames: &ValueFrames,
     cfg: &ReturnConfig,
 ) -> Result<Vec<f64>> {
-    let (index, ret, rew) = read_returns_table(path)?;
+    let ReturnsTable { index, ret, rew } = read_returns_table(path)?;
     let p = path.display();
     let root = ds.root().display();
     if index.len() != frames.len() {
@@ -498,7 +513,10 @@ fn returns_for(
         );
     }
     if let Some(r) = ret {
-        if let Some(i) = r.iter().position(|g| !(g.is_finite() && (-1.0..=0.0).contains(g))) {
+        if let Some(i) = r
+            .iter()
+            .position(|g| !(g.is_finite() && (-1.0..=0.0).contains(g)))
+        {
             bail!(
                 "{p}: return {} at index {} is outside [-1, 0] (normalised returns)",
                 r[i],
@@ -508,9 +526,11 @@ fn returns_for(
         return Ok(r);
     }
     let rew = rew.expect("a reward column");
-    Ok(normalised_returns(&rew, &frames.layout, &frames.episode_task, cfg)
-        .with_context(|| format!("{p}: returns of the `reward` column"))?
-        .returns)
+    Ok(
+        normalised_returns(&rew, &frames.layout, &frames.episode_task, cfg)
+            .with_context(|| format!("{p}: returns of the `reward` column"))?
+            .returns,
+    )
 }
 
 fn read_config(path: Option<&Path>) -> Result<ValueTrainConfig> {
@@ -560,7 +580,10 @@ fn train(args: &TrainArgs) -> Result<()> {
             (Prompts::Spm(f.tokenizer()?), None)
         }
         TokenizerKind::Word => {
-            let w = WordTokenizer::build(ds.tasks().iter().map(String::as_str), cfg.net.max_prompt_len);
+            let w = WordTokenizer::build(
+                ds.tasks().iter().map(String::as_str),
+                cfg.net.max_prompt_len,
+            );
             (Prompts::Word(w.clone()), Some(w))
         }
     };
@@ -700,11 +723,14 @@ fn predict(args: &PredictArgs) -> Result<()> {
         bail!("--batch must be at least 1");
     }
     let spec_path = args.model.join("value.json");
-    let spec: ValueModelSpec = serde_json::from_str(
-        &std::fs::read_to_string(&spec_path)
-            .with_context(|| format!("{}: cannot read (not a model directory?)", spec_path.display()))?,
-    )
-    .with_context(|| format!("{}: invalid model spec", spec_path.display()))?;
+    let spec: ValueModelSpec =
+        serde_json::from_str(&std::fs::read_to_string(&spec_path).with_context(|| {
+            format!(
+                "{}: cannot read (not a model directory?)",
+                spec_path.display()
+            )
+        })?)
+        .with_context(|| format!("{}: invalid model spec", spec_path.display()))?;
     let ds = Dataset::open(&args.dataset)?;
     let state_dim = check_features(&ds, &spec.cameras, &spec.state_key)?;
     if state_dim != spec.net.state_dim {
@@ -721,8 +747,8 @@ fn predict(args: &PredictArgs) -> Result<()> {
     let tensors = candle_core::safetensors::load(&weights, &dev)
         .with_context(|| format!("{}: cannot load", weights.display()))?;
     let vb = VarBuilder::from_tensors(tensors, DType::F32, &dev);
-    let net = VlmValueNet::from_vb(&vb, &spec.net)
-        .with_context(|| format!("{}", weights.display()))?;
+    let net =
+        VlmValueNet::from_vb(&vb, &spec.net).with_context(|| format!("{}", weights.display()))?;
 
     let partial_path = PathBuf::from(format!("{}.partial.json", args.out.display()));
     let mut state = PartialPredict {
@@ -776,7 +802,10 @@ fn predict(args: &PredictArgs) -> Result<()> {
     }
     pb.finish_and_clear();
     let lengths: Vec<usize> = ds.episodes().iter().map(|e| e.length).collect();
-    let first = ds.episodes().first().map_or(0, |e| e.dataset_from_index as i64);
+    let first = ds
+        .episodes()
+        .first()
+        .map_or(0, |e| e.dataset_from_index as i64);
     write_frame_table(
         &args.out,
         &lengths,
