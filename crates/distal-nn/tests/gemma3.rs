@@ -248,12 +248,54 @@ fn gemma3_270m_gguf_predicts_sensible_next_tokens() -> Result<()> {
     );
     assert_eq!(cfg.hidden_size, 640);
     assert_eq!(tok.vocab_size(), cfg.vocab_size);
-    let cases = [
-        ("The capital of France is", "▁Paris"),
-        ("The capital of Germany is", "▁Berlin"),
-        ("One, two, three, four,", "▁five"),
+    // The expected ids of distal's SentencePiece encoding, and the top-5
+    // (id, logit) of transformers' Gemma3ForCausalLM on the same GGUF file
+    // and ids (tools/fixtures/gen_gemma3_gguf_reference.py).
+    type Case = (
+        &'static str,
+        &'static [u32],
+        &'static str,
+        [(usize, f32); 5],
+    );
+    let cases: [Case; 3] = [
+        (
+            "The capital of France is",
+            &[2, 818, 5279, 529, 7001, 563],
+            "▁Paris",
+            [
+                (506, 19.0915),
+                (496, 18.5476),
+                (9079, 18.2686),
+                (886, 18.113),
+                (3224, 17.7839),
+            ],
+        ),
+        (
+            "The capital of Germany is",
+            &[2, 818, 5279, 529, 9405, 563],
+            "▁Berlin",
+            [
+                (506, 18.2407),
+                (496, 18.0538),
+                (15687, 17.6954),
+                (886, 17.6714),
+                (3224, 17.0419),
+            ],
+        ),
+        (
+            "One, two, three, four,",
+            &[2, 4906, 236764, 1156, 236764, 1806, 236764, 2390, 236764],
+            "▁five",
+            [
+                (3493, 22.3157),
+                (532, 20.2726),
+                (3962, 19.3691),
+                (653, 19.3512),
+                (2390, 18.9892),
+            ],
+        ),
     ];
-    for (prompt, want) in cases {
+    for (prompt, want_ids, want, reference) in cases {
         let ids = tok.encode(prompt);
         let pieces: Vec<&str> = ids.iter().map(|&i| tok.piece(i).unwrap_or("?")).collect();
         let t = Tensor::new(ids.as_slice(), &Device::Cpu)?.unsqueeze(0)?;
@@ -261,17 +303,28 @@ fn gemma3_270m_gguf_predicts_sensible_next_tokens() -> Result<()> {
         let top = distal_nn::gemma3::top_k(&logits.squeeze(0)?, 5)?;
         let shown: Vec<String> = top
             .iter()
-            .map(|&(i, l)| format!("{:?} ({l:.2})", tok.piece(i as u32).unwrap_or("?")))
+            .map(|&(i, l)| format!("{:?} ({l:.4})", tok.piece(i as u32).unwrap_or("?")))
             .collect();
         eprintln!(
             "{prompt:?} → ids {ids:?} {pieces:?}\n  top-5: {}",
             shown.join(", ")
         );
+        assert_eq!(ids, want_ids, "tokens of {prompt:?}");
         let want_id = tok.token_id(want).expect("piece in the vocabulary") as usize;
         assert!(
             top.iter().any(|&(i, _)| i == want_id),
             "{want:?} not in the top 5 after {prompt:?}"
         );
+        for (&(i, l), &(ri, rl)) in top.iter().zip(&reference) {
+            assert_eq!(
+                i, ri,
+                "top-5 ids after {prompt:?}: {top:?} vs {reference:?}"
+            );
+            assert!(
+                (l - rl).abs() <= 1e-4 * rl.abs(),
+                "logit of {i} after {prompt:?}: {l} vs transformers' {rl}"
+            );
+        }
     }
     Ok(())
 }
