@@ -21,7 +21,8 @@
 //!   ([`crate::value::targets_tensor`], [`crate::value::cross_entropy`]);
 //!   the prediction is the expected bin centre under `softmax(logits)`.
 //! * **What trains** ([`Trainable`]): everything, everything but the
-//!   vision tower, or the head only. Frozen parts are cut from the graph
+//!   vision tower, or the head only; optionally not the token embeddings
+//!   (`freeze_embeddings`). Frozen parts are cut from the graph
 //!   (`detach`), and [`VlmValueNet::freeze_prefixes`] gives the trainer's
 //!   freeze list.
 //!
@@ -78,6 +79,10 @@ pub struct VlmValueConfig {
     pub num_bins: usize,
     /// What trains.
     pub trainable: Trainable,
+    /// Also freeze Gemma3's token embeddings (`lm.embed_tokens`; 168M of
+    /// Gemma3-270M's parameters, which a value net's few prompts barely
+    /// use).
+    pub freeze_embeddings: bool,
 }
 
 impl Default for VlmValueConfig {
@@ -91,6 +96,7 @@ impl Default for VlmValueConfig {
             head_hidden: 640,
             num_bins: distal_core::bins::DEFAULT_N_BINS,
             trainable: Trainable::All,
+            freeze_embeddings: false,
         }
     }
 }
@@ -194,11 +200,15 @@ impl VlmValueNet {
     /// Parameter prefixes the trainer must freeze for the configured
     /// [`Trainable`].
     pub fn freeze_prefixes(&self) -> Vec<&'static str> {
-        match self.cfg.trainable {
+        let mut p = match self.cfg.trainable {
             Trainable::All => vec![],
             Trainable::FreezeVision => vec!["vision"],
-            Trainable::HeadOnly => vec!["vision", "projector", "lm", "state_proj"],
+            Trainable::HeadOnly => return vec!["vision", "projector", "lm", "state_proj"],
+        };
+        if self.cfg.freeze_embeddings {
+            p.push("lm.embed_tokens");
         }
+        p
     }
 
     /// The tower's patch tokens of every camera, `(B, cameras·patches,
@@ -264,7 +274,8 @@ impl VlmValueNet {
         let n_img = img.dim(1)?;
         let mut parts = vec![self.projector.forward(&img)?];
         if cfg.max_prompt_len > 0 {
-            parts.push(self.lm.embed(&obs.tokens)?);
+            let e = self.lm.embed(&obs.tokens)?;
+            parts.push(if cfg.freeze_embeddings { e.detach() } else { e });
         }
         parts.push(
             self.state_proj

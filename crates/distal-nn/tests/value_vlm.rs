@@ -147,8 +147,13 @@ fn padding_does_not_change_the_value() -> Result<()> {
 }
 
 fn fresh(trainable: Trainable) -> (VarMap, VlmValueNet) {
+    fresh_with(trainable, false)
+}
+
+fn fresh_with(trainable: Trainable, freeze_embeddings: bool) -> (VarMap, VlmValueNet) {
     let cfg = VlmValueConfig {
         trainable,
+        freeze_embeddings,
         ..config()
     };
     let varmap = VarMap::new();
@@ -176,6 +181,17 @@ fn gradients_reach_the_trainable_parts_only() -> Result<()> {
             Trainable::HeadOnly => assert_eq!(report.trainable_ok.len(), 4),
         }
     }
+    // Frozen token embeddings get no gradient; the rest of the LM does.
+    let (varmap, net) = fresh_with(Trainable::FreezeVision, true);
+    let loss = net.loss(
+        &fixture_obs(&io),
+        &net.targets(&returns, TargetKind::OneHot)?,
+    )?;
+    let frozen = net.freeze_prefixes();
+    assert_eq!(frozen, ["vision", "lm.embed_tokens"]);
+    let report = gradient_report(&varmap, &frozen, &loss).unwrap();
+    assert!(report.is_ok(), "freeze_embeddings:\n{report}");
+    assert_eq!(report.frozen_ok.len(), 5 + 2 * 16 + 1);
     Ok(())
 }
 
