@@ -261,6 +261,23 @@ fn mismatched_rewards_and_datasets_are_refused() {
     std::fs::write(&cfg, config(2)).unwrap();
     let o = run(&good);
     assert!(o.status.success(), "{}", stderr(&o));
+    // A `reward` column (RECAP's -1 per step) is turned into returns.
+    let rew = tmp.path().join("rew.parquet");
+    let r: Vec<f64> = LENGTHS.iter().flat_map(|&l| (0..l).map(|_| -1.0)).collect();
+    write_frame_table(&rew, &LENGTHS, 0, &[("reward", TableColumn::F64(r))]).unwrap();
+    let o = distal(&[
+        "value",
+        "train",
+        "--dataset",
+        p(&ds),
+        "--rewards",
+        p(&rew),
+        "--config",
+        p(&cfg),
+        "--out",
+        p(&tmp.path().join("from_rewards")),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
     let o = distal(&[
         "value",
         "predict",
