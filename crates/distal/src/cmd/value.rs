@@ -333,7 +333,8 @@ fn load_frames(
         mask: Vec::new(),
         prompt_len,
         index: Vec::new(),
-        layout: EpisodeLayout::from_lengths(&[1]).expect("one frame"),
+        // Replaced by the episodes read, below.
+        layout: EpisodeLayout::from_lengths(&[1])?,
         episode_task: Vec::new(),
     };
     let mut lengths = Vec::new();
