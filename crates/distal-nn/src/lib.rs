@@ -12,6 +12,8 @@
 pub mod cnn;
 pub mod fused;
 pub mod gemma;
+pub mod gemma3;
+pub mod gguf;
 pub mod hf_tokenizer;
 pub mod nn;
 pub mod pi05;
@@ -21,5 +23,6 @@ pub mod train;
 pub mod traits;
 pub mod vae;
 pub mod value;
+pub mod value_vlm;
 pub mod variance;
 pub mod vit;

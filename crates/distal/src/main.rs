@@ -96,6 +96,10 @@ enum Command {
     /// pi0.5 checkpoints: sample one frame, benchmark sampling.
     #[command(subcommand)]
     Policy(cmd::policy::PolicyCommand),
+    /// The paper's value net (SigLIP + Gemma3 + MLP head over return bins):
+    /// train on per-frame returns, predict values. See docs/VALUE.md.
+    #[command(subcommand)]
+    Value(cmd::value::ValueCommand),
 }
 
 /// candle sizes its matmul parallelism from `RAYON_NUM_THREADS` (falling
@@ -146,6 +150,7 @@ fn main() -> std::process::ExitCode {
         Command::Dataset(c) => cmd::dataset::run(c),
         Command::Embed(a) => cmd::embed::run(a),
         Command::Policy(c) => cmd::policy::run(c),
+        Command::Value(c) => cmd::value::run(c),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -12,3 +12,4 @@ pub mod reward;
 pub mod serve;
 pub mod sim;
 pub mod sim_eval;
+pub mod value;
