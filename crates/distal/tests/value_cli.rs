@@ -77,21 +77,11 @@ fn returns() -> Vec<f64> {
 }
 
 fn read_values(path: &Path) -> Vec<f64> {
-    use arrow_array::{Array, Float64Array};
-    let f = std::fs::File::open(path).unwrap();
-    let r = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(f)
+    distal_data::read_frame_table(path)
         .unwrap()
-        .build()
-        .unwrap();
-    let mut out = Vec::new();
-    for b in r {
-        let b = b.unwrap();
-        let c = b.column_by_name("value").unwrap();
-        let a = c.as_any().downcast_ref::<Float64Array>().unwrap();
-        assert_eq!(a.null_count(), 0);
-        out.extend(a.values().iter().copied());
-    }
-    out
+        .f64_column("value")
+        .unwrap()
+        .to_vec()
 }
 
 #[test]

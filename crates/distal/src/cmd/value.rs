@@ -420,72 +420,6 @@ fn resize_rgb(img: &distal_data::RgbImage, size: usize) -> Vec<u8> {
     out
 }
 
-/// The columns of a per-frame returns table: `index`, then `return` and
-/// `reward` where present.
-struct ReturnsTable {
-    index: Vec<i64>,
-    ret: Option<Vec<f64>>,
-    rew: Option<Vec<f64>>,
-}
-
-/// Reads the `index` and `return` (or `reward`) columns of a per-frame table.
-fn read_returns_table(path: &Path) -> Result<ReturnsTable> {
-    use arrow_array::{Array, Float32Array, Float64Array, Int64Array};
-    use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
-    let p = path.display();
-    let f = std::fs::File::open(path).with_context(|| format!("{p}: cannot open"))?;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(f)
-        .with_context(|| format!("{p}: not a parquet file"))?
-        .build()
-        .with_context(|| format!("{p}: unreadable"))?;
-    let (mut index, mut ret, mut rew) = (Vec::new(), Vec::new(), Vec::new());
-    let (mut has_ret, mut has_rew) = (false, false);
-    for batch in reader {
-        let batch = batch.with_context(|| format!("{p}: unreadable row group"))?;
-        let schema = batch.schema();
-        let names: Vec<&str> = schema.fields().iter().map(|f| f.name().as_str()).collect();
-        let idx = batch
-            .column_by_name("index")
-            .with_context(|| format!("{p}: no `index` column (found {names:?})"))?;
-        let idx = idx
-            .as_any()
-            .downcast_ref::<Int64Array>()
-            .with_context(|| format!("{p}: `index` is {}, not int64", idx.data_type()))?;
-        index.extend(idx.values().iter().copied());
-        let float = |name: &str| -> Result<Option<Vec<f64>>> {
-            let Some(c) = batch.column_by_name(name) else {
-                return Ok(None);
-            };
-            if c.null_count() > 0 {
-                bail!("{p}: `{name}` has {} null values", c.null_count());
-            }
-            if let Some(a) = c.as_any().downcast_ref::<Float64Array>() {
-                return Ok(Some(a.values().to_vec()));
-            }
-            if let Some(a) = c.as_any().downcast_ref::<Float32Array>() {
-                return Ok(Some(a.values().iter().map(|&x| f64::from(x)).collect()));
-            }
-            bail!("{p}: `{name}` is {}, not float", c.data_type())
-        };
-        if let Some(v) = float("return")? {
-            has_ret = true;
-            ret.extend(v);
-        }
-        if let Some(v) = float("reward")? {
-            has_rew = true;
-            rew.extend(v);
-        }
-        if !has_ret && !has_rew {
-            bail!("{p}: needs a `return` or a `reward` column (found {names:?})");
-        }
-    }
-    Ok(ReturnsTable {
-        index,
-        ret: has_ret.then_some(ret),
-        rew: has_rew.then_some(rew),
-    })
-}
-
 /// The normalised return of every frame of `frames`, from the table at
 /// `path`, checked against the dataset.
 fn returns_for(
@@ -494,7 +428,26 @@ fn returns_for(
     frames: &ValueFrames,
     cfg: &ReturnConfig,
 ) -> Result<Vec<f64>> {
-    let ReturnsTable { index, ret, rew } = read_returns_table(path)?;
+    let table = distal_data::read_frame_table(path)?;
+    let index = &table.index;
+    let has = |c: &str| table.column_names().contains(&c);
+    if !has("return") && !has("reward") {
+        bail!(
+            "{}: needs a `return` or a `reward` column (found {:?})",
+            path.display(),
+            table.column_names()
+        );
+    }
+    let ret = if has("return") {
+        Some(table.f64_column("return")?.to_vec())
+    } else {
+        None
+    };
+    let rew = if has("reward") {
+        Some(table.f64_column("reward")?.to_vec())
+    } else {
+        None
+    };
     let p = path.display();
     let root = ds.root().display();
     if index.len() != frames.len() {
