@@ -154,6 +154,15 @@ pub struct ValueNet {
     head_fc2: Linear,
 }
 
+/// `num_bins` return bins over [-1, 0] and their centres as an `f32`
+/// tensor `(num_bins,)` (the support of the expected value).
+pub(crate) fn bins_and_centres(num_bins: usize, device: &Device) -> Result<(ValueBins, Tensor)> {
+    let bins = ValueBins::new(num_bins).map_err(candle_core::Error::wrap)?;
+    let centres: Vec<f32> = bins.centres().iter().map(|&c| c as f32).collect();
+    let centres = Tensor::from_vec(centres, num_bins, device)?;
+    Ok((bins, centres))
+}
+
 impl ValueNet {
     /// A value net with fresh parameters in `varmap`, initialised from
     /// `seed` (see [`crate::nn::seeded_var_builder`]).
@@ -165,9 +174,7 @@ impl ValueNet {
     /// A value net reading (or creating) its parameters through `vb`.
     pub fn from_vb(vb: &VarBuilder, cfg: &ValueConfig) -> Result<Self> {
         cfg.check()?;
-        let bins = ValueBins::new(cfg.num_bins).map_err(candle_core::Error::wrap)?;
-        let centres: Vec<f32> = bins.centres().iter().map(|&c| c as f32).collect();
-        let centres = Tensor::from_vec(centres, cfg.num_bins, vb.device())?;
+        let (bins, centres) = bins_and_centres(cfg.num_bins, vb.device())?;
         let w = cfg.width;
         let trunk = vb.pp("trunk");
         let embed = trunk.pp("embed_tokens").get_with_hints(

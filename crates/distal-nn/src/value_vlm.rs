@@ -159,9 +159,7 @@ impl VlmValueNet {
     /// missing or misshapen tensor fails with its name.
     pub fn from_vb(vb: &VarBuilder, cfg: &VlmValueConfig) -> Result<Self> {
         cfg.check()?;
-        let bins = ValueBins::new(cfg.num_bins).map_err(candle_core::Error::wrap)?;
-        let centres: Vec<f32> = bins.centres().iter().map(|&c| c as f32).collect();
-        let centres = Tensor::from_vec(centres, cfg.num_bins, vb.device())?;
+        let (bins, centres) = crate::value::bins_and_centres(cfg.num_bins, vb.device())?;
         let w = cfg.text.hidden_size;
         let head = vb.pp("head");
         Ok(Self {

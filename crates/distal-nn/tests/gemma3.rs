@@ -5,6 +5,8 @@
 //! `tools/fixtures/gen_gemma3_value.py`); its config parsing; and its
 //! gradients.
 
+mod common;
+use common::assert_close;
 use std::collections::HashMap;
 use std::path::PathBuf;
 
@@ -20,20 +22,6 @@ fn fixture(name: &str) -> PathBuf {
 
 fn load(name: &str) -> HashMap<String, Tensor> {
     candle_core::safetensors::load(fixture(name), &Device::Cpu).unwrap()
-}
-
-/// `|got − want| ≤ tol·(|want| + 0.01·max|want|)` everywhere.
-fn assert_close(got: &Tensor, want: &Tensor, tol: f32, what: &str) {
-    assert_eq!(got.dims(), want.dims(), "{what}: shape");
-    let g = got.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    let w = want.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    let scale = w.iter().fold(0f32, |m, x| m.max(x.abs()));
-    let worst = g
-        .iter()
-        .zip(&w)
-        .map(|(a, b)| (a - b).abs() / (b.abs() + 0.01 * scale))
-        .fold(0f32, f32::max);
-    assert!(worst <= tol, "{what}: relative error {worst:e} > {tol:e}");
 }
 
 fn fixture_model() -> (Gemma3Config, Gemma3) {

@@ -5,6 +5,7 @@
 //! Tolerance: every compared value has `max|rust − torch| ≤ 1e-4 ·
 //! max|torch|` (f32 on both sides).
 
+mod common;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -52,6 +53,7 @@ fn assert_close(name: &str, a: &Tensor, b: &Tensor) {
     let r = rel(a, b);
     eprintln!("{name}: relative error {r:.2e}");
     assert!(r <= TOL, "{name}: relative error {r:e} > {TOL:e}");
+    common::assert_close(a, b, TOL, name);
 }
 
 struct Inputs {

@@ -2,6 +2,8 @@
 //! `SiglipVisionModel` on a tiny random config
 //! (fixture: `tools/fixtures/gen_siglip.py`).
 
+mod common;
+use common::assert_close;
 use std::path::PathBuf;
 
 use candle_core::{DType, Device, Tensor};
@@ -12,21 +14,6 @@ fn fixture(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("tests/fixtures/siglip")
         .join(name)
-}
-
-/// Largest elementwise error relative to the reference's magnitude:
-/// `|got − want| ≤ tol·(|want| + 0.01·max|want|)` must hold everywhere.
-fn assert_close(got: &Tensor, want: &Tensor, tol: f32, what: &str) {
-    assert_eq!(got.dims(), want.dims(), "{what}: shape");
-    let g = got.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    let w = want.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    let scale = w.iter().fold(0f32, |m, x| m.max(x.abs()));
-    let worst = g
-        .iter()
-        .zip(&w)
-        .map(|(a, b)| (a - b).abs() / (b.abs() + 0.01 * scale))
-        .fold(0f32, f32::max);
-    assert!(worst <= tol, "{what}: relative error {worst:e} > {tol:e}");
 }
 
 #[test]

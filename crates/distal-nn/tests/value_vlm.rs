@@ -4,6 +4,8 @@
 //! targets and losses of distal-core, gradients under every freezing
 //! option, an overfit of a handful of episodes' returns, and bad input.
 
+mod common;
+use common::assert_close;
 use std::collections::HashMap;
 use std::path::PathBuf;
 
@@ -32,20 +34,6 @@ fn load(name: &str) -> HashMap<String, Tensor> {
 fn config() -> VlmValueConfig {
     let text = std::fs::read_to_string(fixture("value_config.json")).unwrap();
     serde_json::from_str(&text).unwrap()
-}
-
-/// `|got − want| ≤ tol·(|want| + 0.01·max|want|)` everywhere.
-fn assert_close(got: &Tensor, want: &Tensor, tol: f32, what: &str) {
-    assert_eq!(got.dims(), want.dims(), "{what}: shape");
-    let g = got.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    let w = want.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    let scale = w.iter().fold(0f32, |m, x| m.max(x.abs()));
-    let worst = g
-        .iter()
-        .zip(&w)
-        .map(|(a, b)| (a - b).abs() / (b.abs() + 0.01 * scale))
-        .fold(0f32, f32::max);
-    assert!(worst <= tol, "{what}: relative error {worst:e} > {tol:e}");
 }
 
 fn fixture_obs(io: &HashMap<String, Tensor>) -> ObsBatch {
