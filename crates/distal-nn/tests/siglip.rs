@@ -6,7 +6,7 @@ mod common;
 use common::assert_close;
 use std::path::PathBuf;
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Device};
 use candle_nn::VarBuilder;
 use distal_nn::vit::{Vit, VitConfig};
 
