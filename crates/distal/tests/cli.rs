@@ -331,6 +331,15 @@ fn every_command_has_help_and_the_main_job_runs() {
         vec!["experiment", "--help"],
         vec!["sim", "--help"],
         vec!["sim", "demos", "--help"],
+        vec!["reward", "--help"],
+        vec!["advantage", "--help"],
+        vec!["embed", "--help"],
+        vec!["policy", "sample", "--help"],
+        vec!["policy", "bench", "--help"],
+        vec!["value", "train", "--help"],
+        vec!["value", "predict", "--help"],
+        vec!["serve", "--help"],
+        vec!["dataset", "info", "--help"],
     ] {
         let o = distal(&cmd);
         assert!(o.status.success(), "{cmd:?}: {}", stderr(&o));
