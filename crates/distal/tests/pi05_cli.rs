@@ -253,3 +253,192 @@ fn policy_sample_gives_one_seeded_chunk_that_guidance_changes() {
     assert_eq!(a, b, "the same seed gives the same chunk");
     assert_ne!(a, c, "guidance changes the chunk");
 }
+
+/// A LeRobot v3.0 dataset shaped for the fixture checkpoint: one 32×32
+/// camera on the base slot, 6-d state and 6-d actions, 3 episodes of two
+/// tasks.
+fn pi05_dataset(root: &Path) -> PathBuf {
+    use distal_data::{DatasetWriter, FeatureSpec, Frame, RgbImage};
+    let path = root.join("d");
+    let features = vec![
+        FeatureSpec::image("observation.images.base_0_rgb", 32, 32),
+        FeatureSpec::float32("observation.state", 6),
+        FeatureSpec::float32("action", 6),
+    ];
+    let mut w = DatasetWriter::create(&path, 10, Some("distal_test"), features).unwrap();
+    for (e, (len, task)) in [
+        (5usize, "pick the cube"),
+        (4, "push the block"),
+        (6, "pick the cube"),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        for t in 0..len {
+            let px: Vec<u8> = (0..32 * 32 * 3)
+                .map(|i| ((i + 17 * t + 31 * e) % 251) as u8)
+                .collect();
+            let s: Vec<f32> = (0..6).map(|k| (k as f32 - t as f32) * 0.1).collect();
+            let a: Vec<f32> = (0..6).map(|k| ((k + t + e) as f32 * 0.37).sin()).collect();
+            w.add_frame(
+                Frame::new()
+                    .with_task(task)
+                    .with(
+                        "observation.images.base_0_rgb",
+                        RgbImage::new(32, 32, px).unwrap(),
+                    )
+                    .with("observation.state", s)
+                    .with("action", a),
+            )
+            .unwrap();
+        }
+        w.save_episode(task).unwrap();
+    }
+    w.finish().unwrap();
+    path
+}
+
+#[test]
+fn finetune_writes_a_checkpoint_that_loads_samples_and_resumes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ckpt = checkpoint(tmp.path());
+    let ds = pi05_dataset(tmp.path());
+    let tok = tokenizer();
+    let n = 15;
+    // Labels: every third frame positive.
+    let labels = tmp.path().join("l.parquet");
+    distal_data::write_frame_table(
+        &labels,
+        &[5, 4, 6],
+        0,
+        &[(
+            "label",
+            distal_data::TableColumn::Bool((0..n).map(|i| i % 3 == 0).collect()),
+        )],
+    )
+    .unwrap();
+    let out = tmp.path().join("tuned");
+    let run = |steps: &str, resume: bool| {
+        let mut args = vec![
+            "policy",
+            "finetune",
+            "--model",
+            p(&ckpt),
+            "--tokenizer",
+            p(&tok),
+            "--dataset",
+            p(&ds),
+            "--labels",
+            p(&labels),
+            "--steps",
+            steps,
+            "--batch",
+            "4",
+            "--lr",
+            "1e-3",
+            "--warmup",
+            "1",
+            "--checkpoint-every",
+            "2",
+            "--out",
+            p(&out),
+        ];
+        if resume {
+            args.push("--resume");
+        }
+        distal(&args)
+    };
+    ok(&run("3", false));
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("finetune.json")).unwrap()).unwrap();
+    assert_eq!(summary["frames"], n);
+    assert_eq!(summary["steps"], 3);
+    assert_eq!(summary["expert_only"], true);
+    // Only the action expert changed.
+    let before =
+        candle_core::safetensors::load(ckpt.join("model.safetensors"), &Device::Cpu).unwrap();
+    let after =
+        candle_core::safetensors::load(out.join("model.safetensors"), &Device::Cpu).unwrap();
+    let find = |m: &std::collections::HashMap<String, candle_core::Tensor>, suffix: &str| {
+        m.iter()
+            .find(|(k, _)| k.ends_with(suffix))
+            .map(|(_, v)| {
+                v.to_dtype(candle_core::DType::F32)
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap()
+            })
+            .unwrap_or_else(|| panic!("no tensor *{suffix}"))
+    };
+    let vision = "vision_model.post_layernorm.weight";
+    assert_eq!(
+        find(&before, vision),
+        find(&after, vision),
+        "the vision tower is frozen"
+    );
+    let expert = "action_out_proj.weight";
+    assert_ne!(
+        find(&before, expert),
+        find(&after, expert),
+        "the expert trains"
+    );
+    // Without --resume a second run refuses; with it, it continues to 4.
+    let o = run("4", false);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--resume"));
+    ok(&run("4", true));
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("finetune.json")).unwrap()).unwrap();
+    assert_eq!(summary["steps"], 4);
+    // The output is a checkpoint the other commands load.
+    let a = tmp.path().join("a.json");
+    ok(&distal(&[
+        "policy",
+        "sample",
+        "--model",
+        p(&out),
+        "--dataset",
+        p(&ds),
+        "--frame",
+        "2",
+        "--advantage",
+        "positive",
+        "--cfg-weight",
+        "1.5",
+        "--out",
+        p(&a),
+    ]));
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&a).unwrap()).unwrap();
+    assert_eq!(v["actions"].as_array().unwrap().len(), 5);
+    // Mismatched labels are named.
+    let bad = tmp.path().join("bad.parquet");
+    distal_data::write_frame_table(
+        &bad,
+        &[n],
+        0,
+        &[("label", distal_data::TableColumn::Bool(vec![true; n]))],
+    )
+    .unwrap();
+    let o = distal(&[
+        "policy",
+        "finetune",
+        "--model",
+        p(&ckpt),
+        "--tokenizer",
+        p(&tok),
+        "--dataset",
+        p(&ds),
+        "--labels",
+        p(&bad),
+        "--out",
+        p(&tmp.path().join("x")),
+    ]);
+    assert!(!o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("bad.parquet") && e.contains("another dataset"),
+        "{e}"
+    );
+}

@@ -24,6 +24,8 @@ pub enum PolicyCommand {
     Sample(SampleArgs),
     /// Sample latency of pi0.5 at a given size, random weights.
     Bench(BenchArgs),
+    /// Fine-tune a pi0.5 checkpoint on a dataset, advantage-conditioned.
+    Finetune(FinetuneArgs),
 }
 
 /// Runs a `distal policy` subcommand.
@@ -31,6 +33,7 @@ pub fn run(c: &PolicyCommand) -> Result<()> {
     match c {
         PolicyCommand::Sample(a) => sample(a),
         PolicyCommand::Bench(a) => bench(a),
+        PolicyCommand::Finetune(a) => finetune(a),
     }
 }
 
@@ -429,4 +432,270 @@ fn random_obs(cfg: &Pi05Config, views: usize, device: &Device) -> Result<Pi05Obs
         tokens: Tensor::from_vec(ids, (1, l), device)?,
         token_mask: Tensor::from_vec(tm, (1, l), device)?,
     })
+}
+
+/// Fine-tune a pi0.5 checkpoint on a LeRobot dataset (step 5 of DistAL).
+///
+/// Every frame trains the flow-matching loss on its normalised action chunk
+/// (the next `chunk_size` actions of its episode, the last one repeated past
+/// the end). With `--labels` (a table from `distal advantage`), the prompt
+/// ends with "Advantage: positive/negative" by the frame's `label`, dropped
+/// with probability `--label-dropout` so that the unconditional branch
+/// trains for CFG; without it this is plain fine-tuning (SFT on whatever
+/// frames the dataset holds). By default only the action expert trains
+/// (the vision tower and the LM are frozen and run without gradient).
+///
+/// `--out` becomes a pi0.5 checkpoint directory that `distal policy sample`,
+/// `distal embed` and `distal serve --policy pi05:DIR` load: the weights
+/// (openpi naming), the config, processor, sizes and tokenizer files.
+/// Training checkpoints go to `--out/checkpoints`; `--resume` continues.
+/// Frames are held in memory (slots × 3 × S × S floats each).
+#[derive(Args, Debug)]
+#[command(after_help = "Examples:\n  \
+    distal policy finetune --model ckpt --dataset D_deploy --labels labels.parquet --out ckpt_distal\n  \
+    distal policy finetune --model ckpt --dataset D_deploy --labels labels.parquet --steps 5000 --batch 128 --lr 5e-5 --warmup 1000 --ema 0.999 --out ckpt_distal\n  \
+    distal policy finetune --model ckpt --dataset D_success --out ckpt_sft")]
+pub struct FinetuneArgs {
+    #[command(flatten)]
+    pub model: ModelArgs,
+    /// The LeRobot dataset (with `action` and the checkpoint's cameras).
+    #[arg(long, value_name = "PATH")]
+    pub dataset: PathBuf,
+    /// Per-frame advantage labels (`distal advantage --out`, column `label`).
+    #[arg(long, value_name = "L.parquet")]
+    pub labels: Option<PathBuf>,
+    /// Probability of dropping a frame's label (the paper: 0.3).
+    #[arg(long, default_value_t = 0.3)]
+    pub label_dropout: f64,
+    /// Optimizer steps (the authors: 5000).
+    #[arg(long, default_value_t = 5000)]
+    pub steps: usize,
+    /// Frames per step (the authors: 128).
+    #[arg(long, default_value_t = 128)]
+    pub batch: usize,
+    /// Peak learning rate (the authors: 5e-5).
+    #[arg(long, default_value_t = 5e-5)]
+    pub lr: f64,
+    /// Linear warmup steps (the authors: 1000).
+    #[arg(long, default_value_t = 1000)]
+    pub warmup: usize,
+    /// EMA decay of the saved weights (none by default).
+    #[arg(long)]
+    pub ema: Option<f64>,
+    /// Train every parameter, not only the action expert.
+    #[arg(long)]
+    pub full: bool,
+    /// Save a training checkpoint every this many steps.
+    #[arg(long, default_value_t = 500)]
+    pub checkpoint_every: usize,
+    /// Seed of the data order, times, noise and label dropout.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Continue from the newest checkpoint under `--out/checkpoints`.
+    #[arg(long)]
+    pub resume: bool,
+    /// The output checkpoint directory.
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+}
+
+fn finetune(a: &FinetuneArgs) -> Result<()> {
+    use distal_nn::pi05::train::{TrainSample, batch_loss, freeze_prefixes};
+    use distal_nn::train::{TrainConfig, Trainer, latest_checkpoint, save_varmap};
+
+    if !(0.0..=1.0).contains(&a.label_dropout) {
+        bail!("--label-dropout {} is not a probability", a.label_dropout);
+    }
+    if a.batch == 0 || a.steps == 0 {
+        bail!("--batch and --steps must be at least 1");
+    }
+    let device = Device::Cpu;
+    let dir = &a.model.model;
+    let sizes = pi05::read_sizes(dir)?;
+    let mut cfg = pi05::read_config(dir, sizes.as_ref())?;
+    cfg.train_expert_only = !a.full;
+    let prompts = a.model.prompts(&cfg)?;
+    let norm = Normalizer::from_lerobot_dir(dir)?;
+    let ds = Dataset::open(&a.dataset)?;
+    let root = a.dataset.display();
+    let Some(action_spec) = ds.feature("action") else {
+        bail!("{root}: the dataset has no `action` feature to train on");
+    };
+    let adim = action_spec.num_values();
+    if adim != cfg.action_dim {
+        bail!(
+            "{root}: `action` has {adim} values per frame, the checkpoint's action_dim is {}",
+            cfg.action_dim
+        );
+    }
+    let lengths: Vec<usize> = ds.episodes().iter().map(|e| e.length).collect();
+    let labels = match &a.labels {
+        Some(p) => {
+            let t = distal_data::read_frame_table(p)?;
+            t.check_frames(
+                &lengths,
+                ds.episodes()
+                    .first()
+                    .map_or(0, |e| e.dataset_from_index as i64),
+            )
+            .with_context(|| format!("{} against {root}", p.display()))?;
+            Some(t.bool_column("label")?.to_vec())
+        }
+        None => None,
+    };
+    let slots = a.model.slot_cameras(&ds, &cfg)?;
+    let mut cols: Vec<&str> = slots.iter().flatten().map(String::as_str).collect();
+    cols.push("action");
+    let has_state = ds.feature("observation.state").is_some();
+    if has_state {
+        cols.push("observation.state");
+    }
+
+    // Every frame, episode by episode (chunks do not cross episodes).
+    let mut samples: Vec<TrainSample> = Vec::with_capacity(ds.num_frames());
+    let pb = progress::bar(lengths.len() as u64, "reading frames");
+    let h = cfg.chunk_size;
+    for e in ds.episodes() {
+        let fr = ds.read_frames(e.frames(), Some(&cols))?;
+        let (images, masks) = frame_images(&fr, &slots, cfg.vision.image_size, &device)?;
+        let mut actions = fr
+            .column("action")
+            .and_then(Column::as_f32)
+            .with_context(|| format!("{root}: `action` is not float32"))?
+            .to_vec();
+        for row in actions.chunks_exact_mut(adim) {
+            norm.action.normalize(row);
+        }
+        let state = if has_state {
+            Some(
+                fr.column("observation.state")
+                    .and_then(Column::as_f32)
+                    .with_context(|| format!("{root}: `observation.state` is not float32"))?,
+            )
+        } else {
+            None
+        };
+        let sdim = state.map(|s| s.len() / fr.len().max(1)).unwrap_or(0);
+        let mask_rows = masks.to_vec2::<u8>()?;
+        for t in 0..fr.len() {
+            let chunk: Vec<f32> = (0..h)
+                .flat_map(|k| {
+                    let r = (t + k).min(fr.len() - 1);
+                    actions[r * adim..(r + 1) * adim].iter().copied()
+                })
+                .collect();
+            let task = ds
+                .task(fr.task_index[t])
+                .with_context(|| format!("{root}: frame {} has no task", fr.index[t]))?
+                .to_string();
+            let global = fr.index[t] as usize - ds.episodes()[0].dataset_from_index;
+            samples.push(TrainSample {
+                images: images.get(t)?,
+                image_mask: mask_rows[t].clone(),
+                task,
+                state: state.map(|s| norm.normalize_state(&s[t * sdim..(t + 1) * sdim])),
+                advantage: labels.as_ref().map(|l| l[global]),
+                actions: Tensor::from_vec(chunk, (h, adim), &device)?,
+            });
+        }
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    let n = samples.len();
+
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("{}: cannot create", a.out.display()))?;
+    let weights = pi05::Weights::read(&dir.join(pi05::MODEL_FILE), &device)?;
+    let (model, varmap) = pi05::load::build_trainable(&weights, &cfg, &device)?;
+    drop(weights);
+    let ck_root = a.out.join("checkpoints");
+    let tc = TrainConfig {
+        steps: a.steps,
+        batch_size: a.batch,
+        lr: a.lr,
+        warmup_steps: a.warmup.min(a.steps.saturating_sub(1)),
+        ema_decay: a.ema,
+        seed: a.seed,
+        checkpoint_every: Some(a.checkpoint_every.max(1)),
+        ..TrainConfig::default()
+    };
+    let mut trainer = match (latest_checkpoint(&ck_root)?, a.resume) {
+        (Some(ck), true) => {
+            eprintln!("resuming from {}", ck.display());
+            Trainer::resume(&ck, &varmap, n)?
+        }
+        (Some(ck), false) => bail!(
+            "{} already holds checkpoints ({}); pass --resume to continue, or choose another --out",
+            a.out.display(),
+            ck.display()
+        ),
+        (None, _) => Trainer::new(&varmap, tc, &freeze_prefixes(&cfg), n)?,
+    };
+    trainer.set_checkpoint_root(&ck_root);
+    let pb = progress::bar(a.steps as u64, "fine-tuning");
+    pb.set_position(trainer.step_count() as u64);
+    let dropout = if labels.is_some() {
+        a.label_dropout
+    } else {
+        0.0
+    };
+    trainer.run(
+        a.steps,
+        |idx, rng| {
+            let batch: Vec<&TrainSample> = idx.iter().map(|&i| &samples[i]).collect();
+            batch_loss(&model, &prompts, &batch, dropout, rng)
+        },
+        &mut |st| {
+            pb.set_position(st.step as u64);
+            pb.set_message(format!("loss {:.4}", st.loss));
+            tracing::info!(step = st.step, loss = st.loss, lr = st.lr, "pi0.5 step");
+        },
+    )?;
+    pb.finish_and_clear();
+    if trainer.ema().is_some() {
+        trainer.swap_ema()?;
+    }
+
+    // A loadable checkpoint directory: the weights and the side files.
+    save_varmap(&varmap, &a.out.join(pi05::MODEL_FILE))?;
+    for e in std::fs::read_dir(dir).with_context(|| format!("{}: cannot list", dir.display()))? {
+        let e = e?;
+        let name = e.file_name().to_string_lossy().into_owned();
+        let side = name == pi05::CONFIG_FILE
+            || name == pi05::SIZES_FILE
+            || name == "tokenizer.json"
+            || (name.starts_with("policy_")
+                && (name.ends_with(".json") || name.ends_with(".safetensors")));
+        if side && e.file_type()?.is_file() {
+            std::fs::copy(e.path(), a.out.join(&name))
+                .with_context(|| format!("copying {}", e.path().display()))?;
+        }
+    }
+    if let Some(tok) = &a.model.tokenizer {
+        std::fs::copy(tok, a.out.join("tokenizer.json"))
+            .with_context(|| format!("copying {}", tok.display()))?;
+    }
+    let losses = trainer.losses();
+    let tail = &losses[losses.len().saturating_sub(100)..];
+    let summary = serde_json::json!({
+        "model": dir,
+        "dataset": a.dataset,
+        "labels": a.labels,
+        "frames": n,
+        "steps": trainer.step_count(),
+        "expert_only": cfg.train_expert_only,
+        "label_dropout": dropout,
+        "first_loss": losses.first(),
+        "final_loss_mean_last_100": tail.iter().sum::<f64>() / tail.len().max(1) as f64,
+    });
+    std::fs::write(
+        a.out.join("finetune.json"),
+        serde_json::to_string_pretty(&summary)?,
+    )?;
+    eprintln!(
+        "fine-tuned {} steps on {n} frames; wrote {}",
+        trainer.step_count(),
+        a.out.display()
+    );
+    Ok(())
 }
