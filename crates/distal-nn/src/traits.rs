@@ -4,6 +4,7 @@
 //! runs.
 
 use candle_core::{Result, Tensor};
+use distal_core::bins::{TargetKind, ValueBins};
 
 use crate::policy::ObsBatch;
 
@@ -34,12 +35,59 @@ pub trait FlowPolicy {
     ) -> Result<Tensor>;
 }
 
-/// A distributional value function: logits over return bins.
+/// A distributional value function: logits over return bins over [-1, 0].
+/// Both tiers (the benchmark's [`crate::value::ValueNet`] and the paper's
+/// [`crate::value_vlm::VlmValueNet`]) implement it; the loss, the
+/// prediction and the targets follow from the logits and the bins.
 pub trait ValueModel {
-    /// Number of bins.
-    fn num_bins(&self) -> usize;
     /// Logits `(B, bins)`.
     fn logits(&self, obs: &ObsBatch) -> Result<Tensor>;
+    /// The return bins.
+    fn bins(&self) -> &ValueBins;
+    /// The bin centres as an `f32` tensor `(bins,)` on the model's device.
+    fn centres(&self) -> &Tensor;
+
+    /// Number of bins.
+    fn num_bins(&self) -> usize {
+        self.bins().centres().len()
+    }
+
+    /// Mean cross-entropy of the predicted bin distribution against soft
+    /// `targets` `(B, bins)` (see [`crate::value::cross_entropy`]);
+    /// differentiable.
+    fn loss(&self, obs: &ObsBatch, targets: &Tensor) -> Result<Tensor> {
+        crate::value::cross_entropy(&self.logits(obs)?, targets)
+    }
+
+    /// The expected bin centre of every row of `logits` `(B, bins)`, `(B,)`,
+    /// differentiable.
+    fn expected_values_of(&self, logits: &Tensor) -> Result<Tensor> {
+        let (_, k) = logits.dims2()?;
+        if k != self.num_bins() {
+            candle_core::bail!(
+                "logits have {k} bins, the value net has {}",
+                self.num_bins()
+            );
+        }
+        let p = candle_nn::ops::softmax(
+            &logits.to_dtype(candle_core::DType::F32)?,
+            candle_core::D::Minus1,
+        )?;
+        p.broadcast_mul(&self.centres().unsqueeze(0)?)?.sum(1)
+    }
+
+    /// The value predictions: the expected bin centre under
+    /// `softmax(logits)`, one per observation.
+    fn expected_values(&self, obs: &ObsBatch) -> Result<Vec<f32>> {
+        self.expected_values_of(&self.logits(obs)?)?
+            .to_vec1::<f32>()
+    }
+
+    /// Training targets for normalised `returns` in [-1, 0] over these bins
+    /// (see [`crate::value::targets_tensor`]).
+    fn targets(&self, returns: &[f64], kind: TargetKind) -> Result<Tensor> {
+        crate::value::targets_tensor(self.bins(), returns, kind, self.centres().device())
+    }
 }
 
 /// An OOD detector over feature vectors: fit on reference features, then a

@@ -226,11 +226,6 @@ impl ValueNet {
         &self.cfg
     }
 
-    /// The return bins (their centres are the support of the prediction).
-    pub fn bins(&self) -> &ValueBins {
-        &self.bins
-    }
-
     /// Checks an observation batch against the config; returns its image
     /// tokens as `(B, image_tokens, image_dim)` and the batch size.
     fn inputs(&self, obs: &ObsBatch) -> Result<(Tensor, usize)> {
@@ -336,44 +331,15 @@ impl ValueNet {
         self.head_fc2
             .forward(&self.head_fc1.forward(&h)?.gelu_erf()?)
     }
-
-    /// Mean cross-entropy of the predicted bin distribution against soft
-    /// `targets` `(B, num_bins)` (see [`cross_entropy`]); differentiable.
-    pub fn loss(&self, obs: &ObsBatch, targets: &Tensor) -> Result<Tensor> {
-        cross_entropy(&self.logits(obs)?, targets)
-    }
-
-    /// The value predictions: the expected bin centre under
-    /// `softmax(logits)`, one per observation.
-    pub fn expected_values(&self, obs: &ObsBatch) -> Result<Vec<f32>> {
-        self.expected_values_of(&self.logits(obs)?)?
-            .to_vec1::<f32>()
-    }
-
-    /// The expected bin centre of every row of `logits` `(B, num_bins)`,
-    /// `(B,)`, differentiable.
-    pub fn expected_values_of(&self, logits: &Tensor) -> Result<Tensor> {
-        let (_, k) = logits.dims2()?;
-        if k != self.cfg.num_bins {
-            bail!(
-                "logits have {k} bins, the value net has {}",
-                self.cfg.num_bins
-            );
-        }
-        let p = candle_nn::ops::softmax(&logits.to_dtype(DType::F32)?, D::Minus1)?;
-        p.broadcast_mul(&self.centres.unsqueeze(0)?)?.sum(1)
-    }
-
-    /// Training targets for normalised `returns` in [-1, 0] over this net's
-    /// bins (see [`targets_tensor`]).
-    pub fn targets(&self, returns: &[f64], kind: TargetKind) -> Result<Tensor> {
-        targets_tensor(&self.bins, returns, kind, self.centres.device())
-    }
 }
 
 impl ValueModel for ValueNet {
-    fn num_bins(&self) -> usize {
-        self.cfg.num_bins
+    fn bins(&self) -> &ValueBins {
+        &self.bins
+    }
+
+    fn centres(&self) -> &Tensor {
+        &self.centres
     }
 
     fn logits(&self, obs: &ObsBatch) -> Result<Tensor> {

@@ -34,9 +34,9 @@
 
 use std::collections::HashMap;
 
-use candle_core::{D, DType, Device, Module, Result, Tensor, bail};
+use candle_core::{DType, Device, Module, Result, Tensor, bail};
 use candle_nn::{VarBuilder, VarMap};
-use distal_core::bins::{TargetKind, ValueBins};
+use distal_core::bins::ValueBins;
 use serde::{Deserialize, Serialize};
 
 use crate::gemma3::{Gemma3, Gemma3Config};
@@ -180,11 +180,6 @@ impl VlmValueNet {
         &self.cfg
     }
 
-    /// The return bins (their centres are the support of the prediction).
-    pub fn bins(&self) -> &ValueBins {
-        &self.bins
-    }
-
     /// The Gemma3 trunk.
     pub fn lm(&self) -> &Gemma3 {
         &self.lm
@@ -304,43 +299,15 @@ impl VlmValueNet {
         self.head_fc2
             .forward(&self.head_fc1.forward(&h)?.gelu_erf()?)
     }
-
-    /// Mean cross-entropy against soft `targets` `(B, num_bins)`;
-    /// differentiable.
-    pub fn loss(&self, obs: &ObsBatch, targets: &Tensor) -> Result<Tensor> {
-        crate::value::cross_entropy(&self.logits(obs)?, targets)
-    }
-
-    /// The expected bin centre of every row of `logits` `(B, num_bins)`,
-    /// `(B,)`, differentiable.
-    pub fn expected_values_of(&self, logits: &Tensor) -> Result<Tensor> {
-        let (_, k) = logits.dims2()?;
-        if k != self.cfg.num_bins {
-            bail!(
-                "logits have {k} bins, the value net has {}",
-                self.cfg.num_bins
-            );
-        }
-        let p = candle_nn::ops::softmax(&logits.to_dtype(DType::F32)?, D::Minus1)?;
-        p.broadcast_mul(&self.centres.unsqueeze(0)?)?.sum(1)
-    }
-
-    /// The value predictions, one per observation.
-    pub fn expected_values(&self, obs: &ObsBatch) -> Result<Vec<f32>> {
-        self.expected_values_of(&self.logits(obs)?)?
-            .to_vec1::<f32>()
-    }
-
-    /// Training targets for normalised `returns` in [-1, 0] over this net's
-    /// bins.
-    pub fn targets(&self, returns: &[f64], kind: TargetKind) -> Result<Tensor> {
-        crate::value::targets_tensor(&self.bins, returns, kind, self.centres.device())
-    }
 }
 
 impl ValueModel for VlmValueNet {
-    fn num_bins(&self) -> usize {
-        self.cfg.num_bins
+    fn bins(&self) -> &ValueBins {
+        &self.bins
+    }
+
+    fn centres(&self) -> &Tensor {
+        &self.centres
     }
 
     fn logits(&self, obs: &ObsBatch) -> Result<Tensor> {

@@ -230,3 +230,40 @@ fn studies_add_only_their_stages_and_resume_without_work() {
     assert!(!log.iter().any(|m| m.ends_with("running")), "{log:?}");
     assert_eq!(report::build(&again).ablations, r.ablations);
 }
+
+#[test]
+fn the_paper_value_net_tier_runs_the_labels_stages() {
+    // The labels stages with the paper's value-net architecture (SigLIP →
+    // Gemma3 → MLP head over the bins) at a tiny size, on the raw images.
+    let tmp = tempfile::tempdir().unwrap();
+    let mut cfg = ExperimentConfig::tiny();
+    let mut vlm = distal_nn::value_vlm::VlmValueConfig::default();
+    vlm.text = distal_nn::gemma3::Gemma3Config {
+        vocab_size: 128,
+        hidden_size: 32,
+        intermediate_size: 64,
+        num_hidden_layers: 2,
+        num_attention_heads: 2,
+        num_key_value_heads: 1,
+        head_dim: 16,
+        query_pre_attn_scalar: 16.0,
+        sliding_window: 8,
+        ..distal_nn::gemma3::Gemma3Config::gemma3_270m()
+    };
+    vlm.vision.hidden_size = 32;
+    vlm.vision.num_hidden_layers = 1;
+    vlm.vision.num_attention_heads = 2;
+    vlm.vision.intermediate_size = 64;
+    vlm.vision.patch_size = 16;
+    vlm.cameras = 1;
+    vlm.head_hidden = 16;
+    cfg.value.vlm = Some(vlm);
+    let o = experiment::run(&cfg, &tmp.path().join("run"), false, &|_| {}).unwrap();
+    let r = report::build(&o);
+    for method in ["distal", "recap"] {
+        let l = &r.labels[method];
+        assert!(l.value_loss.iter().all(|x| x.is_finite()), "{method}");
+        assert!(l.value_mae.is_finite() && l.value_mae <= 1.0, "{method}");
+        assert!(l.summary.n_frames > 0);
+    }
+}

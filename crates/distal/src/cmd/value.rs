@@ -30,6 +30,7 @@ use distal_nn::gguf::{GgufFile, SpmTokenizer};
 use distal_nn::policy::ObsBatch;
 use distal_nn::tokenizer::WordTokenizer;
 use distal_nn::train::{TrainConfig, Trainer, latest_checkpoint, save_varmap};
+use distal_nn::traits::ValueModel;
 use distal_nn::value_vlm::{VlmValueConfig, VlmValueNet, assign_pretrained};
 use serde::{Deserialize, Serialize};
 

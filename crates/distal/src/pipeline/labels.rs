@@ -12,7 +12,10 @@ use distal_core::returns::{ReturnConfig, Returns};
 use distal_core::reward::DistalRewardConfig;
 use distal_nn::tokenizer::WordTokenizer;
 use distal_nn::train::{StepStats, TrainConfig, Trainer};
+use distal_nn::traits::ValueModel;
 use distal_nn::value::{ValueConfig, ValueNet};
+use distal_nn::value_vlm::VlmValueConfig;
+use distal_nn::value_vlm::VlmValueNet;
 use serde::{Deserialize, Serialize};
 
 use super::frames::FrameStore;
@@ -47,6 +50,11 @@ pub struct ValueStageConfig {
     pub advantage: AdvantageKind,
     /// Per-task percentile of the threshold (70 → 30% positive).
     pub percentile: f64,
+    /// The paper's value net (SigLIP → Gemma3 → MLP head, its own vision
+    /// tower on the raw images) instead of the benchmark's `net`. Its model
+    /// sizes come from here; `cameras`, `state_dim`, `max_prompt_len`,
+    /// `vision.image_size` and `num_bins` are set from the data and `net`.
+    pub vlm: Option<VlmValueConfig>,
 }
 
 impl Default for ValueStageConfig {
@@ -64,6 +72,7 @@ impl Default for ValueStageConfig {
             returns: ReturnConfig::default(),
             advantage: AdvantageKind::MonteCarlo,
             percentile: 70.0,
+            vlm: None,
         }
     }
 }
@@ -117,10 +126,38 @@ pub fn label_frames(
         rewards, returns, ..
     } = super::rewards::frame_rewards(source, layout, &success, &tasks, &cfg.returns)?;
 
-    // The value net reads the frozen tower's tokens, the instruction and the state.
+    // The benchmark's value net reads the frozen policy tower's tokens, the
+    // instruction and the state; the paper's (VLM) net runs its own tower
+    // on the images.
     let dev = Device::Cpu;
     let varmap = VarMap::new();
-    let net = ValueNet::new(&varmap, &cfg.net, cfg.train.seed, &dev)?;
+    let (net, freeze, cameras, cache): (Box<dyn ValueModel + Sync>, Vec<&str>, usize, _) =
+        match &cfg.vlm {
+            None => (
+                Box::new(ValueNet::new(&varmap, &cfg.net, cfg.train.seed, &dev)?),
+                Vec::new(),
+                1,
+                Some(cache),
+            ),
+            Some(v) => {
+                let mut v = v.clone();
+                v.cameras = v.cameras.clamp(1, store.cameras);
+                v.state_dim = cfg.net.state_dim;
+                v.max_prompt_len = tok.max_len;
+                v.vision.image_size = store.size;
+                v.num_bins = cfg.net.num_bins;
+                if v.text.vocab_size < tok.len() {
+                    bail!(
+                        "value.vlm.text.vocab_size {} is smaller than the benchmark's vocabulary ({})",
+                        v.text.vocab_size,
+                        tok.len()
+                    );
+                }
+                let net = VlmValueNet::new(&varmap, &v, cfg.train.seed, &dev)?;
+                let freeze = net.freeze_prefixes();
+                (Box::new(net), freeze, v.cameras, None)
+            }
+        };
     let n = store.len();
     let targets = net.targets(&returns.returns, cfg.targets)?;
     let prompts: Vec<String> = layout
@@ -128,12 +165,12 @@ pub fn label_frames(
         .iter()
         .map(|&e| store.episodes[e].instruction.clone())
         .collect();
-    let mut trainer = Trainer::new(&varmap, cfg.train.clone(), &[], n)?;
+    let mut trainer = Trainer::new(&varmap, cfg.train.clone(), &freeze, n)?;
     let loss_fn =
         |batch: &[usize], _rng: &mut rand_chacha::ChaCha8Rng| -> candle_core::Result<Tensor> {
             let err = |e: anyhow::Error| candle_core::Error::Msg(format!("{e:#}"));
             let p: Vec<String> = batch.iter().map(|&f| prompts[f].clone()).collect();
-            let obs = frame_batch(store, batch, 1, &p, tok, Some(cache)).map_err(err)?;
+            let obs = frame_batch(store, batch, cameras, &p, tok, cache).map_err(err)?;
             let idx = Tensor::from_vec(
                 batch.iter().map(|&f| f as u32).collect::<Vec<_>>(),
                 batch.len(),
@@ -152,7 +189,7 @@ pub fn label_frames(
         |r| {
             let batch: Vec<usize> = r.collect();
             let p: Vec<String> = batch.iter().map(|&f| prompts[f].clone()).collect();
-            let obs = frame_batch(store, &batch, 1, &p, tok, Some(cache))?;
+            let obs = frame_batch(store, &batch, cameras, &p, tok, cache)?;
             Ok(net.expected_values(&obs)?)
         },
         &|_| {},
