@@ -237,26 +237,32 @@ fn the_paper_value_net_tier_runs_the_labels_stages() {
     // Gemma3 → MLP head over the bins) at a tiny size, on the raw images.
     let tmp = tempfile::tempdir().unwrap();
     let mut cfg = ExperimentConfig::tiny();
-    let mut vlm = distal_nn::value_vlm::VlmValueConfig::default();
-    vlm.text = distal_nn::gemma3::Gemma3Config {
-        vocab_size: 128,
+    let vision = distal_nn::vit::VitConfig {
         hidden_size: 32,
-        intermediate_size: 64,
-        num_hidden_layers: 2,
+        num_hidden_layers: 1,
         num_attention_heads: 2,
-        num_key_value_heads: 1,
-        head_dim: 16,
-        query_pre_attn_scalar: 16.0,
-        sliding_window: 8,
-        ..distal_nn::gemma3::Gemma3Config::gemma3_270m()
+        intermediate_size: 64,
+        patch_size: 16,
+        ..distal_nn::vit::VitConfig::so400m_224()
     };
-    vlm.vision.hidden_size = 32;
-    vlm.vision.num_hidden_layers = 1;
-    vlm.vision.num_attention_heads = 2;
-    vlm.vision.intermediate_size = 64;
-    vlm.vision.patch_size = 16;
-    vlm.cameras = 1;
-    vlm.head_hidden = 16;
+    let vlm = distal_nn::value_vlm::VlmValueConfig {
+        text: distal_nn::gemma3::Gemma3Config {
+            vocab_size: 128,
+            hidden_size: 32,
+            intermediate_size: 64,
+            num_hidden_layers: 2,
+            num_attention_heads: 2,
+            num_key_value_heads: 1,
+            head_dim: 16,
+            query_pre_attn_scalar: 16.0,
+            sliding_window: 8,
+            ..distal_nn::gemma3::Gemma3Config::gemma3_270m()
+        },
+        vision,
+        cameras: 1,
+        head_hidden: 16,
+        ..Default::default()
+    };
     cfg.value.vlm = Some(vlm);
     let o = experiment::run(&cfg, &tmp.path().join("run"), false, &|_| {}).unwrap();
     let r = report::build(&o);
