@@ -5,11 +5,12 @@
 //! ```no_run
 //! # use distal_nn::pi05::{self, train::*};
 //! # use distal_nn::train::{TrainConfig, Trainer};
-//! # fn main() -> Result<(), Box<dyn std::error::Error>> {
-//! # let dir = std::path::Path::new("ckpt");
+//! # fn fine_tune(
+//! #     dir: &std::path::Path,
+//! #     samples: Vec<TrainSample>,
+//! #     prompts: pi05::prompt::PromptBuilder,
+//! # ) -> Result<(), Box<dyn std::error::Error>> {
 //! # let device = candle_core::Device::Cpu;
-//! # let samples: Vec<TrainSample> = vec![];
-//! # let prompts: pi05::prompt::PromptBuilder = todo!();
 //! let mut cfg = pi05::read_config(dir, None)?;
 //! cfg.train_expert_only = true;
 //! let weights = pi05::Weights::read(&dir.join(pi05::MODEL_FILE), &device)?;
