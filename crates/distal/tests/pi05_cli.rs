@@ -442,3 +442,117 @@ fn finetune_writes_a_checkpoint_that_loads_samples_and_resumes() {
         "{e}"
     );
 }
+
+/// The README's chain on one dataset: pi0.5 features → kNN distances →
+/// DistAL rewards → the paper's value net (tiny) → advantages and labels.
+#[test]
+fn the_whole_chain_composes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let t = |name: &str| tmp.path().join(name);
+    let ckpt = checkpoint(tmp.path());
+    let ds = dataset();
+    // A reference set (a subsample) and every frame as queries.
+    ok(&embed(
+        &ckpt,
+        &t("train.safetensors"),
+        &["--max-frames", "8"],
+    ));
+    ok(&embed(&ckpt, &t("deploy.safetensors"), &[]));
+    ok(&distal(&[
+        "knn",
+        "--index-features",
+        p(&t("train.safetensors")),
+        "--query",
+        p(&t("deploy.safetensors")),
+        "--k",
+        "3",
+        "--out",
+        p(&t("dist.npy")),
+    ]));
+    ok(&distal(&[
+        "reward",
+        "--dataset",
+        p(&ds),
+        "--distances",
+        p(&t("dist.npy")),
+        "--out",
+        p(&t("rewards.parquet")),
+    ]));
+    std::fs::write(
+        t("value.toml"),
+        r#"
+cameras = ["observation.images.top"]
+[net]
+max_prompt_len = 4
+head_hidden = 16
+[net.text]
+vocab_size = 32
+hidden_size = 16
+intermediate_size = 32
+num_hidden_layers = 2
+num_attention_heads = 2
+num_key_value_heads = 1
+head_dim = 8
+query_pre_attn_scalar = 8
+sliding_window = 4
+[net.vision]
+image_size = 16
+patch_size = 8
+hidden_size = 16
+num_hidden_layers = 1
+num_attention_heads = 2
+intermediate_size = 32
+[train]
+steps = 4
+batch_size = 8
+lr = 1e-3
+warmup_steps = 1
+"#,
+    )
+    .unwrap();
+    ok(&distal(&[
+        "value",
+        "train",
+        "--dataset",
+        p(&ds),
+        "--rewards",
+        p(&t("rewards.parquet")),
+        "--config",
+        p(&t("value.toml")),
+        "--out",
+        p(&t("value")),
+    ]));
+    ok(&distal(&[
+        "value",
+        "predict",
+        "--model",
+        p(&t("value")),
+        "--dataset",
+        p(&ds),
+        "--out",
+        p(&t("values.parquet")),
+    ]));
+    let o = distal(&[
+        "advantage",
+        "--dataset",
+        p(&ds),
+        "--rewards",
+        p(&t("rewards.parquet")),
+        "--values",
+        p(&t("values.parquet")),
+        "--out",
+        p(&t("labels.parquet")),
+    ]);
+    ok(&o);
+    let s: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(s["frames"], 16);
+    let labels = distal_data::read_frame_table(&t("labels.parquet")).unwrap();
+    assert_eq!(labels.bool_column("label").unwrap().len(), 16);
+    let v = distal_data::read_frame_table(&t("values.parquet")).unwrap();
+    assert!(
+        v.f64_column("value")
+            .unwrap()
+            .iter()
+            .all(|x| (-1.0..=0.0).contains(x))
+    );
+}
