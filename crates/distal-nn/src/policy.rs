@@ -192,7 +192,9 @@ pub struct ObsBatch {
 #[derive(Debug, Clone)]
 pub struct PrefixCache {
     kv: Vec<(Tensor, Tensor)>,
-    mask: Tensor,
+    /// The action queries' additive key mask over [prefix, action] keys
+    /// `(B, 1, 1, T + H)`, the same at every Euler step.
+    expert_mask: Tensor,
     /// Final prefix hidden states `(B, T, width)` after the final norm.
     pub hidden: Tensor,
     valid: Tensor,
@@ -208,10 +210,41 @@ impl PrefixCache {
                 .iter()
                 .map(|(k, v)| (k.detach(), v.detach()))
                 .collect(),
-            mask: self.mask.clone(),
+            expert_mask: self.expert_mask.clone(),
             hidden: self.hidden.detach(),
             valid: self.valid.clone(),
         }
+    }
+
+    /// The cache with its batch cut into `parts` equal blocks and each block
+    /// repeated `times` times in place: for `parts = 2` (a guided cache,
+    /// conditional rows then unconditional ones) the rows become
+    /// `[c; c; …; u; u; …]`, so row `s·B + b` of each half is observation
+    /// `b` (sample-major, as [`MiniPi05::sample_repeated`] lays out noise).
+    pub fn repeat(&self, parts: usize, times: usize) -> Result<Self> {
+        let rep = |t: &Tensor| -> Result<Tensor> {
+            let n = t.dim(0)?;
+            if parts == 0 || !n.is_multiple_of(parts) {
+                candle_core::bail!("a batch of {n} does not split into {parts} parts");
+            }
+            let b = n / parts;
+            let mut blocks = Vec::with_capacity(parts * times);
+            for p in 0..parts {
+                let block = t.narrow(0, p * b, b)?;
+                blocks.extend(std::iter::repeat_n(block, times));
+            }
+            Tensor::cat(&blocks, 0)
+        };
+        Ok(Self {
+            kv: self
+                .kv
+                .iter()
+                .map(|(k, v)| Ok((rep(k)?, rep(v)?)))
+                .collect::<Result<_>>()?,
+            expert_mask: rep(&self.expert_mask)?,
+            hidden: rep(&self.hidden)?,
+            valid: rep(&self.valid)?,
+        })
     }
 }
 
@@ -557,9 +590,11 @@ impl MiniPi05 {
             kv.push((k, v));
         }
         let hidden = self.prefix_norm.forward(&x)?;
+        let expert_valid = Tensor::ones((b, self.cfg.action_horizon), DType::F32, &dev)?;
+        let expert_mask = key_mask(&Tensor::cat(&[&valid, &expert_valid], 1)?)?;
         Ok(PrefixCache {
             kv,
-            mask,
+            expert_mask,
             hidden,
             valid,
         })
@@ -580,20 +615,23 @@ impl MiniPi05 {
         let mut x = (self.action_in_proj.forward(x_t)? + pos)?;
         // Action queries see every prefix key (masked by validity) and every
         // action key.
-        let dev = x_t.device();
-        let expert_valid = Tensor::ones((b, h), DType::F32, dev)?;
         let (pb, pt) = cache.valid.dims2()?;
         if pb != b {
             candle_core::bail!("prefix batch {pb} differs from the action batch {b}");
         }
-        let mask = key_mask(&Tensor::cat(&[&cache.valid, &expert_valid], 1)?)?;
-        let _ = pt;
+        if cache.expert_mask.dim(3)? != pt + h {
+            candle_core::bail!(
+                "the prefix cache was built for chunks of {}, not {h}",
+                cache.expert_mask.dim(3)? - pt
+            );
+        }
+        let mask = &cache.expert_mask;
         for (layer, (pk, pv)) in self.expert_layers.iter().zip(&cache.kv) {
             let (xn, gate) = layer.input_layernorm.forward(&x, &cond)?;
             let (q, k, v) = layer.self_attn.qkv(&xn)?;
             let k = Tensor::cat(&[pk, &k], 2)?;
             let v = Tensor::cat(&[pv, &v], 2)?;
-            let a = layer.self_attn.out(&attention(&q, &k, &v, Some(&mask))?)?;
+            let a = layer.self_attn.out(&attention(&q, &k, &v, Some(mask))?)?;
             x = (x + a.broadcast_mul(&gate)?)?;
             let (xn, gate) = layer.post_attention_layernorm.forward(&x, &cond)?;
             x = (&x + layer.mlp.forward(&xn)?.broadcast_mul(&gate)?)?;
@@ -643,9 +681,32 @@ impl MiniPi05 {
         t: &Tensor,
         targets: Option<&Tensor>,
     ) -> Result<Tensor> {
+        self.loss_flow_samples(obs, actions, noise, t, targets, 1)
+    }
+
+    /// [`MiniPi05::loss_with_perception`] with `times` flow samples per
+    /// observation: `noise` `(times·B, H, A)` and `t` `(times·B,)` are
+    /// sample-major (row `s·B + b` belongs to observation `b`). The prefix
+    /// runs once per observation and its cache serves every sample, so the
+    /// flow term averages `times` draws of (noise, t) for little more than
+    /// the cost of one; `times = 1` is `loss_with_perception` exactly.
+    pub fn loss_flow_samples(
+        &self,
+        obs: &ObsBatch,
+        actions: &Tensor,
+        noise: &Tensor,
+        t: &Tensor,
+        targets: Option<&Tensor>,
+        times: usize,
+    ) -> Result<Tensor> {
         let img = self.obs_image_tokens(obs)?;
         let cache = self.prefix_with_tokens(obs, &img)?;
-        let mut flow = self.loss_with_cache(&cache, actions, noise, t)?;
+        let mut flow = if times > 1 {
+            let reps = Tensor::cat(&vec![actions; times], 0)?;
+            self.loss_with_cache(&cache.repeat(1, times)?, &reps, noise, t)?
+        } else {
+            self.loss_with_cache(&cache, actions, noise, t)?
+        };
         if let Some(targets) = targets {
             let Some(pred) = self.perceive(&img)? else {
                 candle_core::bail!(
@@ -703,7 +764,8 @@ impl MiniPi05 {
 
     /// Samples action chunks by `steps` Euler steps from t = 1 to 0, starting
     /// from `noise` (B, H, A). With `uncond` (the same observations with the
-    /// unconditional prompt) and guidance `w`, every step uses
+    /// unconditional prompt: only its state, tokens and token mask are read,
+    /// the images are `cond`'s) and guidance `w`, every step uses
     /// `v_u + w·(v_c − v_u)`; `w = 1` is the conditional velocity alone and
     /// `w = 0` the unconditional one, exactly.
     pub fn sample(
@@ -714,12 +776,45 @@ impl MiniPi05 {
         noise: &Tensor,
         steps: usize,
     ) -> Result<Tensor> {
+        self.sample_repeated(cond, uncond, w, noise, steps, 1)
+    }
+
+    /// [`MiniPi05::sample`] drawing `times` chunks per observation from
+    /// noise `(times·B, H, A)`, sample-major (row `s·B + b` is sample `s` of
+    /// observation `b`). The prefix runs once per observation; the result
+    /// equals `sample` on the observations repeated `times` times.
+    pub fn sample_repeated(
+        &self,
+        cond: &ObsBatch,
+        uncond: Option<&ObsBatch>,
+        w: f64,
+        noise: &Tensor,
+        steps: usize,
+        times: usize,
+    ) -> Result<Tensor> {
         let steps = steps.max(1);
         let b = noise.dim(0)?;
         let guided = uncond.is_some() && w != 1.0;
         let cache = match (guided, uncond) {
-            (true, Some(u)) => self.prefix(&cat_obs(cond, u)?)?,
+            (true, Some(u)) => {
+                // Both branches see the same images: the tower runs once and
+                // its tokens serve the conditional and unconditional rows.
+                let img = self.obs_image_tokens(cond)?;
+                let both = ObsBatch {
+                    images: None,
+                    image_tokens: None,
+                    state: Tensor::cat(&[&cond.state, &u.state], 0)?,
+                    tokens: Tensor::cat(&[&cond.tokens, &u.tokens], 0)?,
+                    token_mask: Tensor::cat(&[&cond.token_mask, &u.token_mask], 0)?,
+                };
+                self.prefix_with_tokens(&both, &Tensor::cat(&[&img, &img], 0)?)?
+            }
             _ => self.prefix(cond)?,
+        };
+        let cache = if times > 1 {
+            cache.repeat(if guided { 2 } else { 1 }, times)?
+        } else {
+            cache
         };
         let dt = -1.0 / steps as f64;
         let mut x = noise.clone();
@@ -750,24 +845,6 @@ pub fn guide(vc: &Tensor, vu: &Tensor, w: f64) -> Result<Tensor> {
     } else {
         vu + ((vc - vu)? * w)?
     }
-}
-
-/// Concatenates two observation batches along the batch dimension.
-pub fn cat_obs(a: &ObsBatch, b: &ObsBatch) -> Result<ObsBatch> {
-    let opt = |x: &Option<Tensor>, y: &Option<Tensor>| -> Result<Option<Tensor>> {
-        match (x, y) {
-            (Some(x), Some(y)) => Ok(Some(Tensor::cat(&[x, y], 0)?)),
-            (None, None) => Ok(None),
-            _ => candle_core::bail!("observation batches differ in what they carry"),
-        }
-    };
-    Ok(ObsBatch {
-        images: opt(&a.images, &b.images)?,
-        image_tokens: opt(&a.image_tokens, &b.image_tokens)?,
-        state: Tensor::cat(&[&a.state, &b.state], 0)?,
-        tokens: Tensor::cat(&[&a.tokens, &b.tokens], 0)?,
-        token_mask: Tensor::cat(&[&a.token_mask, &b.token_mask], 0)?,
-    })
 }
 
 /// Noise `(B, H, A)` and flow times `(B,)` with

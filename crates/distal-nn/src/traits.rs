@@ -33,6 +33,26 @@ pub trait FlowPolicy {
         noise: &Tensor,
         steps: usize,
     ) -> Result<Tensor>;
+
+    /// `times` chunks per observation, `(times·B, H, A)` from noise of that
+    /// shape, sample-major (row `s·B + b` is sample `s` of observation `b`).
+    /// The default samples the observations repeated `times` times; a
+    /// policy with a prefix cache overrides it to run the prefix once.
+    fn sample_actions_repeated(
+        &self,
+        cond: &ObsBatch,
+        uncond: Option<&ObsBatch>,
+        w: f64,
+        noise: &Tensor,
+        steps: usize,
+        times: usize,
+    ) -> Result<Tensor> {
+        let c = crate::variance::repeat_obs(cond, times)?;
+        let u = uncond
+            .map(|u| crate::variance::repeat_obs(u, times))
+            .transpose()?;
+        self.sample_actions(&c, u.as_ref(), w, noise, steps)
+    }
 }
 
 /// A distributional value function: logits over return bins over [-1, 0].
@@ -115,6 +135,18 @@ impl FlowPolicy for crate::policy::MiniPi05 {
         steps: usize,
     ) -> Result<Tensor> {
         self.sample(cond, uncond, w, noise, steps)
+    }
+
+    fn sample_actions_repeated(
+        &self,
+        cond: &ObsBatch,
+        uncond: Option<&ObsBatch>,
+        w: f64,
+        noise: &Tensor,
+        steps: usize,
+        times: usize,
+    ) -> Result<Tensor> {
+        self.sample_repeated(cond, uncond, w, noise, steps, times)
     }
 }
 

@@ -137,13 +137,17 @@ impl ChunkVariance {
         let mut start = 0;
         while start < b {
             let g = group.min(b - start);
-            let c = repeat_obs(&narrow_obs(cond, start, g)?, n)?;
-            let u = uncond
-                .map(|u| narrow_obs(u, start, g).and_then(|u| repeat_obs(&u, n)))
-                .transpose()?;
+            let c = narrow_obs(cond, start, g)?;
+            let u = uncond.map(|u| narrow_obs(u, start, g)).transpose()?;
             let nz = noise.broadcast_as((n, g, h, a))?.reshape((n * g, h, a))?;
-            let chunks =
-                policy.sample_actions(&c, u.as_ref(), self.cfg.guidance, &nz, self.cfg.steps)?;
+            let chunks = policy.sample_actions_repeated(
+                &c,
+                u.as_ref(),
+                self.cfg.guidance,
+                &nz,
+                self.cfg.steps,
+                n,
+            )?;
             if chunks.dims() != [n * g, h, a] {
                 bail!(
                     "policy returned chunks {:?}, expected ({}, {h}, {a})",

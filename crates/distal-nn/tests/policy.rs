@@ -365,6 +365,124 @@ fn cfg_limits_are_exact() -> Result<()> {
 }
 
 #[test]
+fn repeated_sampling_equals_sampling_repeated_observations() -> Result<()> {
+    let cfg = tiny();
+    let vm = VarMap::new();
+    let policy = MiniPi05::new(&vm, &cfg, 0, &Device::Cpu)?;
+    let tok = tokenizer();
+    let tasks = ["push the red block", "pick the cube"];
+    let cond_prompts: Vec<String> = tasks
+        .iter()
+        .map(|t| prompt(t, Some(AdvantageLabel::Positive)))
+        .collect();
+    let cond = batch(&cfg, &tok, &cond_prompts, 11)?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(12);
+    // One training step so that the zero-initialised modulations are live.
+    let a = sample_noise(
+        &mut rng,
+        2,
+        cfg.action_horizon,
+        cfg.action_dim,
+        &Device::Cpu,
+    )?;
+    let (n, t) = flow_inputs(
+        &mut rng,
+        2,
+        cfg.action_horizon,
+        cfg.action_dim,
+        &Device::Cpu,
+    )?;
+    let mut opt = candle_nn::AdamW::new_lr(vm.all_vars(), 1e-2)?;
+    opt.backward_step(&policy.loss(&cond, &a, &n, &t)?)?;
+    let mut uncond = cond.clone();
+    let mut ids = Vec::new();
+    let mut mask = Vec::new();
+    for t in tasks {
+        let (i, m) = tok.encode(&prompt(t, None));
+        ids.extend(i);
+        mask.extend(m);
+    }
+    uncond.tokens = Tensor::from_vec(ids, (2, cfg.max_prompt_len), &Device::Cpu)?;
+    uncond.token_mask = Tensor::from_vec(mask, (2, cfg.max_prompt_len), &Device::Cpu)?;
+    let times = 3;
+    let noise = sample_noise(
+        &mut rng,
+        2 * times,
+        cfg.action_horizon,
+        cfg.action_dim,
+        &Device::Cpu,
+    )?;
+    for (w, u) in [(1.0, None), (2.0, Some(&uncond))] {
+        let once = policy
+            .sample_repeated(&cond, u, w, &noise, 5, times)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        let ur = u.map(|u| repeat(u, times)).transpose()?;
+        let each = policy
+            .sample(&repeat(&cond, times)?, ur.as_ref(), w, &noise, 5)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        assert_eq!(once.len(), each.len());
+        for (x, y) in once.iter().zip(&each) {
+            assert!(
+                (x - y).abs() <= 1e-5 * (1.0 + y.abs()),
+                "w = {w}: {x} vs {y}"
+            );
+        }
+        // The samples of one observation differ (different noise).
+        let row = cfg.action_horizon * cfg.action_dim;
+        assert_ne!(once[..row], once[2 * row..3 * row]);
+    }
+    Ok(())
+}
+
+#[test]
+fn flow_samples_loss_equals_the_loss_of_repeated_observations() -> Result<()> {
+    let cfg = tiny();
+    let vm = VarMap::new();
+    let policy = MiniPi05::new(&vm, &cfg, 0, &Device::Cpu)?;
+    let tok = tokenizer();
+    let obs = batch(
+        &cfg,
+        &tok,
+        &["push the red block".into(), "pick the cube".into()],
+        13,
+    )?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(14);
+    let (h, a) = (cfg.action_horizon, cfg.action_dim);
+    let actions = sample_noise(&mut rng, 2, h, a, &Device::Cpu)?;
+    let (noise1, t1) = flow_inputs(&mut rng, 2, h, a, &Device::Cpu)?;
+    let one = policy.loss_flow_samples(&obs, &actions, &noise1, &t1, None, 1)?;
+    let plain = policy.loss(&obs, &actions, &noise1, &t1)?;
+    assert_eq!(one.to_scalar::<f32>()?, plain.to_scalar::<f32>()?);
+    let k = 3;
+    let (noise, t) = flow_inputs(&mut rng, k * 2, h, a, &Device::Cpu)?;
+    let many = policy
+        .loss_flow_samples(&obs, &actions, &noise, &t, None, k)?
+        .to_scalar::<f32>()?;
+    // The same draws on the observations and actions repeated k times (the
+    // auxiliary term is a mean, unchanged by repetition).
+    let reps = Tensor::cat(&vec![&actions; k], 0)?;
+    let each = policy
+        .loss(&repeat(&obs, k)?, &reps, &noise, &t)?
+        .to_scalar::<f32>()?;
+    assert!((many - each).abs() <= 1e-5 * each.abs(), "{many} vs {each}");
+    // Every parameter still gets a gradient through the repeated cache
+    // (after one step, so that the zero-initialised gates are open).
+    let loss = || policy.loss_flow_samples(&obs, &actions, &noise, &t, None, k);
+    let mut opt = candle_nn::AdamW::new_lr(vm.all_vars(), 1e-2)?;
+    opt.backward_step(&loss()?)?;
+    let grads = grads_by_name(&vm, &loss()?)?;
+    let dead: Vec<&String> = grads
+        .iter()
+        .filter(|(_, g)| !g.is_some_and(|g| g > 0.0))
+        .map(|(n, _)| n)
+        .collect();
+    assert!(dead.is_empty(), "no gradient: {dead:?}");
+    Ok(())
+}
+
+#[test]
 fn save_load_gives_identical_outputs() -> Result<()> {
     let cfg = tiny();
     let vm = VarMap::new();

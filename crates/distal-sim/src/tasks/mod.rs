@@ -124,15 +124,18 @@ impl TaskKind {
         )
     }
 
-    /// Maximum episode length in control steps (10 Hz).
+    /// Maximum episode length in control steps (10 Hz): about twice the
+    /// scripted expert's longest clean episode over 100 seeds (push_block 38,
+    /// push_t 266, pick_place 46, peg_insert 51, cap_pull 25, sort_blocks
+    /// 49), so a failure costs a bounded multiple of a success.
     pub fn max_steps(self) -> usize {
         match self {
             TaskKind::PushBlock => 80,
             TaskKind::PushT => 300,
             TaskKind::PickPlace => 100,
-            TaskKind::PegInsert => 150,
-            TaskKind::CapPull => 100,
-            TaskKind::SortBlocks => 220,
+            TaskKind::PegInsert => 110,
+            TaskKind::CapPull => 50,
+            TaskKind::SortBlocks => 100,
         }
     }
 }

@@ -23,6 +23,7 @@ pub fn train_bc(
             ..TrainConfig::default()
         },
         expert_only: false,
+        flow_samples: 1,
     };
     let frames: Vec<usize> = (0..store.len()).collect();
     let t0 = std::time::Instant::now();

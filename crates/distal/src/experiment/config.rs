@@ -128,6 +128,9 @@ pub struct FinetuneConfig {
     pub train: TrainConfig,
     /// Probability of dropping the advantage label (RECAP, DistAL).
     pub label_dropout: f64,
+    /// Flow-matching draws per frame and step (see
+    /// `PolicyTrainConfig::flow_samples`).
+    pub flow_samples: usize,
 }
 
 impl Default for FinetuneConfig {
@@ -141,6 +144,7 @@ impl Default for FinetuneConfig {
                 ..TrainConfig::default()
             },
             label_dropout: 0.3,
+            flow_samples: 1,
         }
     }
 }
@@ -159,6 +163,11 @@ pub struct EvalConfig {
     pub episodes_per_task: usize,
     /// CFG weights swept on the held-out seed for RECAP and DistAL.
     pub guidance: Vec<f64>,
+    /// When positive, the held-out seed runs this many episodes per task
+    /// (dealt round-robin over the task's variants) for each swept weight,
+    /// instead of the test seeds' count; 0 = the same count as a test seed.
+    /// The sweep only picks w, so it can be smaller than a test seed.
+    pub sweep_episodes_per_task: usize,
     /// Evaluate the perturbed variants too (not only the clean tasks).
     pub perturbed: bool,
     /// How policies are run (its `guidance`, `label` and `seed` are set
@@ -173,6 +182,7 @@ impl Default for EvalConfig {
             episodes_per_variant: 50,
             episodes_per_task: 0,
             guidance: vec![1.0, 1.5, 2.0, 2.5],
+            sweep_episodes_per_task: 0,
             perturbed: true,
             rollout: RolloutConfig::default(),
         }
@@ -322,6 +332,7 @@ impl ExperimentConfig {
                     ..TrainConfig::default()
                 },
                 expert_only: false,
+                flow_samples: 1,
             },
             deploy: DeployConfig::default(),
             detect: DetectConfig::default(),
@@ -341,10 +352,21 @@ impl ExperimentConfig {
         }
         c.deploy.episodes_per_task = 50;
         c.eval.episodes_per_task = 50;
+        // The held-out seed only picks the CFG weight: 16 episodes per task
+        // (2 per variant) for each of the four weights, a third of a test
+        // seed, instead of four more test seeds' worth of rollouts.
+        c.eval.sweep_episodes_per_task = 16;
         // Chunk variance samples 8 chunks on every 4th frame: at 16 chunks
         // on every frame it alone would take longer than the whole run.
         c.detect.variance.samples = 8;
         c.detect.variance_stride = 4;
+        // 5 Euler steps per chunk in every rollout and in the variance
+        // detector (pi0.5 uses 10): on a base policy with 24% clean success
+        // the same 180 episodes succeeded 40 times at 5 steps and 44 at 10,
+        // and the rollouts are most of the run's time (docs/EXPERIMENT.md).
+        c.deploy.rollout.euler_steps = 5;
+        c.eval.rollout.euler_steps = 5;
+        c.detect.variance.steps = 5;
         c
     }
 
@@ -363,6 +385,7 @@ impl ExperimentConfig {
         c.deploy.episodes_per_variant = 12;
         c.deploy.episodes_per_task = 0;
         c.eval.episodes_per_task = 0;
+        c.eval.sweep_episodes_per_task = 0;
         c.detect.variance.samples = 8;
         c.detect.variance_stride = 8;
         c.detect.bootstrap = 200;
@@ -530,6 +553,11 @@ impl ExperimentConfig {
                 1000,
             ),
             ("eval.episodes_per_task", self.eval.episodes_per_task, 1000),
+            (
+                "eval.sweep_episodes_per_task",
+                self.eval.sweep_episodes_per_task,
+                1000,
+            ),
             ("eval.seeds", self.eval.seeds, 9),
             ("demos.per_task", self.demos.per_task, 20_000),
             (

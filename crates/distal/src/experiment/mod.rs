@@ -794,25 +794,28 @@ pub struct EvalFile {
     pub episodes: Vec<EvalEpisode>,
 }
 
+/// The episodes of evaluation seed `seed` (0: the held-out seed, which runs
+/// `eval.sweep_episodes_per_task` per task when that is set).
 fn eval_episodes(cfg: &ExperimentConfig, seed: usize) -> Result<Vec<(Variant, u64)>> {
     let vars = variants(cfg, cfg.eval.perturbed)?;
-    Ok(episode_plan(
-        &vars,
-        cfg.eval.episodes_per_variant,
-        cfg.eval.episodes_per_task,
-    )
-    .into_iter()
-    .map(|(vi, i)| {
-        (
-            vars[vi],
-            cfg.seed * 10_000_000
-                + EVAL_SEEDS
-                + seed as u64 * 100_000
-                + vi as u64 * 1000
-                + i as u64,
-        )
-    })
-    .collect())
+    let (per_variant, per_task) = if seed == 0 && cfg.eval.sweep_episodes_per_task > 0 {
+        (0, cfg.eval.sweep_episodes_per_task)
+    } else {
+        (cfg.eval.episodes_per_variant, cfg.eval.episodes_per_task)
+    };
+    Ok(episode_plan(&vars, per_variant, per_task)
+        .into_iter()
+        .map(|(vi, i)| {
+            (
+                vars[vi],
+                cfg.seed * 10_000_000
+                    + EVAL_SEEDS
+                    + seed as u64 * 100_000
+                    + vi as u64 * 1000
+                    + i as u64,
+            )
+        })
+        .collect())
 }
 
 /// Runs the evaluation episodes of `seeds` (seed indices) in one batch of
@@ -876,14 +879,14 @@ pub fn evaluate(
     conditioned: bool,
 ) -> Result<EvalFile> {
     let (_, policy, tok) = PolicyFiles::load(dir)?;
-    let per_seed = eval_episodes(cfg, 0)?.len();
+    let per_seed = eval_episodes(cfg, 1)?.len();
     let sweeps = if conditioned {
-        cfg.eval.guidance.len()
+        cfg.eval.guidance.len() * eval_episodes(cfg, 0)?.len()
     } else {
         0
     };
     let pb = progress::bar(
-        ((sweeps + cfg.eval.seeds) * per_seed) as u64,
+        (sweeps + cfg.eval.seeds * per_seed) as u64,
         &format!("eval {name}"),
     );
     let label = conditioned.then_some(AdvantageLabel::Positive);
@@ -1003,6 +1006,7 @@ pub fn run(cfg: &ExperimentConfig, out: &Path, resume: bool, log: Log<'_>) -> Re
                 ..c.cfg.bc.train.clone()
             },
             expert_only: c.cfg.bc.expert_only,
+            flow_samples: c.cfg.bc.flow_samples,
         };
         // The tower's perception pretraining (SigLIP's stand-in), if any.
         let init = match perception {
@@ -1296,6 +1300,7 @@ fn finetune_stage(
             ..cfg.finetune.train.clone()
         },
         expert_only: true,
+        flow_samples: cfg.finetune.flow_samples,
     };
     let (frames, cond) = match labels {
         None => {

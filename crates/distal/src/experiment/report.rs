@@ -754,7 +754,7 @@ pub fn write(o: &RunOutputs, r: &Report) -> Result<()> {
     );
     let _ = writeln!(
         md,
-        "* evaluation: {} test seeds × {}{}; the CFG weight of RECAP and DistAL is chosen from {:?} on a held-out seed",
+        "* evaluation: {} test seeds × {}{}; the CFG weight of RECAP and DistAL is chosen from {:?} on a held-out seed ({} per weight)",
         cfg.eval.seeds,
         count(
             cfg.eval.episodes_per_variant,
@@ -766,7 +766,12 @@ pub fn write(o: &RunOutputs, r: &Report) -> Result<()> {
         } else {
             " (clean tasks)"
         },
-        cfg.eval.guidance
+        cfg.eval.guidance,
+        if cfg.eval.sweep_episodes_per_task > 0 {
+            count(0, cfg.eval.sweep_episodes_per_task, "episodes")
+        } else {
+            "as many episodes as a test seed".to_string()
+        }
     );
     let _ = writeln!(md, "\n## Base policy in deployment\n");
     let _ = writeln!(md, "| variant | success |\n|---|---|");

@@ -41,10 +41,64 @@ pub fn map_chunks<T: Send>(
     Ok(out)
 }
 
+/// `f` over `0..n` cut into the fewest near-equal consecutive ranges of at
+/// most `max_chunk` items (sizes differ by at most one), all in parallel on
+/// the current rayon pool, results in range order. The cut depends only on
+/// `n` and `max_chunk`, never on the thread count; near-equal pieces keep
+/// the cores evenly loaded where fixed-size chunks would leave a remainder.
+pub fn map_even_chunks<T: Send>(
+    n: usize,
+    max_chunk: usize,
+    f: impl Fn(Range<usize>) -> Result<T> + Sync,
+) -> Result<Vec<T>> {
+    let ranges = even_ranges(n, max_chunk);
+    let parts: Vec<Result<T>> = ranges.par_iter().map(|r| f(r.clone())).collect();
+    parts.into_iter().collect()
+}
+
+/// The ranges of [`map_even_chunks`].
+pub fn even_ranges(n: usize, max_chunk: usize) -> Vec<Range<usize>> {
+    if n == 0 {
+        return Vec::new();
+    }
+    let pieces = n.div_ceil(max_chunk.max(1));
+    let (base, extra) = (n / pieces, n % pieces);
+    let mut out = Vec::with_capacity(pieces);
+    let mut start = 0;
+    for i in 0..pieces {
+        let len = base + usize::from(i < extra);
+        out.push(start..start + len);
+        start += len;
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use std::sync::Mutex;
+
+    #[test]
+    fn even_ranges_are_near_equal_and_cover_in_order() {
+        assert!(even_ranges(0, 8).is_empty());
+        assert_eq!(even_ranges(5, 8), vec![0..5]);
+        assert_eq!(even_ranges(17, 16), vec![0..9, 9..17]);
+        assert_eq!(even_ranges(32, 16), vec![0..16, 16..32]);
+        for n in 1..100 {
+            for max in 1..20 {
+                let r = even_ranges(n, max);
+                assert_eq!(r.len(), n.div_ceil(max));
+                assert_eq!(r[0].start, 0);
+                assert_eq!(r.last().unwrap().end, n);
+                assert!(r.windows(2).all(|w| w[0].end == w[1].start));
+                let lens: Vec<usize> = r.iter().map(|x| x.len()).collect();
+                let (lo, hi) = (lens.iter().min().unwrap(), lens.iter().max().unwrap());
+                assert!(*hi <= max && hi - lo <= 1, "{n} {max} {lens:?}");
+            }
+        }
+        let got = map_even_chunks(10, 4, |r| Ok(r.collect::<Vec<_>>())).unwrap();
+        assert_eq!(got, vec![vec![0, 1, 2, 3], vec![4, 5, 6], vec![7, 8, 9]]);
+    }
 
     #[test]
     fn chunks_cover_in_order_on_any_pool() {

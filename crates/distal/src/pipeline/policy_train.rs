@@ -26,13 +26,26 @@ pub enum Conditioning {
 }
 
 /// Training settings of one policy run.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct PolicyTrainConfig {
     /// Optimiser, schedule, steps and batch.
     pub train: TrainConfig,
     /// Train the action expert only (the paper's fine-tunes).
     pub expert_only: bool,
+    /// Flow-matching draws of (noise, t) per frame and step, all from one
+    /// prefix pass (1 = one draw, the plain objective; 0 counts as 1).
+    pub flow_samples: usize,
+}
+
+impl Default for PolicyTrainConfig {
+    fn default() -> Self {
+        Self {
+            train: TrainConfig::default(),
+            expert_only: false,
+            flow_samples: 1,
+        }
+    }
 }
 
 /// Vision-tower tokens of frames, computed once for a frozen tower.
@@ -217,15 +230,23 @@ pub fn train_policy(
             )
             .map_err(err)?;
             let actions = store.chunk_tensor(&idx, h, &dev).map_err(err)?;
-            let (noise, t) = flow_inputs(rng, idx.len(), h, a, &dev)?;
+            let k = cfg.flow_samples.max(1);
+            let (noise, t) = flow_inputs(rng, k * idx.len(), h, a, &dev)?;
             if cfg.expert_only {
                 let prefix = policy.prefix(&obs)?.detach();
-                policy.loss_with_cache(&prefix, &actions, &noise, &t)
-            } else if policy_cfg.perception_dim > 0 {
-                let targets = store.layout_tensor(&idx, &dev).map_err(err)?;
-                policy.loss_with_perception(&obs, &actions, &noise, &t, Some(&targets))
+                if k > 1 {
+                    let reps = Tensor::cat(&vec![&actions; k], 0)?;
+                    policy.loss_with_cache(&prefix.repeat(1, k)?, &reps, &noise, &t)
+                } else {
+                    policy.loss_with_cache(&prefix, &actions, &noise, &t)
+                }
             } else {
-                policy.loss(&obs, &actions, &noise, &t)
+                let targets = if policy_cfg.perception_dim > 0 {
+                    Some(store.layout_tensor(&idx, &dev).map_err(err)?)
+                } else {
+                    None
+                };
+                policy.loss_flow_samples(&obs, &actions, &noise, &t, targets.as_ref(), k)
             }
         };
     let steps = cfg.train.steps;

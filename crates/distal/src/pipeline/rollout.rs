@@ -141,9 +141,10 @@ fn episode_rng(seed: u64, variant: &Variant, episode_seed: u64) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(h)
 }
 
-/// Environments per policy call within one lockstep step: the batch is cut
-/// into pieces of this size that run in parallel. A fixed size (not the
-/// thread count) keeps the results independent of `--threads`.
+/// The most environments per policy call within one lockstep step: the
+/// requests are cut into the fewest near-equal pieces of at most this size,
+/// which run in parallel. The cut depends on the request count only (not
+/// the thread count), so results do not depend on `--threads`.
 const POLICY_CHUNK: usize = 16;
 
 /// One environment that needs a new action chunk.
@@ -165,8 +166,8 @@ pub trait ChunkSource {
     fn chunks(&mut self, reqs: &mut [ChunkRequest<'_>]) -> Result<Vec<Vec<Vec<f32>>>>;
 }
 
-/// A local flow policy, sampled in pieces of [`POLICY_CHUNK`] requests
-/// that run in parallel on the current rayon pool.
+/// A local flow policy, sampled in near-equal pieces of at most
+/// [`POLICY_CHUNK`] requests that run in parallel on the current rayon pool.
 struct LocalPolicy<'a> {
     policy: &'a MiniPi05,
     tok: &'a WordTokenizer,
@@ -194,30 +195,25 @@ impl ChunkSource for LocalPolicy<'_> {
             Vec::new()
         };
         let d = distal_sim::LAYOUT_DIM;
-        let pieces = super::par::map_chunks(
-            reqs.len(),
-            POLICY_CHUNK,
-            |r| {
-                let noise = Tensor::from_slice(
-                    &noise[r.start * h * a..r.end * h * a],
-                    (r.len(), h, a),
-                    &device,
-                )?;
-                let lay = cfg
-                    .privileged_layout
-                    .then(|| &layouts[r.start * d..r.end * d]);
-                sample_chunks(
-                    policy,
-                    self.tok,
-                    cfg,
-                    &sel[r.clone()],
-                    &instr[r],
-                    lay,
-                    &noise,
-                )
-            },
-            &|_| {},
-        )?;
+        let pieces = super::par::map_even_chunks(reqs.len(), POLICY_CHUNK, |r| {
+            let noise = Tensor::from_slice(
+                &noise[r.start * h * a..r.end * h * a],
+                (r.len(), h, a),
+                &device,
+            )?;
+            let lay = cfg
+                .privileged_layout
+                .then(|| &layouts[r.start * d..r.end * d]);
+            sample_chunks(
+                policy,
+                self.tok,
+                cfg,
+                &sel[r.clone()],
+                &instr[r],
+                lay,
+                &noise,
+            )
+        })?;
         Ok(pieces.into_iter().flatten().collect())
     }
 }
@@ -237,18 +233,25 @@ fn sample_chunks(
     let cond_prompts: Vec<String> = instr.iter().map(|t| prompt(t, cfg.label)).collect();
     let cams = policy.config().cameras;
     let mut cond = obs_batch(sel, cams, &cond_prompts, tok, &device)?;
-    let mut uncond = if cfg.label.is_some() && cfg.guidance != 1.0 {
-        Some(obs_batch(sel, cams, instr, tok, &device)?)
-    } else {
-        None
-    };
     if let Some(lay) = layouts {
         let lay = Tensor::from_slice(lay, (sel.len(), distal_sim::LAYOUT_DIM), &device)?;
         cond.state = Tensor::cat(&[&cond.state, &lay], 1)?;
-        if let Some(u) = uncond.as_mut() {
-            u.state = Tensor::cat(&[&u.state, &lay], 1)?;
-        }
     }
+    // The unconditional branch differs only in its prompt (the policy reads
+    // the images once, from `cond`).
+    let uncond = if cfg.label.is_some() && cfg.guidance != 1.0 {
+        let (ids, mask) = tokens(instr, tok);
+        let l = tok.max_len;
+        Some(ObsBatch {
+            images: None,
+            image_tokens: None,
+            state: cond.state.clone(),
+            tokens: Tensor::from_vec(ids, (sel.len(), l), &device)?,
+            token_mask: Tensor::from_vec(mask, (sel.len(), l), &device)?,
+        })
+    } else {
+        None
+    };
     let chunks = policy.sample(&cond, uncond.as_ref(), cfg.guidance, noise, cfg.euler_steps)?;
     Ok(chunks.to_vec3::<f32>()?)
 }
