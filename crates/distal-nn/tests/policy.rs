@@ -116,6 +116,42 @@ fn chunk_inputs(
     Ok((actions, noise, t))
 }
 
+/// One optimiser step on `obs` (so that the zero-initialised adaRMS
+/// modulations and gates are live).
+fn warm_up(
+    policy: &MiniPi05,
+    vm: &VarMap,
+    cfg: &PolicyConfig,
+    obs: &ObsBatch,
+    rng: &mut rand_chacha::ChaCha8Rng,
+) -> Result<()> {
+    let (actions, noise, t) = chunk_inputs(cfg, obs.state.dim(0)?, rng)?;
+    let mut opt = candle_nn::AdamW::new_lr(vm.all_vars(), 1e-2)?;
+    opt.backward_step(&policy.loss(obs, &actions, &noise, &t)?)
+}
+
+/// `cond` with the bare instructions `tasks` as its prompts: the
+/// unconditional branch of CFG.
+fn unconditional(
+    cond: &ObsBatch,
+    tasks: &[&str],
+    tok: &WordTokenizer,
+    cfg: &PolicyConfig,
+) -> Result<ObsBatch> {
+    let prompts: Vec<String> = tasks.iter().map(|t| prompt(t, None)).collect();
+    let (mut ids, mut mask) = (Vec::new(), Vec::new());
+    for p in &prompts {
+        let (i, m) = tok.encode(p);
+        ids.extend(i);
+        mask.extend(m);
+    }
+    let b = tasks.len();
+    let mut u = cond.clone();
+    u.tokens = Tensor::from_vec(ids, (b, cfg.max_prompt_len), &Device::Cpu)?;
+    u.token_mask = Tensor::from_vec(mask, (b, cfg.max_prompt_len), &Device::Cpu)?;
+    Ok(u)
+}
+
 #[test]
 fn every_parameter_gets_a_gradient() -> Result<()> {
     every_parameter_gets_a_gradient_with(EncoderKind::Vit)?;
@@ -288,7 +324,6 @@ fn cfg_limits_are_exact() -> Result<()> {
     let cfg = tiny();
     let vm = VarMap::new();
     let policy = MiniPi05::new(&vm, &cfg, 0, &Device::Cpu)?;
-    // Train one step so that the zero-initialised modulations are live.
     let tok = tokenizer();
     let task = "push the red block";
     let cond = batch(
@@ -297,27 +332,9 @@ fn cfg_limits_are_exact() -> Result<()> {
         &[prompt(task, Some(AdvantageLabel::Positive))],
         7,
     )?;
-    let mut uncond = cond.clone();
-    let (ids, mask) = tok.encode(&prompt(task, None));
-    uncond.tokens = Tensor::from_vec(ids, (1, cfg.max_prompt_len), &Device::Cpu)?;
-    uncond.token_mask = Tensor::from_vec(mask, (1, cfg.max_prompt_len), &Device::Cpu)?;
+    let uncond = unconditional(&cond, &[task], &tok, &cfg)?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
-    let a = sample_noise(
-        &mut rng,
-        1,
-        cfg.action_horizon,
-        cfg.action_dim,
-        &Device::Cpu,
-    )?;
-    let (n, t) = flow_inputs(
-        &mut rng,
-        1,
-        cfg.action_horizon,
-        cfg.action_dim,
-        &Device::Cpu,
-    )?;
-    let mut opt = candle_nn::AdamW::new_lr(vm.all_vars(), 1e-2)?;
-    opt.backward_step(&policy.loss(&cond, &a, &n, &t)?)?;
+    warm_up(&policy, &vm, &cfg, &cond, &mut rng)?;
 
     let noise = sample_noise(
         &mut rng,
@@ -377,33 +394,8 @@ fn repeated_sampling_equals_sampling_repeated_observations() -> Result<()> {
         .collect();
     let cond = batch(&cfg, &tok, &cond_prompts, 11)?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(12);
-    // One training step so that the zero-initialised modulations are live.
-    let a = sample_noise(
-        &mut rng,
-        2,
-        cfg.action_horizon,
-        cfg.action_dim,
-        &Device::Cpu,
-    )?;
-    let (n, t) = flow_inputs(
-        &mut rng,
-        2,
-        cfg.action_horizon,
-        cfg.action_dim,
-        &Device::Cpu,
-    )?;
-    let mut opt = candle_nn::AdamW::new_lr(vm.all_vars(), 1e-2)?;
-    opt.backward_step(&policy.loss(&cond, &a, &n, &t)?)?;
-    let mut uncond = cond.clone();
-    let mut ids = Vec::new();
-    let mut mask = Vec::new();
-    for t in tasks {
-        let (i, m) = tok.encode(&prompt(t, None));
-        ids.extend(i);
-        mask.extend(m);
-    }
-    uncond.tokens = Tensor::from_vec(ids, (2, cfg.max_prompt_len), &Device::Cpu)?;
-    uncond.token_mask = Tensor::from_vec(mask, (2, cfg.max_prompt_len), &Device::Cpu)?;
+    warm_up(&policy, &vm, &cfg, &cond, &mut rng)?;
+    let uncond = unconditional(&cond, &tasks, &tok, &cfg)?;
     let times = 3;
     let noise = sample_noise(
         &mut rng,
@@ -450,8 +442,7 @@ fn flow_samples_loss_equals_the_loss_of_repeated_observations() -> Result<()> {
     )?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(14);
     let (h, a) = (cfg.action_horizon, cfg.action_dim);
-    let actions = sample_noise(&mut rng, 2, h, a, &Device::Cpu)?;
-    let (noise1, t1) = flow_inputs(&mut rng, 2, h, a, &Device::Cpu)?;
+    let (actions, noise1, t1) = chunk_inputs(&cfg, 2, &mut rng)?;
     let one = policy.loss_flow_samples(&obs, &actions, &noise1, &t1, None, 1)?;
     let plain = policy.loss(&obs, &actions, &noise1, &t1)?;
     assert_eq!(one.to_scalar::<f32>()?, plain.to_scalar::<f32>()?);
