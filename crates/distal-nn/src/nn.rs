@@ -291,6 +291,23 @@ pub fn expand_rows(v: &Tensor, n: usize) -> Result<Tensor> {
     Tensor::ones((n, 1), v.dtype(), v.device())?.matmul(&v.reshape((1, k))?)
 }
 
+/// `t` with its first dimension cut into `parts` equal blocks and each block
+/// repeated `times` times in place: for `parts = 2`, rows `[c; u]` become
+/// `[c; c; …; u; u; …]` (a guided prefix cache repeated sample-major).
+pub fn repeat_blocks(t: &Tensor, parts: usize, times: usize) -> Result<Tensor> {
+    let n = t.dim(0)?;
+    if parts == 0 || !n.is_multiple_of(parts) {
+        candle_core::bail!("a batch of {n} does not split into {parts} parts");
+    }
+    let b = n / parts;
+    let mut blocks = Vec::with_capacity(parts * times);
+    for p in 0..parts {
+        let block = t.narrow(0, p * b, b)?;
+        blocks.extend(std::iter::repeat_n(block, times));
+    }
+    Tensor::cat(&blocks, 0)
+}
+
 /// The two-layer MLP of SigLIP / ViT blocks: `fc2(act(fc1(x)))`.
 #[derive(Debug, Clone)]
 pub struct Mlp {
@@ -491,6 +508,22 @@ mod tests {
     use super::*;
     use candle_core::Device;
     use candle_nn::VarMap;
+
+    #[test]
+    fn repeat_blocks_repeats_each_block_in_place() {
+        let t = Tensor::new(&[1f32, 2., 3., 4.], &Device::Cpu).unwrap();
+        let r = |parts, times| {
+            repeat_blocks(&t, parts, times)
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+        };
+        assert_eq!(r(1, 2), [1., 2., 3., 4., 1., 2., 3., 4.]);
+        assert_eq!(r(2, 2), [1., 2., 1., 2., 3., 4., 3., 4.]);
+        assert_eq!(r(4, 1), [1., 2., 3., 4.]);
+        assert!(repeat_blocks(&t, 3, 2).is_err());
+        assert!(repeat_blocks(&t, 0, 2).is_err());
+    }
 
     #[test]
     fn layer_norm_normalises_and_attention_rows_sum_to_one() -> Result<()> {

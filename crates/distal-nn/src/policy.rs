@@ -222,19 +222,7 @@ impl PrefixCache {
     /// `[c; c; …; u; u; …]`, so row `s·B + b` of each half is observation
     /// `b` (sample-major, as [`MiniPi05::sample_repeated`] lays out noise).
     pub fn repeat(&self, parts: usize, times: usize) -> Result<Self> {
-        let rep = |t: &Tensor| -> Result<Tensor> {
-            let n = t.dim(0)?;
-            if parts == 0 || !n.is_multiple_of(parts) {
-                candle_core::bail!("a batch of {n} does not split into {parts} parts");
-            }
-            let b = n / parts;
-            let mut blocks = Vec::with_capacity(parts * times);
-            for p in 0..parts {
-                let block = t.narrow(0, p * b, b)?;
-                blocks.extend(std::iter::repeat_n(block, times));
-            }
-            Tensor::cat(&blocks, 0)
-        };
+        let rep = |t: &Tensor| crate::nn::repeat_blocks(t, parts, times);
         Ok(Self {
             kv: self
                 .kv

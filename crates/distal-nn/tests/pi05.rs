@@ -196,6 +196,43 @@ fn batch_rows_are_independent() {
 }
 
 #[test]
+fn repeated_sampling_reuses_the_prefix_and_equals_repeated_observations() {
+    let m = lerobot();
+    let inp = Inputs::load();
+    let (u, c) = (inp.obs("uncond"), inp.obs("cond"));
+    let times = 3;
+    let rep = |o: &Pi05Obs| {
+        let r = |t: &Tensor| Tensor::cat(&vec![t; times], 0).unwrap();
+        Pi05Obs {
+            images: r(&o.images),
+            image_masks: r(&o.image_masks),
+            tokens: r(&o.tokens),
+            token_mask: r(&o.token_mask),
+        }
+    };
+    let one = inp.get("noise");
+    let (b, h, a) = one.dims3().unwrap();
+    let noise = Tensor::randn(0f32, 1.0, (times * b, h, a), &Device::Cpu).unwrap();
+    for (w, branch) in [(1.0, None), (1.5, Some(&u))] {
+        let once = m
+            .sample_actions_repeated(&c, branch, w, &noise, 4, times)
+            .unwrap();
+        let ur = branch.map(rep);
+        let each = m
+            .sample_actions(&rep(&c), ur.as_ref(), w, &noise, 4)
+            .unwrap();
+        assert_close("repeated samples", &once, &each);
+        // Samples of one observation differ (different noise).
+        assert!(
+            rel(
+                &once.narrow(0, 0, 1).unwrap(),
+                &once.narrow(0, b, 1).unwrap()
+            ) > 1e-3
+        );
+    }
+}
+
+#[test]
 fn training_loss_matches() {
     let m = lerobot();
     let inp = Inputs::load();

@@ -166,6 +166,20 @@ impl crate::traits::FlowPolicy for Pi05 {
         let u = uncond.map(obs_from_batch).transpose()?;
         Pi05::sample_actions(self, &c, u.as_ref(), w, noise, steps)
     }
+
+    fn sample_actions_repeated(
+        &self,
+        cond: &crate::policy::ObsBatch,
+        uncond: Option<&crate::policy::ObsBatch>,
+        w: f64,
+        noise: &Tensor,
+        steps: usize,
+        times: usize,
+    ) -> candle_core::Result<Tensor> {
+        let c = obs_from_batch(cond)?;
+        let u = uncond.map(obs_from_batch).transpose()?;
+        Pi05::sample_actions_repeated(self, &c, u.as_ref(), w, noise, steps, times)
+    }
 }
 
 impl crate::traits::Encoder for Pi05 {

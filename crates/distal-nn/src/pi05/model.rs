@@ -98,6 +98,23 @@ impl Pi05Cache {
         }
     }
 
+    /// The cache cut into `parts` equal blocks (2 for a guided cache:
+    /// conditional rows, then unconditional), each repeated `times` times in
+    /// place (see [`crate::nn::repeat_blocks`]).
+    pub fn repeat(&self, parts: usize, times: usize) -> Result<Self> {
+        let rep = |t: &Tensor| crate::nn::repeat_blocks(t, parts, times);
+        Ok(Self {
+            kv: self
+                .kv
+                .iter()
+                .map(|(k, v)| Ok((rep(k)?, rep(v)?)))
+                .collect::<Result<_>>()?,
+            pad: rep(&self.pad)?,
+            offsets: rep(&self.offsets)?,
+            hidden: rep(&self.hidden)?,
+        })
+    }
+
     /// Batch size.
     pub fn batch(&self) -> Result<usize> {
         self.pad.dim(0)
@@ -493,6 +510,28 @@ impl Pi05 {
             Some(u) if guided => self.prefix(&cond.cat(u)?)?,
             _ => self.prefix(cond)?,
         };
+        self.sample_with_cache(&cache, guided, w, noise, steps)
+    }
+
+    /// [`Self::sample_actions`] drawing `times` chunks per observation from
+    /// noise `(times·B, H, max_action_dim)`, sample-major (row `s·B + b` is
+    /// sample `s` of observation `b`), with the prefix computed once per
+    /// observation.
+    pub fn sample_actions_repeated(
+        &self,
+        cond: &Pi05Obs,
+        uncond: Option<&Pi05Obs>,
+        w: f64,
+        noise: &Tensor,
+        steps: usize,
+        times: usize,
+    ) -> Result<Tensor> {
+        let guided = uncond.is_some() && w != 1.0;
+        let cache = match uncond {
+            Some(u) if guided => self.prefix(&cond.cat(u)?)?,
+            _ => self.prefix(cond)?,
+        };
+        let cache = cache.repeat(if guided { 2 } else { 1 }, times)?;
         self.sample_with_cache(&cache, guided, w, noise, steps)
     }
 
