@@ -47,17 +47,6 @@ impl Pi05Obs {
     pub fn batch(&self) -> Result<usize> {
         self.tokens.dim(0)
     }
-
-    /// Concatenates two batches (the conditional and unconditional CFG
-    /// branches).
-    pub fn cat(&self, other: &Self) -> Result<Self> {
-        Ok(Self {
-            images: Tensor::cat(&[&self.images, &other.images], 0)?,
-            image_masks: Tensor::cat(&[&self.image_masks, &other.image_masks], 0)?,
-            tokens: Tensor::cat(&[&self.tokens, &other.tokens], 0)?,
-            token_mask: Tensor::cat(&[&self.token_mask, &other.token_mask], 0)?,
-        })
-    }
 }
 
 /// The prefix embeddings and their validity, before the LM.
@@ -352,6 +341,30 @@ impl Pi05 {
     /// The prefix embeddings (image tokens of every slot, then the prompt)
     /// and their validity.
     pub fn embed_prefix(&self, obs: &Pi05Obs) -> Result<PrefixEmbeddings> {
+        let (img, img_pad) = self.embed_images(obs)?;
+        self.join_language(&img, &img_pad, &obs.tokens, &obs.token_mask)
+    }
+
+    /// The prefix embeddings of a guided batch of 2B: `cond`'s rows, then
+    /// `uncond`'s. Both branches see the same images (only `uncond`'s
+    /// tokens and token mask are read), so the vision tower runs once.
+    pub fn embed_prefix_guided(
+        &self,
+        cond: &Pi05Obs,
+        uncond: &Pi05Obs,
+    ) -> Result<PrefixEmbeddings> {
+        let (img, img_pad) = self.embed_images(cond)?;
+        self.join_language(
+            &Tensor::cat(&[&img, &img], 0)?,
+            &Tensor::cat(&[&img_pad, &img_pad], 0)?,
+            &Tensor::cat(&[&cond.tokens, &uncond.tokens], 0)?,
+            &Tensor::cat(&[&cond.token_mask, &uncond.token_mask], 0)?,
+        )
+    }
+
+    /// Projected image tokens of every slot `(B, S·P, width)` and their
+    /// validity `(B, S·P)`.
+    fn embed_images(&self, obs: &Pi05Obs) -> Result<(Tensor, Tensor)> {
         let (b, s, c, h, w) = obs.images.dims5()?;
         if s != self.cfg.image_keys.len() {
             candle_core::bail!(
@@ -364,15 +377,26 @@ impl Pi05 {
         let img = self.projector.forward(&tok)?; // (B·S, P, width)
         let (_, p, width) = img.dims3()?;
         let img = img.reshape((b, s * p, width))?;
-        let lang = self.embed_language(&obs.tokens)?;
-        let embs = Tensor::cat(&[&img, &lang], 1)?;
         let img_pad = obs
             .image_masks
             .to_dtype(DType::F32)?
             .unsqueeze(D::Minus1)?
             .broadcast_as((b, s, p))?
             .reshape((b, s * p))?;
-        let pad = Tensor::cat(&[&img_pad, &obs.token_mask.to_dtype(DType::F32)?], 1)?;
+        Ok((img, img_pad))
+    }
+
+    /// Image embeddings followed by the language embeddings of `tokens`.
+    fn join_language(
+        &self,
+        img: &Tensor,
+        img_pad: &Tensor,
+        tokens: &Tensor,
+        token_mask: &Tensor,
+    ) -> Result<PrefixEmbeddings> {
+        let lang = self.embed_language(tokens)?;
+        let embs = Tensor::cat(&[img, &lang], 1)?;
+        let pad = Tensor::cat(&[img_pad, &token_mask.to_dtype(DType::F32)?], 1)?;
         Ok(PrefixEmbeddings { embs, pad })
     }
 
@@ -507,7 +531,9 @@ impl Pi05 {
     ) -> Result<Tensor> {
         let guided = uncond.is_some() && w != 1.0;
         let cache = match uncond {
-            Some(u) if guided => self.prefix(&cond.cat(u)?)?,
+            Some(u) if guided => {
+                self.prefix_from_embeddings(&self.embed_prefix_guided(cond, u)?)?
+            }
             _ => self.prefix(cond)?,
         };
         self.sample_with_cache(&cache, guided, w, noise, steps)
@@ -528,7 +554,9 @@ impl Pi05 {
     ) -> Result<Tensor> {
         let guided = uncond.is_some() && w != 1.0;
         let cache = match uncond {
-            Some(u) if guided => self.prefix(&cond.cat(u)?)?,
+            Some(u) if guided => {
+                self.prefix_from_embeddings(&self.embed_prefix_guided(cond, u)?)?
+            }
             _ => self.prefix(cond)?,
         };
         let cache = cache.repeat(if guided { 2 } else { 1 }, times)?;
