@@ -529,14 +529,7 @@ impl Pi05 {
         noise: &Tensor,
         steps: usize,
     ) -> Result<Tensor> {
-        let guided = uncond.is_some() && w != 1.0;
-        let cache = match uncond {
-            Some(u) if guided => {
-                self.prefix_from_embeddings(&self.embed_prefix_guided(cond, u)?)?
-            }
-            _ => self.prefix(cond)?,
-        };
-        self.sample_with_cache(&cache, guided, w, noise, steps)
+        self.sample_actions_repeated(cond, uncond, w, noise, steps, 1)
     }
 
     /// [`Self::sample_actions`] drawing `times` chunks per observation from
@@ -559,7 +552,11 @@ impl Pi05 {
             }
             _ => self.prefix(cond)?,
         };
-        let cache = cache.repeat(if guided { 2 } else { 1 }, times)?;
+        let cache = if times > 1 {
+            cache.repeat(if guided { 2 } else { 1 }, times)?
+        } else {
+            cache
+        };
         self.sample_with_cache(&cache, guided, w, noise, steps)
     }
 
