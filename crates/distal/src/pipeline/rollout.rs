@@ -452,8 +452,9 @@ mod tests {
 
     #[test]
     fn rollouts_do_not_depend_on_the_thread_count() {
-        // 20 environments in lockstep: policy calls in pieces of
-        // POLICY_CHUNK = 16 side by side, rendering and physics in parallel.
+        // 20 environments in lockstep: policy calls in near-equal pieces of
+        // at most POLICY_CHUNK = 16 side by side, rendering and physics in
+        // parallel.
         for cfg in [
             RolloutConfig {
                 parallel: 20,
