@@ -780,8 +780,6 @@ impl MiniPi05 {
         steps: usize,
         times: usize,
     ) -> Result<Tensor> {
-        let steps = steps.max(1);
-        let b = noise.dim(0)?;
         let guided = uncond.is_some() && w != 1.0;
         let cache = match (guided, uncond) {
             (true, Some(u)) => {
@@ -804,24 +802,39 @@ impl MiniPi05 {
         } else {
             cache
         };
-        let dt = -1.0 / steps as f64;
-        let mut x = noise.clone();
-        for s in 0..steps {
-            let t = 1.0 + s as f64 * dt;
-            let v = if guided {
-                let xx = Tensor::cat(&[&x, &x], 0)?;
-                let tt = Tensor::full(t as f32, 2 * b, x.device())?;
-                let vv = self.velocity(&cache, &xx, &tt)?;
-                let (vc, vu) = (vv.narrow(0, 0, b)?, vv.narrow(0, b, b)?);
-                guide(&vc, &vu, w)?
-            } else {
-                let tt = Tensor::full(t as f32, b, x.device())?;
-                self.velocity(&cache, &x, &tt)?
-            };
-            x = (x + (v * dt)?)?;
-        }
-        Ok(x)
+        euler_sample(noise, steps, guided, w, |x, t| self.velocity(&cache, x, t))
     }
+}
+
+/// Integrates a flow from `noise` (B, H, A) at t = 1 to t = 0 in `steps`
+/// Euler steps, `velocity(x_t, t)` taking `t` as `(rows,)`. With `guided`,
+/// both CFG branches run as one batch of 2B sharing `x_t` (the velocity's
+/// cache holds the conditional rows, then the unconditional ones) and every
+/// step uses [`guide`] with weight `w`. The one sampler of both flow
+/// policies (the benchmark's and pi0.5).
+pub fn euler_sample(
+    noise: &Tensor,
+    steps: usize,
+    guided: bool,
+    w: f64,
+    velocity: impl Fn(&Tensor, &Tensor) -> Result<Tensor>,
+) -> Result<Tensor> {
+    let steps = steps.max(1);
+    let b = noise.dim(0)?;
+    let dt = -1.0 / steps as f64;
+    let mut x = noise.clone();
+    for s in 0..steps {
+        let t = 1.0 + s as f64 * dt;
+        let v = if guided {
+            let xx = Tensor::cat(&[&x, &x], 0)?;
+            let vv = velocity(&xx, &Tensor::full(t as f32, 2 * b, x.device())?)?;
+            guide(&vv.narrow(0, 0, b)?, &vv.narrow(0, b, b)?, w)?
+        } else {
+            velocity(&x, &Tensor::full(t as f32, b, x.device())?)?
+        };
+        x = (x + (v * dt)?)?;
+    }
+    Ok(x)
 }
 
 /// `v_u + w·(v_c − v_u)`, exactly `v_c` for w = 1 and `v_u` for w = 0.

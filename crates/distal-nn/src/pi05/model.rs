@@ -5,7 +5,7 @@
 //! Parameter names are openpi-pytorch's (LeRobot's without the `model.`
 //! prefix), so a checkpoint loads by name.
 
-use candle_core::{D, DType, Device, IndexOp, Module, Result, Tensor};
+use candle_core::{D, DType, Device, Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use super::config::{GemmaSizes, Pi05Config};
@@ -570,24 +570,9 @@ impl Pi05 {
         noise: &Tensor,
         steps: usize,
     ) -> Result<Tensor> {
-        let steps = steps.max(1);
-        let b = noise.dim(0)?;
-        let dt = -1.0 / steps as f64;
-        let mut x = noise.to_dtype(DType::F32)?;
-        for s in 0..steps {
-            let t = 1.0 + s as f64 * dt;
-            let v = if guided {
-                let xx = Tensor::cat(&[&x, &x], 0)?;
-                let tt = Tensor::full(t as f32, 2 * b, x.device())?;
-                let vv = self.velocity(cache, &xx, &tt)?;
-                crate::policy::guide(&vv.i(0..b)?, &vv.i(b..2 * b)?, w)?
-            } else {
-                let tt = Tensor::full(t as f32, b, x.device())?;
-                self.velocity(cache, &x, &tt)?
-            };
-            x = (x + (v * dt)?)?;
-        }
-        Ok(x)
+        crate::policy::euler_sample(&noise.to_dtype(DType::F32)?, steps, guided, w, |x, t| {
+            self.velocity(cache, x, t)
+        })
     }
 
     /// The flow-matching loss for `actions` `(B, H, max_action_dim)` (padded
