@@ -18,6 +18,10 @@ Modes:
       that distal's Rust client is checked against.
   latency URL --n N
       p50/p99 round trip of LIBERO observations, one client, milliseconds.
+  latency-ab URL_A URL_B --rounds R --n N
+      the p50 round trip of both servers in R interleaved rounds of N
+      requests from one client process (A, B, B, A, A, B, ...), the ratio
+      B/A of each round, and the median of the rounds' ratios.
   throughput URL --clients K --seconds S
       requests per second with K client processes.
 """
@@ -122,6 +126,35 @@ def cmd_latency(a):
     print(f"latency n={a.n} p50_ms={np.percentile(t, 50):.3f} p99_ms={np.percentile(t, 99):.3f}")
 
 
+def cmd_latency_ab(a):
+    from openpi_client import websocket_client_policy
+
+    pol = [websocket_client_policy.WebsocketClientPolicy(u) for u in (a.url_a, a.url_b)]
+    obs = libero_obs(np.random.default_rng(0))
+    for p in pol:
+        for _ in range(50):
+            p.infer(obs)
+
+    def p50(p):
+        t = np.empty(a.n)
+        for i in range(a.n):
+            t0 = time.perf_counter()
+            p.infer(obs)
+            t[i] = (time.perf_counter() - t0) * 1e3
+        return float(np.percentile(t, 50))
+
+    ratios = []
+    for r in range(a.rounds):
+        # Alternate which server goes first, so neither always runs warm.
+        order = (0, 1) if r % 2 == 0 else (1, 0)
+        ms = [0.0, 0.0]
+        for i in order:
+            ms[i] = p50(pol[i])
+        ratios.append(ms[1] / ms[0])
+        print(f"round {r + 1} p50_ms A={ms[0]:.3f} B={ms[1]:.3f} B/A={ratios[-1]:.3f}")
+    print(f"latency-ab rounds={a.rounds} n={a.n} median_ratio={np.median(ratios):.3f} min={min(ratios):.3f} max={max(ratios):.3f}")
+
+
 def _worker(url, seconds, start, q):
     from openpi_client import websocket_client_policy
 
@@ -165,12 +198,17 @@ def main():
     lat = sub.add_parser("latency")
     lat.add_argument("url")
     lat.add_argument("--n", type=int, default=2000)
+    ab = sub.add_parser("latency-ab")
+    ab.add_argument("url_a")
+    ab.add_argument("url_b")
+    ab.add_argument("--rounds", type=int, default=10)
+    ab.add_argument("--n", type=int, default=1000)
     th = sub.add_parser("throughput")
     th.add_argument("url")
     th.add_argument("--clients", type=int, default=8)
     th.add_argument("--seconds", type=float, default=10.0)
     a = ap.parse_args()
-    {"client": cmd_client, "reference-server": cmd_reference_server, "latency": cmd_latency, "throughput": cmd_throughput}[a.mode](a)
+    {"client": cmd_client, "reference-server": cmd_reference_server, "latency": cmd_latency, "latency-ab": cmd_latency_ab, "throughput": cmd_throughput}[a.mode](a)
 
 
 if __name__ == "__main__":

@@ -123,7 +123,7 @@ impl Client {
     fn recv(&mut self) -> Result<Value, ClientError> {
         loop {
             match self.ws.read()? {
-                Message::Binary(b) => return Ok(codec::decode(&b, &self.limits)?),
+                Message::Binary(b) => return Ok(codec::decode_bytes(&b, &self.limits)?),
                 Message::Text(t) => return Err(ClientError::Server(t.to_string())),
                 Message::Close(f) => {
                     return Err(ClientError::Protocol(format!(

@@ -24,6 +24,7 @@ use std::fmt;
 
 use rmpv::{ValueRef, decode::read_value_ref_with_max_depth, encode::write_value_ref};
 use thiserror::Error;
+pub use bytes::Bytes;
 
 /// Why a frame could not be decoded.
 #[derive(Debug, Error, Clone, PartialEq)]
@@ -193,12 +194,15 @@ impl fmt::Display for Dtype {
 }
 
 /// A numpy array: element type, byte order, shape and raw bytes (C order).
+///
+/// The bytes are a shared [`Bytes`] buffer: an array decoded by
+/// [`decode_bytes`] points into the received frame instead of copying it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct NdArray {
     dtype: Dtype,
     big_endian: bool,
     shape: Vec<usize>,
-    data: Vec<u8>,
+    data: Bytes,
 }
 
 fn checked_len(shape: &[usize]) -> Option<usize> {
@@ -207,15 +211,19 @@ fn checked_len(shape: &[usize]) -> Option<usize> {
 
 impl NdArray {
     /// An array of little-endian bytes; checks that they fill `shape`.
-    pub fn new(dtype: Dtype, shape: Vec<usize>, data: Vec<u8>) -> Result<Self, CodecError> {
-        Self::with_order(dtype, false, shape, data)
+    pub fn new(
+        dtype: Dtype,
+        shape: Vec<usize>,
+        data: impl Into<Bytes>,
+    ) -> Result<Self, CodecError> {
+        Self::with_order(dtype, false, shape, data.into())
     }
 
     fn with_order(
         dtype: Dtype,
         big_endian: bool,
         shape: Vec<usize>,
-        data: Vec<u8>,
+        data: Bytes,
     ) -> Result<Self, CodecError> {
         let want = checked_len(&shape)
             .and_then(|n| n.checked_mul(dtype.itemsize()))
@@ -236,7 +244,7 @@ impl NdArray {
 
     /// A float32 array.
     pub fn from_f32(shape: Vec<usize>, values: &[f32]) -> Result<Self, CodecError> {
-        let data = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let data: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
         Self::new(Dtype::F32, shape, data)
     }
 
@@ -497,15 +505,28 @@ impl Value {
 const NDARRAY: &str = "__ndarray__";
 const NPGENERIC: &str = "__npgeneric__";
 
-/// Decodes one msgpack frame.
+/// Decodes one msgpack frame (its arrays get their own copy of the bytes).
 pub fn decode(bytes: &[u8], limits: &Limits) -> Result<Value, CodecError> {
-    let mut rd = bytes;
+    decode_bytes(&Bytes::copy_from_slice(bytes), limits)
+}
+
+/// Decodes one msgpack frame whose arrays share `frame`'s buffer: no array
+/// data is copied (the server decodes every observation this way).
+pub fn decode_bytes(frame: &Bytes, limits: &Limits) -> Result<Value, CodecError> {
+    let mut rd: &[u8] = frame;
     let v = read_value_ref_with_max_depth(&mut rd, limits.max_depth)
         .map_err(|e| CodecError::Msgpack(e.to_string()))?;
     if !rd.is_empty() {
         return Err(CodecError::Trailing(rd.len()));
     }
-    convert(&v, limits)
+    convert(&v, &Ctx { limits, frame })
+}
+
+/// What [`convert`] needs besides the value: the limits, and the frame the
+/// value's byte slices point into.
+struct Ctx<'a> {
+    limits: &'a Limits,
+    frame: &'a Bytes,
 }
 
 fn key_str<'a>(k: &'a ValueRef<'a>) -> Result<&'a str, CodecError> {
@@ -557,8 +578,9 @@ fn dtype_of(m: &[(ValueRef<'_>, ValueRef<'_>)], what: &str) -> Result<(Dtype, bo
 
 fn convert_ndarray(
     m: &[(ValueRef<'_>, ValueRef<'_>)],
-    limits: &Limits,
+    cx: &Ctx<'_>,
 ) -> Result<NdArray, CodecError> {
+    let limits = cx.limits;
     let (dtype, big) = dtype_of(m, "__ndarray__")?;
     let data = match field(m, "data") {
         Some(ValueRef::Binary(b)) => *b,
@@ -598,7 +620,8 @@ fn convert_ndarray(
         }
         None => return Err(CodecError::Array("__ndarray__: missing shape".into())),
     };
-    NdArray::with_order(dtype, big, shape, data.to_vec())
+    // `data` was read out of `cx.frame`, so it is a sub-slice of it.
+    NdArray::with_order(dtype, big, shape, cx.frame.slice_ref(data))
 }
 
 fn convert_scalar(m: &[(ValueRef<'_>, ValueRef<'_>)]) -> Result<Scalar, CodecError> {
@@ -623,7 +646,7 @@ fn convert_scalar(m: &[(ValueRef<'_>, ValueRef<'_>)]) -> Result<Scalar, CodecErr
     Ok(Scalar { dtype, value })
 }
 
-fn convert(v: &ValueRef<'_>, limits: &Limits) -> Result<Value, CodecError> {
+fn convert(v: &ValueRef<'_>, cx: &Ctx<'_>) -> Result<Value, CodecError> {
     Ok(match v {
         ValueRef::Nil => Value::Nil,
         ValueRef::Boolean(b) => Value::Bool(*b),
@@ -639,19 +662,19 @@ fn convert(v: &ValueRef<'_>, limits: &Limits) -> Result<Value, CodecError> {
         ValueRef::Array(items) => Value::List(
             items
                 .iter()
-                .map(|x| convert(x, limits))
+                .map(|x| convert(x, cx))
                 .collect::<Result<_, _>>()?,
         ),
         ValueRef::Map(entries) => {
             let flag = |name| field(entries, name).is_some_and(|v| !matches!(v, ValueRef::Nil));
             if flag(NDARRAY) {
-                Value::Array(convert_ndarray(entries, limits)?)
+                Value::Array(convert_ndarray(entries, cx)?)
             } else if flag(NPGENERIC) {
                 Value::Scalar(convert_scalar(entries)?)
             } else {
                 let mut out = Vec::with_capacity(entries.len());
                 for (k, v) in entries {
-                    out.push((key_str(k)?.to_string(), convert(v, limits)?));
+                    out.push((key_str(k)?.to_string(), convert(v, cx)?));
                 }
                 Value::Map(Map(out))
             }

@@ -39,7 +39,7 @@ use tokio_tungstenite::tungstenite::protocol::frame::coding::CloseCode;
 use tokio_tungstenite::tungstenite::{Error as WsError, Message};
 use tracing::{debug, info, warn};
 
-use crate::codec::{self, Limits, Map, Value};
+use crate::codec::{self, Bytes, Limits, Map, Value};
 use crate::mapping::{Conditioning, Mapping, MappingConfig, PolicyInput, parse_label};
 use crate::policy::{Chunk, ServePolicy};
 
@@ -163,6 +163,12 @@ struct Job {
     tx: oneshot::Sender<Result<Reply, String>>,
 }
 
+/// A job whose input went into a policy call: who gets the reply.
+struct Waiter {
+    enqueued: Instant,
+    tx: oneshot::Sender<Result<Reply, String>>,
+}
+
 struct Shared {
     mapping: Mapping,
     limits: Limits,
@@ -215,17 +221,28 @@ fn batch_loop(
         if jobs.is_empty() {
             continue;
         }
-        let inputs: Vec<PolicyInput> = jobs.iter().map(|j| j.input.clone()).collect();
+        let (inputs, waiters): (Vec<PolicyInput>, Vec<Waiter>) = jobs
+            .into_iter()
+            .map(|j| {
+                (
+                    j.input,
+                    Waiter {
+                        enqueued: j.enqueued,
+                        tx: j.tx,
+                    },
+                )
+            })
+            .unzip();
         let start = Instant::now();
         let result =
             std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| policy.infer(&inputs)))
                 .unwrap_or_else(|_| Err("the policy panicked".into()));
         let infer_ms = start.elapsed().as_secs_f64() * 1e3;
-        let n = jobs.len();
+        let n = waiters.len();
         debug!(batch = n, infer_ms, "policy call");
         match result {
             Ok(chunks) if chunks.len() == n => {
-                for (j, chunk) in jobs.into_iter().zip(chunks) {
+                for (j, chunk) in waiters.into_iter().zip(chunks) {
                     let queue_ms = start.duration_since(j.enqueued).as_secs_f64() * 1e3;
                     let _ = j.tx.send(Ok(Reply {
                         chunk,
@@ -237,12 +254,12 @@ fn batch_loop(
             }
             Ok(chunks) => {
                 let e = format!("the policy returned {} chunks for {n} inputs", chunks.len());
-                for j in jobs {
+                for j in waiters {
                     let _ = j.tx.send(Err(e.clone()));
                 }
             }
             Err(e) => {
-                for j in jobs {
+                for j in waiters {
                     let _ = j.tx.send(Err(e.clone()));
                 }
             }
@@ -615,8 +632,8 @@ async fn fail(ws: &mut Ws, msg: &str) -> Result<(), String> {
     Err(msg.to_string())
 }
 
-fn start_request(shared: &Shared, data: &[u8], start: Instant) -> Result<InFlight, String> {
-    let obs = match codec::decode(data, &shared.limits).map_err(|e| e.to_string())? {
+fn start_request(shared: &Shared, data: &Bytes, start: Instant) -> Result<InFlight, String> {
+    let obs = match codec::decode_bytes(data, &shared.limits).map_err(|e| e.to_string())? {
         Value::Map(m) => m,
         other => {
             return Err(format!(
@@ -671,7 +688,7 @@ async fn serve_ws(
         .map_err(|e| e.to_string())?;
     let mut prev_total_ms: Option<f64> = None;
     let mut inflight: Option<InFlight> = None;
-    let mut backlog: VecDeque<(tokio_tungstenite::tungstenite::Bytes, Instant)> = VecDeque::new();
+    let mut backlog: VecDeque<(Bytes, Instant)> = VecDeque::new();
     let mut stopping = *stop.borrow();
     loop {
         if inflight.is_none() {

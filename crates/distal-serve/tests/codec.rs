@@ -284,6 +284,43 @@ fn bad_input_gives_clear_errors() {
     ));
 }
 
+/// Every array in `v`, depth first.
+fn arrays(v: &Value, out: &mut Vec<NdArray>) {
+    match v {
+        Value::Array(a) => out.push(a.clone()),
+        Value::List(items) => items.iter().for_each(|x| arrays(x, out)),
+        Value::Map(m) => m.iter().for_each(|(_, x)| arrays(x, out)),
+        _ => {}
+    }
+}
+
+#[test]
+fn decode_bytes_shares_the_frame_and_equals_decode() {
+    for case in [F32_2X2, U8_IMG, BOOL_ARR, F16_BE] {
+        let frame = codec::Bytes::from(hex(case));
+        let shared = codec::decode_bytes(&frame, &Limits::default()).unwrap();
+        assert_eq!(shared, dec(&frame).unwrap(), "{case}");
+        let mut found = Vec::new();
+        arrays(&shared, &mut found);
+        assert_eq!(found.len(), 1, "{case}");
+        // The array's bytes lie inside the frame: no copy was made.
+        let (lo, hi) = (
+            frame.as_ptr() as usize,
+            frame.as_ptr() as usize + frame.len(),
+        );
+        let d = found[0].data();
+        let p = d.as_ptr() as usize;
+        assert!(
+            lo <= p && p + d.len() <= hi,
+            "{case}: data not in the frame"
+        );
+    }
+    // The decoded value outlives the frame handle it came from.
+    let v = codec::decode_bytes(&codec::Bytes::from(hex(U8_IMG)), &Limits::default()).unwrap();
+    let a = v.as_map().unwrap().get("img").unwrap().as_array().unwrap();
+    assert_eq!(a.data(), &[0, 1, 2, 3, 4, 5]);
+}
+
 fn arb_value() -> impl Strategy<Value = Value> {
     let leaf = prop_oneof![
         Just(Value::Nil),
@@ -298,7 +335,7 @@ fn arb_value() -> impl Strategy<Value = Value> {
         (0usize..12, proptest::collection::vec(0usize..4, 0..3)).prop_map(|(d, shape)| {
             let dt = Dtype::ALL[d];
             let n: usize = shape.iter().product();
-            let data = (0..n * dt.itemsize())
+            let data: Vec<u8> = (0..n * dt.itemsize())
                 .map(|i| (i * 37 % 251) as u8)
                 .collect();
             Value::Array(NdArray::new(dt, shape, data).unwrap())
@@ -323,7 +360,9 @@ proptest! {
 
     #[test]
     fn random_values_round_trip(v in arb_value()) {
-        prop_assert_eq!(dec(&codec::encode(&v)).unwrap(), v);
+        let bytes = codec::encode(&v);
+        prop_assert_eq!(codec::decode_bytes(&codec::Bytes::from(bytes.clone()), &Limits::default()).unwrap(), v.clone());
+        prop_assert_eq!(dec(&bytes).unwrap(), v);
     }
 
     /// The randomized stand-in for a fuzzer: arbitrary bytes, and valid
