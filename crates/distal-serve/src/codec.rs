@@ -22,9 +22,9 @@
 
 use std::fmt;
 
+pub use bytes::Bytes;
 use rmpv::{ValueRef, decode::read_value_ref_with_max_depth, encode::write_value_ref};
 use thiserror::Error;
-pub use bytes::Bytes;
 
 /// Why a frame could not be decoded.
 #[derive(Debug, Error, Clone, PartialEq)]
@@ -44,6 +44,12 @@ pub enum CodecError {
     /// A msgpack ext type (openpi never sends them).
     #[error("msgpack ext types are not supported")]
     Ext,
+    /// Maps and lists nested deeper than [`Limits::max_depth`].
+    #[error("maps and lists nest deeper than {max} levels")]
+    TooDeep {
+        /// The limit.
+        max: usize,
+    },
     /// A bad `__ndarray__` / `__npgeneric__` map.
     #[error("bad array {0}")]
     Array(String),
@@ -514,12 +520,22 @@ pub fn decode(bytes: &[u8], limits: &Limits) -> Result<Value, CodecError> {
 /// data is copied (the server decodes every observation this way).
 pub fn decode_bytes(frame: &Bytes, limits: &Limits) -> Result<Value, CodecError> {
     let mut rd: &[u8] = frame;
-    let v = read_value_ref_with_max_depth(&mut rd, limits.max_depth)
-        .map_err(|e| CodecError::Msgpack(e.to_string()))?;
+    // rmpv's own depth budget counts 2 per map or list level and up to 3
+    // for a leaf (a str key costs one more than a bin key), so anything
+    // within `max_depth` levels fits in 2 * max_depth + 3. The levels are
+    // checked by `convert`, the same for str and bin keys, so a message
+    // that decodes still decodes once re-encoded (keys as str).
+    let budget = limits.max_depth.saturating_mul(2).saturating_add(3);
+    let v = read_value_ref_with_max_depth(&mut rd, budget).map_err(|e| match e {
+        rmpv::decode::Error::DepthLimitExceeded => CodecError::TooDeep {
+            max: limits.max_depth,
+        },
+        e => CodecError::Msgpack(e.to_string()),
+    })?;
     if !rd.is_empty() {
         return Err(CodecError::Trailing(rd.len()));
     }
-    convert(&v, &Ctx { limits, frame })
+    convert(&v, &Ctx { limits, frame }, 0)
 }
 
 /// What [`convert`] needs besides the value: the limits, and the frame the
@@ -646,7 +662,13 @@ fn convert_scalar(m: &[(ValueRef<'_>, ValueRef<'_>)]) -> Result<Scalar, CodecErr
     Ok(Scalar { dtype, value })
 }
 
-fn convert(v: &ValueRef<'_>, cx: &Ctx<'_>) -> Result<Value, CodecError> {
+/// `v`, found inside `depth` maps and lists.
+fn convert(v: &ValueRef<'_>, cx: &Ctx<'_>, depth: usize) -> Result<Value, CodecError> {
+    if matches!(v, ValueRef::Array(_) | ValueRef::Map(_)) && depth >= cx.limits.max_depth {
+        return Err(CodecError::TooDeep {
+            max: cx.limits.max_depth,
+        });
+    }
     Ok(match v {
         ValueRef::Nil => Value::Nil,
         ValueRef::Boolean(b) => Value::Bool(*b),
@@ -662,7 +684,7 @@ fn convert(v: &ValueRef<'_>, cx: &Ctx<'_>) -> Result<Value, CodecError> {
         ValueRef::Array(items) => Value::List(
             items
                 .iter()
-                .map(|x| convert(x, cx))
+                .map(|x| convert(x, cx, depth + 1))
                 .collect::<Result<_, _>>()?,
         ),
         ValueRef::Map(entries) => {
@@ -674,7 +696,7 @@ fn convert(v: &ValueRef<'_>, cx: &Ctx<'_>) -> Result<Value, CodecError> {
             } else {
                 let mut out = Vec::with_capacity(entries.len());
                 for (k, v) in entries {
-                    out.push((key_str(k)?.to_string(), convert(v, cx)?));
+                    out.push((key_str(k)?.to_string(), convert(v, cx, depth + 1)?));
                 }
                 Value::Map(Map(out))
             }

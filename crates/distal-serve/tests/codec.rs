@@ -274,7 +274,7 @@ fn bad_input_gives_clear_errors() {
     // Nesting deeper than the limit: 100 nested one-element lists.
     let mut deep = vec![0x91u8; 100];
     deep.push(0xc0);
-    assert!(matches!(dec(&deep).unwrap_err(), CodecError::Msgpack(_)));
+    assert_eq!(dec(&deep).unwrap_err(), CodecError::TooDeep { max: 32 });
     // An ext type.
     assert_eq!(dec(&[0xd4, 0x01, 0x00]).unwrap_err(), CodecError::Ext);
     // A list claiming 2^32-1 elements with none present: no huge allocation.
@@ -282,6 +282,56 @@ fn bad_input_gives_clear_errors() {
         dec(&[0xdd, 0xff, 0xff, 0xff, 0xff]).unwrap_err(),
         CodecError::Msgpack(_)
     ));
+}
+
+/// `levels` nested one-entry maps under `key` (a msgpack bin or str
+/// header with its bytes), the innermost holding `leaf`.
+fn nested_maps(levels: usize, key: &[u8], leaf: &[u8]) -> Vec<u8> {
+    let mut b = Vec::new();
+    for _ in 0..levels {
+        b.push(0x81);
+        b.extend_from_slice(key);
+    }
+    b.extend_from_slice(leaf);
+    b
+}
+
+#[test]
+fn the_depth_limit_counts_levels_whatever_the_keys() {
+    let limits = Limits::default();
+    let array = ndarray_bytes("<f4", &[1], &[0; 4]);
+    for key in [&[0xc5, 0, 0][..], &[0xa0][..], &[0xa1, b'k'][..]] {
+        // `max_depth` levels of maps decode, with a plain leaf or with
+        // `{"a": array}` (two levels, the array being a map), and so do
+        // their re-encodings (keys as str).
+        for (levels, leaf) in [
+            (limits.max_depth, &[0x00][..]),
+            (limits.max_depth - 2, &array),
+        ] {
+            let v = dec(&nested_maps(levels, key, leaf)).unwrap();
+            assert_eq!(dec(&codec::encode(&v)).unwrap(), v, "key {key:?}");
+        }
+        // One more level is refused, with the same error either way.
+        for (levels, leaf) in [
+            (limits.max_depth + 1, &[0x00][..]),
+            (limits.max_depth - 1, &array),
+        ] {
+            assert_eq!(
+                dec(&nested_maps(levels, key, leaf)).unwrap_err(),
+                CodecError::TooDeep { max: 32 },
+                "key {key:?}"
+            );
+        }
+    }
+    // The fuzzer's find (2026-12-14): 15 maps under empty bin keys decoded,
+    // but their re-encoding with str keys went over rmpv's depth budget.
+    let found = nested_maps(15, &[0xc5, 0, 0], &[0x00]);
+    let fuzz = Limits {
+        max_depth: 32,
+        max_array_bytes: 1 << 20,
+    };
+    let v = codec::decode(&found, &fuzz).unwrap();
+    assert_eq!(codec::decode(&codec::encode(&v), &fuzz).unwrap(), v);
 }
 
 /// Every array in `v`, depth first.
