@@ -4,7 +4,8 @@
 # throughput with 8 client processes and a policy costing 5 ms per call
 # (+0.5 ms per extra batched item for distal, which batches; openpi-server
 # calls the policy once per request), and the ceiling that the clients' own
-# turnaround puts on that throughput. docs/PERFORMANCE.md has the results.
+# turnaround puts on that throughput; then the same throughput under 8 Rust
+# clients. docs/PERFORMANCE.md has the results.
 #
 #   tools/openpi/bench.sh [PYTHON]     (default: .venv/bin/python)
 #   N=1000 ROUNDS=10 SECONDS_EACH=10 tools/openpi/bench.sh   (the defaults)
@@ -15,7 +16,9 @@ DISTAL=target/release/distal
 N=${N:-1000}
 ROUNDS=${ROUNDS:-10}
 SECONDS_EACH=${SECONDS_EACH:-10}
+LOAD=target/release/examples/load
 [ -x "$DISTAL" ] || cargo build --release -p distal
+[ -x "$LOAD" ] || cargo build --release -p distal-serve --example load
 pids=()
 cleanup() { for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done; }
 trap cleanup EXIT
@@ -49,3 +52,8 @@ for round in 1 2; do
   echo "distal serve free:      $free"
   echo "$free" | awk '{for(i=1;i<=NF;i++) if($i ~ /^req_per_s=/){split($i,a,"="); t=8000/a[2]; printf "client turnaround %.2f ms per 8 requests -> ceiling with full batches of 8: %.1f req/s\n", t, 8000/(8.5+t)}}'
 done
+# The same two 5 ms servers under 8 Rust openpi-protocol clients (the load
+# example), whose turnaround costs far less CPU than the Python client's.
+echo "-- throughput, 8 Rust clients x 500 requests"
+echo "openpi-server 5 ms:     $("$LOAD" ws://127.0.0.1:18204 8 500 libero | tail -1)"
+echo "distal serve 5 ms:      $("$LOAD" ws://127.0.0.1:18203 8 500 libero | tail -1)"

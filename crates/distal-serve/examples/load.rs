@@ -1,15 +1,18 @@
 //! Load test: many concurrent clients against an in-process server with the
-//! constant policy; prints errors, round-trip p50/p99 and throughput.
+//! constant policy, or against any openpi-protocol server at a URL; prints
+//! errors, round-trip p50/p99 and throughput.
 //!
 //! ```text
 //! cargo run -p distal-serve --release --example load -- \
-//!     [CLIENTS] [REQUESTS] [libero|small] [COST_MS] [COST_PER_ITEM_MS]
+//!     [ws://HOST:PORT] [CLIENTS] [REQUESTS] [libero|small] [COST_MS] [COST_PER_ITEM_MS]
 //! ```
-//! Defaults: 64 clients × 1000 requests of LIBERO-shaped observations (two
-//! 224×224×3 uint8 images, 8 float32 state, a prompt) and a policy of no
-//! cost (with a cost, the constant policy sleeps that long per call plus
-//! the per-item cost per batched item beyond the first). Exits non-zero if
-//! any request failed.
+//! Defaults: an in-process server, 64 clients × 1000 requests of
+//! LIBERO-shaped observations (two 224×224×3 uint8 images, 8 float32
+//! state, a prompt) and a policy of no cost (with a cost, the constant
+//! policy sleeps that long per call plus the per-item cost per batched item
+//! beyond the first). With a URL first, the clients drive that server
+//! instead and the costs are the server's own. Exits non-zero if any
+//! request failed.
 
 use std::time::Instant;
 
@@ -31,7 +34,11 @@ fn obs(libero: bool) -> Map {
 }
 
 fn main() {
-    let args: Vec<String> = std::env::args().skip(1).collect();
+    let mut args: Vec<String> = std::env::args().skip(1).collect();
+    let external = match args.first() {
+        Some(a) if a.starts_with("ws://") => Some(args.remove(0)),
+        _ => None,
+    };
     let clients: usize = args.first().map_or(64, |s| s.parse().expect("CLIENTS"));
     let requests: usize = args.get(1).map_or(1000, |s| s.parse().expect("REQUESTS"));
     let libero = args.get(2).is_none_or(|s| s == "libero");
@@ -47,8 +54,11 @@ fn main() {
     let mut policy = ConstantPolicy::new(10, 7);
     policy.cost = std::time::Duration::from_secs_f64(ms(3) / 1e3);
     policy.cost_per_item = std::time::Duration::from_secs_f64(ms(4) / 1e3);
-    let server = spawn(cfg, Box::new(policy), 2).expect("server");
-    let url = server.url();
+    let server = match external {
+        Some(_) => None,
+        None => Some(spawn(cfg, Box::new(policy), 2).expect("server")),
+    };
+    let url = external.unwrap_or_else(|| server.as_ref().expect("spawned").url());
     let bytes = encode_map(&obs(libero));
     println!(
         "{clients} clients × {requests} requests, {} bytes each, against {url}",
@@ -103,7 +113,9 @@ fn main() {
         q(0.5),
         q(0.99)
     );
-    server.stop().expect("clean shutdown");
+    if let Some(server) = server {
+        server.stop().expect("clean shutdown");
+    }
     if errors > 0 {
         std::process::exit(1);
     }
