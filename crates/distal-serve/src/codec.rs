@@ -511,7 +511,8 @@ impl Value {
 const NDARRAY: &str = "__ndarray__";
 const NPGENERIC: &str = "__npgeneric__";
 
-/// Decodes one msgpack frame (its arrays get their own copy of the bytes).
+/// Decodes one msgpack frame, copying it once (its arrays share that copy;
+/// [`decode_bytes`] avoids the copy).
 pub fn decode(bytes: &[u8], limits: &Limits) -> Result<Value, CodecError> {
     decode_bytes(&Bytes::copy_from_slice(bytes), limits)
 }

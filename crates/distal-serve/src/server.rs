@@ -159,11 +159,11 @@ struct Reply {
 
 struct Job {
     input: PolicyInput,
-    enqueued: Instant,
-    tx: oneshot::Sender<Result<Reply, String>>,
+    waiter: Waiter,
 }
 
-/// A job whose input went into a policy call: who gets the reply.
+/// Who gets a job's reply (kept apart from the input, which moves into
+/// the policy call).
 struct Waiter {
     enqueued: Instant,
     tx: oneshot::Sender<Result<Reply, String>>,
@@ -217,22 +217,12 @@ fn batch_loop(
             }
         }
         // A client that went away mid-request needs no answer.
-        jobs.retain(|j| !j.tx.is_closed());
+        jobs.retain(|j| !j.waiter.tx.is_closed());
         if jobs.is_empty() {
             continue;
         }
-        let (inputs, waiters): (Vec<PolicyInput>, Vec<Waiter>) = jobs
-            .into_iter()
-            .map(|j| {
-                (
-                    j.input,
-                    Waiter {
-                        enqueued: j.enqueued,
-                        tx: j.tx,
-                    },
-                )
-            })
-            .unzip();
+        let (inputs, waiters): (Vec<PolicyInput>, Vec<Waiter>) =
+            jobs.into_iter().map(|j| (j.input, j.waiter)).unzip();
         let start = Instant::now();
         let result =
             std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| policy.infer(&inputs)))
@@ -648,8 +638,10 @@ fn start_request(shared: &Shared, data: &Bytes, start: Instant) -> Result<InFlig
         .jobs
         .send(Job {
             input,
-            enqueued: Instant::now(),
-            tx,
+            waiter: Waiter {
+                enqueued: Instant::now(),
+                tx,
+            },
         })
         .map_err(|_| "the inference thread has stopped".to_string())?;
     Ok(InFlight { rx, start })
