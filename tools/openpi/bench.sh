@@ -17,8 +17,9 @@ N=${N:-1000}
 ROUNDS=${ROUNDS:-10}
 SECONDS_EACH=${SECONDS_EACH:-10}
 LOAD=target/release/examples/load
-[ -x "$DISTAL" ] || cargo build --release -p distal
-[ -x "$LOAD" ] || cargo build --release -p distal-serve --example load
+# Both are rebuilt if stale (a no-op when they are current).
+cargo build --release -q -p distal
+cargo build --release -q -p distal-serve --example load
 pids=()
 cleanup() { for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done; }
 trap cleanup EXIT
