@@ -15,6 +15,7 @@ pub mod gemma;
 pub mod gemma3;
 pub mod gguf;
 pub mod hf_tokenizer;
+pub mod image;
 pub mod nn;
 pub mod pi05;
 pub mod policy;

@@ -7,6 +7,7 @@
 //! own `distal sim eval` client (which adds `observation/wrist_image_right`
 //! for the benchmark's second wrist camera).
 
+use distal_nn::image::{Padding, resize_with_pad};
 use distal_nn::tokenizer::AdvantageLabel;
 use serde::{Deserialize, Serialize};
 
@@ -424,7 +425,8 @@ fn missing(obs: &Map, key: &str) -> String {
 
 /// An image array → `3 × S × S` floats in [-1, 1]: HWC or CHW, uint8 or
 /// float, resized with padding to a square of side `s` (openpi's
-/// `resize_with_pad`: keep the aspect ratio, bilinear, pad with black).
+/// `resize_with_pad`: keep the aspect ratio, bilinear, pad with black; see
+/// [`distal_nn::image`]).
 pub fn image_chw(a: &NdArray, s: usize, range: FloatRange) -> Result<Vec<f32>, String> {
     let shape = a.shape();
     let (h, w, hwc) = match shape {
@@ -458,61 +460,7 @@ pub fn image_chw(a: &NdArray, s: usize, range: FloatRange) -> Result<Vec<f32>, S
             vals[(c * h + y) * w + x]
         }
     };
-    Ok(resize_with_pad(px, h, w, s))
-}
-
-/// An RGB8 image (rows top to bottom, HWC) → `3 × S × S` floats in
-/// [-1, 1], resized with padding as [`image_chw`] does.
-pub fn rgb8_chw(rgb: &[u8], w: usize, h: usize, s: usize) -> Vec<f32> {
-    if w == 0 || h == 0 || rgb.len() < w * h * 3 {
-        return vec![-1f32; 3 * s * s];
-    }
-    resize_with_pad(|y, x, c| f32::from(rgb[(y * w + x) * 3 + c]), h, w, s)
-}
-
-/// openpi's `resize_with_pad` on pixels `px(y, x, c)` in [0, 255] of an
-/// `h × w` image: the longer side becomes `s` (the other
-/// `⌊side·s/longer⌋`, as openpi's `int(cur / ratio)`), bilinear with
-/// half-pixel centres, centred on black, as CHW floats in [-1, 1].
-fn resize_with_pad(
-    px: impl Fn(usize, usize, usize) -> f32,
-    h: usize,
-    w: usize,
-    s: usize,
-) -> Vec<f32> {
-    let mut out = vec![-1f32; 3 * s * s];
-    if h == s && w == s {
-        for y in 0..s {
-            for x in 0..s {
-                for c in 0..3 {
-                    out[(c * s + y) * s + x] = px(y, x, c) / 127.5 - 1.0;
-                }
-            }
-        }
-        return out;
-    }
-    // Keep the aspect ratio: the longer side becomes s.
-    let ratio = (w as f64 / s as f64).max(h as f64 / s as f64);
-    let nh = ((h as f64 / ratio) as usize).clamp(1, s);
-    let nw = ((w as f64 / ratio) as usize).clamp(1, s);
-    let (oy, ox) = ((s - nh) / 2, (s - nw) / 2);
-    for y in 0..nh {
-        let sy = ((y as f64 + 0.5) * h as f64 / nh as f64 - 0.5).clamp(0.0, (h - 1) as f64);
-        let (y0, fy) = (sy.floor() as usize, (sy - sy.floor()) as f32);
-        let y1 = (y0 + 1).min(h - 1);
-        for x in 0..nw {
-            let sx = ((x as f64 + 0.5) * w as f64 / nw as f64 - 0.5).clamp(0.0, (w - 1) as f64);
-            let (x0, fx) = (sx.floor() as usize, (sx - sx.floor()) as f32);
-            let x1 = (x0 + 1).min(w - 1);
-            for c in 0..3 {
-                let top = px(y0, x0, c) * (1.0 - fx) + px(y0, x1, c) * fx;
-                let bot = px(y1, x0, c) * (1.0 - fx) + px(y1, x1, c) * fx;
-                let v = top * (1.0 - fy) + bot * fy;
-                out[(c * s + oy + y) * s + ox + x] = v / 127.5 - 1.0;
-            }
-        }
-    }
-    out
+    Ok(resize_with_pad(px, h, w, s, Padding::Openpi))
 }
 
 #[cfg(test)]
@@ -571,18 +519,6 @@ mod tests {
                 }
             }
         }
-    }
-
-    #[test]
-    fn resized_sides_truncate_as_openpi() {
-        // 7 wide, 5 high into 4: the height becomes ⌊5/1.75⌋ = 2 (not 3),
-        // centred at row 1.
-        let out = rgb8_chw(&[255; 7 * 5 * 3], 7, 5, 4);
-        let white: Vec<usize> = (0..4)
-            .filter(|&y| (0..4).all(|x| (out[y * 4 + x] - 1.0).abs() < 1e-5))
-            .collect();
-        assert_eq!(white, vec![1, 2]);
-        assert!(out[0..4].iter().chain(&out[12..16]).all(|&v| v == -1.0));
     }
 
     #[test]

@@ -2,7 +2,7 @@
 //! vs new seeds, for several replan intervals.
 //! `bc_eval TASK DEMOS STEPS CAMS WEIGHTS_DIR`
 mod common;
-use distal::experiment::PolicyFiles;
+use distal::pipeline::policy_train::PolicyFiles;
 use distal::pipeline::rollout::obs_batch;
 use distal::pipeline::{frames::FrameStore, rollout::*};
 use distal_nn::policy::PolicyConfig;

@@ -3,5 +3,6 @@
 //! on your own data and models.
 
 pub mod experiment;
+pub mod json;
 pub mod pipeline;
 pub mod progress;

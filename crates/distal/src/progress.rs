@@ -40,3 +40,14 @@ pub fn spinner(what: &str) -> ProgressBar {
     pb.enable_steady_tick(std::time::Duration::from_millis(120));
     pb
 }
+
+/// A training-step callback that moves `pb` to each step and shows the loss
+/// every 10 steps.
+pub fn on_step(pb: &ProgressBar) -> impl FnMut(&distal_nn::train::StepStats) + '_ {
+    move |s| {
+        pb.set_position(s.step as u64);
+        if s.step.is_multiple_of(10) {
+            pb.set_message(format!("loss {:.4}", s.loss));
+        }
+    }
+}

@@ -12,7 +12,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use candle_nn::VarMap;
-use distal::experiment::PolicyFiles;
+use distal::pipeline::policy_train::PolicyFiles;
 use distal_nn::policy::{MiniPi05, PolicyConfig};
 use distal_nn::tokenizer::WordTokenizer;
 use distal_serve::Client;

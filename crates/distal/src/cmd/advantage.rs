@@ -15,7 +15,7 @@ use distal_data::{
 };
 use serde_json::json;
 
-use distal::pipeline::rewards::{DatasetEpisodes, frame_labels};
+use distal::pipeline::rewards::{DatasetEpisodes, advantage_labels};
 
 /// Label every frame "Advantage: positive" or "negative".
 ///
@@ -111,7 +111,8 @@ pub fn run(args: &AdvantageArgs) -> Result<()> {
         Some(n) => AdvantageKind::NStep(n),
         None => AdvantageKind::MonteCarlo,
     };
-    let (adv, labels) = frame_labels(&returns, v, &eps.layout, &eps.tasks, kind, args.percentile)?;
+    let (adv, labels) =
+        advantage_labels(&returns, v, &eps.layout, &eps.tasks, kind, args.percentile)?;
     let columns = [
         ("advantage", TableColumn::F64(adv)),
         (

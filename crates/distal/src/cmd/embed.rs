@@ -14,8 +14,9 @@ use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use sha2::{Digest, Sha256};
 
-use super::policy::{ModelArgs, frame_images};
+use super::policy::ModelArgs;
 use crate::progress;
+use distal::pipeline::pi05_inputs::frame_images;
 
 /// Which features (`--features`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -121,11 +122,7 @@ fn cache_key(a: &EmbedArgs, frames: &[usize]) -> Result<String> {
         }
     }
     if a.features == FeatureKind::PostLm {
-        let tok = a
-            .model
-            .tokenizer
-            .clone()
-            .unwrap_or_else(|| a.model.model.join("tokenizer.json"));
+        let tok = a.model.checkpoint().tokenizer_path();
         if tok.is_file() {
             hash_file(&mut h, &tok)?;
         }
@@ -187,13 +184,14 @@ pub fn run(a: &EmbedArgs) -> Result<()> {
     }
 
     let device = Device::Cpu;
-    let model = a.model.load(&device)?;
+    let ckpt = a.model.checkpoint();
+    let model = ckpt.load(&device)?;
     let cfg = model.config().clone();
-    let slots = a.model.slot_cameras(&ds, &cfg)?;
+    let slots = ckpt.slot_cameras(&ds, &cfg)?;
     let post = a.features == FeatureKind::PostLm;
     let (prompts, norm) = if post {
         (
-            Some(a.model.prompts(&cfg)?),
+            Some(ckpt.prompts(&cfg)?),
             Some(Normalizer::from_lerobot_dir(&a.model.model)?),
         )
     } else {

@@ -1,6 +1,7 @@
-//! `distal policy`: pi0.5 checkpoints on single observations: `sample`
-//! (debugging a checkpoint: the action chunk for one dataset frame) and
-//! `bench` (sample latency at a given size with random weights).
+//! `distal policy`: pi0.5 checkpoints: `sample` (debugging a checkpoint:
+//! the action chunk for one dataset frame), `bench` (sample latency at a
+//! given size with random weights) and `finetune` (the arguments of
+//! `distal::pipeline::pi05_finetune`).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -8,14 +9,13 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use candle_core::{DType, Device, Tensor};
 use clap::{Args, Subcommand, ValueEnum};
-use distal_data::{Column, Dataset, Frames};
-use distal_nn::hf_tokenizer::HfTokenizer;
+use distal::pipeline::pi05_finetune::{self, FinetuneConfig};
+use distal::pipeline::pi05_inputs::{Pi05Checkpoint, frame_images};
+use distal_data::{Column, Dataset};
 use distal_nn::pi05::normalize::Normalizer;
-use distal_nn::pi05::prompt::{PromptBuilder, PromptFormat};
+use distal_nn::pi05::prompt::PromptFormat;
 use distal_nn::pi05::{self, Pi05, Pi05Config, Pi05Obs};
 use rand::SeedableRng;
-
-use crate::progress;
 
 /// pi0.5 checkpoints: sample one observation, benchmark sampling.
 #[derive(Subcommand, Debug)]
@@ -109,97 +109,16 @@ impl ModelArgs {
         }
     }
 
-    /// Loads the checkpoint.
-    pub fn load(&self, device: &Device) -> Result<Pi05> {
-        let sp = progress::spinner("loading pi0.5");
-        let m = pi05::load_dir(&self.model, self.dtype(), device)
-            .with_context(|| format!("loading the pi0.5 checkpoint {}", self.model.display()))?;
-        sp.finish_and_clear();
-        Ok(m)
-    }
-
-    /// The prompt builder over the tokenizer.
-    pub fn prompts(&self, cfg: &Pi05Config) -> Result<PromptBuilder> {
-        let path = self
-            .tokenizer
-            .clone()
-            .unwrap_or_else(|| self.model.join("tokenizer.json"));
-        let tok = HfTokenizer::from_file(&path)
-            .context("pass the PaliGemma tokenizer.json with --tokenizer")?;
-        Ok(PromptBuilder::new(
-            tok,
-            self.prompt_format.into(),
-            cfg.tokenizer_max_length,
-            cfg.max_state_dim,
-        ))
-    }
-
-    /// For each image slot of `cfg`, the dataset camera feeding it.
-    pub fn slot_cameras(&self, ds: &Dataset, cfg: &Pi05Config) -> Result<Vec<Option<String>>> {
-        let cams: Vec<String> = ds.cameras().iter().map(|f| f.name.clone()).collect();
-        let mut slots: Vec<Option<String>> = cfg
-            .image_keys
-            .iter()
-            .map(|k| cams.iter().find(|c| *c == k).cloned())
-            .collect();
-        for m in &self.cameras {
-            let Some((cam, slot)) = m.split_once('=') else {
-                bail!("--camera {m:?}: expected DATASET_KEY=SLOT_KEY");
-            };
-            if !cams.iter().any(|c| c == cam) {
-                bail!("--camera {m:?}: the dataset has no camera {cam:?} (it has {cams:?})");
-            }
-            let Some(i) = cfg.image_keys.iter().position(|k| k == slot) else {
-                bail!(
-                    "--camera {m:?}: the checkpoint has no image slot {slot:?} (it has {:?})",
-                    cfg.image_keys
-                );
-            };
-            slots[i] = Some(cam.to_string());
-        }
-        if slots.iter().all(Option::is_none) {
-            bail!(
-                "no dataset camera maps to an image slot of the checkpoint (cameras {cams:?}, slots {:?}); use --camera KEY=SLOT",
-                cfg.image_keys
-            );
-        }
-        Ok(slots)
-    }
-}
-
-/// The images `(B, slots, 3, S, S)` and slot masks `(B, slots)` of the
-/// frames read with the slots' cameras.
-pub fn frame_images(
-    frames: &Frames,
-    slots: &[Option<String>],
-    size: usize,
-    device: &Device,
-) -> Result<(Tensor, Tensor)> {
-    let b = frames.len();
-    let s = slots.len();
-    let mut data = vec![-1f32; b * s * 3 * size * size];
-    let mut mask = vec![0u8; b * s];
-    for (j, cam) in slots.iter().enumerate() {
-        let Some(cam) = cam else { continue };
-        let Some(Column::Image(imgs)) = frames.column(cam) else {
-            bail!("camera {cam:?}: not read as images");
-        };
-        for (i, img) in imgs.iter().enumerate() {
-            let px = distal_serve::mapping::rgb8_chw(
-                img.as_bytes(),
-                img.width() as usize,
-                img.height() as usize,
-                size,
-            );
-            let off = (i * s + j) * 3 * size * size;
-            data[off..off + px.len()].copy_from_slice(&px);
-            mask[i * s + j] = 1;
+    /// The checkpoint these arguments name.
+    pub fn checkpoint(&self) -> Pi05Checkpoint {
+        Pi05Checkpoint {
+            model: self.model.clone(),
+            tokenizer: self.tokenizer.clone(),
+            prompt_format: self.prompt_format.into(),
+            dtype: self.dtype(),
+            cameras: self.cameras.clone(),
         }
     }
-    Ok((
-        Tensor::from_vec(data, (b, s, 3, size, size), device)?,
-        Tensor::from_vec(mask, (b, s), device)?,
-    ))
 }
 
 /// Sample one frame's action chunk.
@@ -244,9 +163,10 @@ pub struct SampleArgs {
 
 fn sample(a: &SampleArgs) -> Result<()> {
     let device = Device::Cpu;
-    let model = a.model.load(&device)?;
+    let ckpt = a.model.checkpoint();
+    let model = ckpt.load(&device)?;
     let cfg = model.config().clone();
-    let prompts = a.model.prompts(&cfg)?;
+    let prompts = ckpt.prompts(&cfg)?;
     let norm = Normalizer::from_lerobot_dir(&a.model.model)?;
     let ds = Dataset::open(&a.dataset)?;
     if a.frame >= ds.num_frames() {
@@ -257,7 +177,7 @@ fn sample(a: &SampleArgs) -> Result<()> {
             ds.num_frames()
         );
     }
-    let slots = a.model.slot_cameras(&ds, &cfg)?;
+    let slots = ckpt.slot_cameras(&ds, &cfg)?;
     let mut cols: Vec<&str> = slots.iter().flatten().map(String::as_str).collect();
     let has_state = ds.feature("observation.state").is_some();
     if has_state {
@@ -434,7 +354,8 @@ fn random_obs(cfg: &Pi05Config, views: usize, device: &Device) -> Result<Pi05Obs
     })
 }
 
-/// Fine-tune a pi0.5 checkpoint on a LeRobot dataset (step 5 of DistAL).
+/// Fine-tune a pi0.5 checkpoint on a LeRobot dataset (step 5 of DistAL;
+/// `distal::pipeline::pi05_finetune`).
 ///
 /// Every frame trains the flow-matching loss on its normalised action chunk
 /// (the next `chunk_size` actions of its episode, the last one repeated past
@@ -500,201 +421,31 @@ pub struct FinetuneArgs {
 }
 
 fn finetune(a: &FinetuneArgs) -> Result<()> {
-    use distal_nn::pi05::train::{TrainSample, batch_loss, freeze_prefixes};
-    use distal_nn::train::{TrainConfig, Trainer, latest_checkpoint, save_varmap};
-
-    if !(0.0..=1.0).contains(&a.label_dropout) {
-        bail!("--label-dropout {} is not a probability", a.label_dropout);
-    }
-    if a.batch == 0 || a.steps == 0 {
-        bail!("--batch and --steps must be at least 1");
-    }
-    let device = Device::Cpu;
-    let dir = &a.model.model;
-    let sizes = pi05::read_sizes(dir)?;
-    let mut cfg = pi05::read_config(dir, sizes.as_ref())?;
-    cfg.train_expert_only = !a.full;
-    let prompts = a.model.prompts(&cfg)?;
-    let norm = Normalizer::from_lerobot_dir(dir)?;
-    let ds = Dataset::open(&a.dataset)?;
-    let root = a.dataset.display();
-    let Some(action_spec) = ds.feature("action") else {
-        bail!("{root}: the dataset has no `action` feature to train on");
-    };
-    let adim = action_spec.num_values();
-    if adim != cfg.action_dim {
-        bail!(
-            "{root}: `action` has {adim} values per frame, the checkpoint's action_dim is {}",
-            cfg.action_dim
-        );
-    }
-    let lengths: Vec<usize> = ds.episodes().iter().map(|e| e.length).collect();
-    let labels = match &a.labels {
-        Some(p) => {
-            let t = distal_data::read_frame_table(p)?;
-            t.check_frames(
-                &lengths,
-                ds.episodes()
-                    .first()
-                    .map_or(0, |e| e.dataset_from_index as i64),
-            )
-            .with_context(|| format!("{} against {root}", p.display()))?;
-            Some(t.bool_column("label")?.to_vec())
-        }
-        None => None,
-    };
-    let slots = a.model.slot_cameras(&ds, &cfg)?;
-    let mut cols: Vec<&str> = slots.iter().flatten().map(String::as_str).collect();
-    cols.push("action");
-    let has_state = ds.feature("observation.state").is_some();
-    if has_state {
-        cols.push("observation.state");
-    }
-
-    // Every frame, episode by episode (chunks do not cross episodes).
-    let mut samples: Vec<TrainSample> = Vec::with_capacity(ds.num_frames());
-    let pb = progress::bar(lengths.len() as u64, "reading frames");
-    let h = cfg.chunk_size;
-    for e in ds.episodes() {
-        let fr = ds.read_frames(e.frames(), Some(&cols))?;
-        let (images, masks) = frame_images(&fr, &slots, cfg.vision.image_size, &device)?;
-        let mut actions = fr
-            .column("action")
-            .and_then(Column::as_f32)
-            .with_context(|| format!("{root}: `action` is not float32"))?
-            .to_vec();
-        for row in actions.chunks_exact_mut(adim) {
-            norm.action.normalize(row);
-        }
-        let state = if has_state {
-            Some(
-                fr.column("observation.state")
-                    .and_then(Column::as_f32)
-                    .with_context(|| format!("{root}: `observation.state` is not float32"))?,
-            )
-        } else {
-            None
-        };
-        let sdim = state.map(|s| s.len() / fr.len().max(1)).unwrap_or(0);
-        let mask_rows = masks.to_vec2::<u8>()?;
-        for t in 0..fr.len() {
-            let chunk: Vec<f32> = (0..h)
-                .flat_map(|k| {
-                    let r = (t + k).min(fr.len() - 1);
-                    actions[r * adim..(r + 1) * adim].iter().copied()
-                })
-                .collect();
-            let task = ds
-                .task(fr.task_index[t])
-                .with_context(|| format!("{root}: frame {} has no task", fr.index[t]))?
-                .to_string();
-            let global = fr.index[t] as usize - ds.episodes()[0].dataset_from_index;
-            samples.push(TrainSample {
-                images: images.get(t)?,
-                image_mask: mask_rows[t].clone(),
-                task,
-                state: state.map(|s| norm.normalize_state(&s[t * sdim..(t + 1) * sdim])),
-                advantage: labels.as_ref().map(|l| l[global]),
-                actions: Tensor::from_vec(chunk, (h, adim), &device)?,
-            });
-        }
-        pb.inc(1);
-    }
-    pb.finish_and_clear();
-    let n = samples.len();
-
-    std::fs::create_dir_all(&a.out)
-        .with_context(|| format!("{}: cannot create", a.out.display()))?;
-    let weights = pi05::Weights::read(&dir.join(pi05::MODEL_FILE), &device)?;
-    let (model, varmap) = pi05::load::build_trainable(&weights, &cfg, &device)?;
-    drop(weights);
-    let ck_root = a.out.join("checkpoints");
-    let tc = TrainConfig {
+    let cfg = FinetuneConfig {
+        label_dropout: a.label_dropout,
         steps: a.steps,
-        batch_size: a.batch,
+        batch: a.batch,
         lr: a.lr,
-        warmup_steps: a.warmup.min(a.steps.saturating_sub(1)),
-        ema_decay: a.ema,
+        warmup: a.warmup,
+        ema: a.ema,
+        full: a.full,
+        checkpoint_every: a.checkpoint_every,
         seed: a.seed,
-        checkpoint_every: Some(a.checkpoint_every.max(1)),
-        ..TrainConfig::default()
+        resume: a.resume,
     };
-    let mut trainer = match (latest_checkpoint(&ck_root)?, a.resume) {
-        (Some(ck), true) => {
-            eprintln!("resuming from {}", ck.display());
-            Trainer::resume(&ck, &varmap, n)?
-        }
-        (Some(ck), false) => bail!(
-            "{} already holds checkpoints ({}); pass --resume to continue, or choose another --out",
-            a.out.display(),
-            ck.display()
-        ),
-        (None, _) => Trainer::new(&varmap, tc, &freeze_prefixes(&cfg), n)?,
-    };
-    trainer.set_checkpoint_root(&ck_root);
-    let pb = progress::bar(a.steps as u64, "fine-tuning");
-    pb.set_position(trainer.step_count() as u64);
-    let dropout = if labels.is_some() {
-        a.label_dropout
-    } else {
-        0.0
-    };
-    trainer.run(
-        a.steps,
-        |idx, rng| {
-            let batch: Vec<&TrainSample> = idx.iter().map(|&i| &samples[i]).collect();
-            batch_loss(&model, &prompts, &batch, dropout, rng)
-        },
-        &mut |st| {
-            pb.set_position(st.step as u64);
-            pb.set_message(format!("loss {:.4}", st.loss));
-            tracing::info!(step = st.step, loss = st.loss, lr = st.lr, "pi0.5 step");
-        },
-    )?;
-    pb.finish_and_clear();
-    if trainer.ema().is_some() {
-        trainer.swap_ema()?;
-    }
-
-    // A loadable checkpoint directory: the weights and the side files.
-    save_varmap(&varmap, &a.out.join(pi05::MODEL_FILE))?;
-    for e in std::fs::read_dir(dir).with_context(|| format!("{}: cannot list", dir.display()))? {
-        let e = e?;
-        let name = e.file_name().to_string_lossy().into_owned();
-        let side = name == pi05::CONFIG_FILE
-            || name == pi05::SIZES_FILE
-            || name == "tokenizer.json"
-            || (name.starts_with("policy_")
-                && (name.ends_with(".json") || name.ends_with(".safetensors")));
-        if side && e.file_type()?.is_file() {
-            std::fs::copy(e.path(), a.out.join(&name))
-                .with_context(|| format!("copying {}", e.path().display()))?;
-        }
-    }
-    if let Some(tok) = &a.model.tokenizer {
-        std::fs::copy(tok, a.out.join("tokenizer.json"))
-            .with_context(|| format!("copying {}", tok.display()))?;
-    }
-    let losses = trainer.losses();
-    let tail = &losses[losses.len().saturating_sub(100)..];
-    let summary = serde_json::json!({
-        "model": dir,
-        "dataset": a.dataset,
-        "labels": a.labels,
-        "frames": n,
-        "steps": trainer.step_count(),
-        "expert_only": cfg.train_expert_only,
-        "label_dropout": dropout,
-        "first_loss": losses.first(),
-        "final_loss_mean_last_100": tail.iter().sum::<f64>() / tail.len().max(1) as f64,
-    });
-    std::fs::write(
-        a.out.join("finetune.json"),
-        serde_json::to_string_pretty(&summary)?,
+    let log = |m: &str| eprintln!("{m}");
+    let done = pi05_finetune::finetune(
+        &a.model.checkpoint(),
+        &a.dataset,
+        a.labels.as_deref(),
+        &cfg,
+        &a.out,
+        &log,
     )?;
     eprintln!(
-        "fine-tuned {} steps on {n} frames; wrote {}",
-        trainer.step_count(),
+        "fine-tuned {} steps on {} frames; wrote {}",
+        done.steps,
+        done.frames,
         a.out.display()
     );
     Ok(())

@@ -12,8 +12,7 @@ use distal_data::{Dataset, TableColumn, read_frame_table, write_frame_table};
 use serde_json::json;
 
 use crate::npy;
-use distal::pipeline::labels::RewardSource;
-use distal::pipeline::rewards::{DatasetEpisodes, frame_rewards};
+use distal::pipeline::rewards::{DatasetEpisodes, RewardSource, frame_rewards};
 
 /// Rewards and returns for every frame of a deployment dataset.
 ///

@@ -5,7 +5,8 @@ use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use distal::experiment::PolicyFiles;
+use distal::pipeline::pi05_inputs::Pi05Checkpoint;
+use distal::pipeline::policy_train::PolicyFiles;
 use distal_serve::mapping::InputSpec;
 use distal_serve::policy::{ConstantPolicy, FlowServePolicy, Pi05ServePolicy, ServePolicy};
 use distal_serve::{ServeConfig, run_until_signal};
@@ -187,11 +188,11 @@ pub fn load_policy(a: &ServeArgs, c: &ServeConfig) -> Result<Box<dyn ServePolicy
 /// A pi0.5 checkpoint: the mapping's cameras (`[mapping] images`) fill its
 /// first image slots.
 fn load_pi05(a: &ServeArgs, c: &ServeConfig, dir: &Path) -> Result<Box<dyn ServePolicy>> {
-    let m = super::policy::ModelArgs {
+    let m = Pi05Checkpoint {
         model: dir.to_path_buf(),
         tokenizer: a.tokenizer.clone(),
-        prompt_format: a.prompt_format,
-        dtype: "f32".into(),
+        prompt_format: a.prompt_format.into(),
+        dtype: candle_core::DType::F32,
         cameras: Vec::new(),
     };
     let model = m.load(&candle_core::Device::Cpu)?;

@@ -5,9 +5,10 @@ use std::time::Instant;
 
 use anyhow::{Result, bail};
 use clap::{Args, Subcommand};
-use distal_data::{DatasetWriter, PngCompression, WriterOptions};
 use distal_sim::{Env, EnvConfig, Image, PerturbKind, TaskKind, Variant, record};
 
+use distal::pipeline::recording::benchmark_writer;
+use distal::pipeline::rollout::variants_named;
 use distal::progress;
 
 #[derive(Subcommand, Debug)]
@@ -152,18 +153,9 @@ fn demos(a: &DemosArgs) -> Result<()> {
             bail!("{flag} must be between 8 and 512 pixels");
         }
     }
-    let variants = parse_variants(&a.task)?;
+    let variants = variants_named(&a.task).map_err(|e| anyhow::anyhow!("--task: {e}"))?;
     let cfg = record::recording_config(a.image_size, a.wrist_size);
-    let mut writer = DatasetWriter::create_with(
-        &a.out,
-        record::FPS,
-        Some("distal_sim"),
-        record::features(&cfg),
-        WriterOptions {
-            png_compression: PngCompression::Fast,
-            ..WriterOptions::default()
-        },
-    )?;
+    let mut writer = benchmark_writer(&a.out, &cfg)?;
     let pb = progress::bar((variants.len() * a.episodes) as u64, "demos");
     let mut rows = Vec::new();
     for v in &variants {
@@ -298,21 +290,4 @@ fn bench(a: &SimBenchArgs) -> Result<()> {
     }
     println!("\nslowest task with rendering: {worst:.0} steps/s on one thread (target ≥ 5000)");
     Ok(())
-}
-
-/// `--task` values: variants (`push_block`, `push_block/camera/2`) or `all`
-/// (every clean task).
-pub(crate) fn parse_variants(tasks: &[String]) -> Result<Vec<Variant>> {
-    let mut variants = Vec::new();
-    for t in tasks {
-        if t == "all" {
-            variants.extend(TaskKind::ALL.iter().map(|&k| Variant::clean(k)));
-        } else {
-            variants.push(
-                t.parse::<Variant>()
-                    .map_err(|e| anyhow::anyhow!("--task: {e}"))?,
-            );
-        }
-    }
-    Ok(variants)
 }

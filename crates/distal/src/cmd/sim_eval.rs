@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::{Result, bail};
 use clap::Args;
 use distal::pipeline::remote::RemotePolicy;
-use distal::pipeline::rollout::{RolloutConfig, run_episodes_with};
+use distal::pipeline::rollout::{RolloutConfig, run_episodes_with, variants_named};
 use distal::progress;
 use distal_sim::{EnvConfig, Variant};
 
@@ -85,7 +85,7 @@ pub fn run(a: &EvalArgs) -> Result<()> {
     if !(8..=512).contains(&a.image_size) {
         bail!("--image-size must be between 8 and 512 pixels");
     }
-    let variants = super::sim::parse_variants(&a.task)?;
+    let variants = variants_named(&a.task).map_err(|e| anyhow::anyhow!("--task: {e}"))?;
     let episodes: Vec<(Variant, u64)> = variants
         .iter()
         .flat_map(|&v| (0..a.episodes as u64).map(move |i| (v, a.seed + i)))

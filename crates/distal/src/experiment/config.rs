@@ -21,11 +21,13 @@ use anyhow::{Context, Result, bail};
 use distal_core::reward::DistalRewardConfig;
 use distal_nn::policy::PolicyConfig;
 use distal_nn::train::TrainConfig;
-use distal_nn::vae::VaeConfig;
-use distal_nn::variance::VarianceConfig;
-use distal_sim::{PerturbKind, TaskKind};
+use distal_sim::{PerturbKind, TaskKind, Variant};
 use serde::{Deserialize, Serialize};
 
+use super::ablation::{Ablation, expand};
+pub use crate::pipeline::detect::DetectConfig;
+use crate::pipeline::detect::DetectorId;
+pub use crate::pipeline::eval::EvalConfig;
 use crate::pipeline::labels::ValueStageConfig;
 use crate::pipeline::perception::PerceptionConfig;
 use crate::pipeline::policy_train::PolicyTrainConfig;
@@ -70,56 +72,6 @@ impl Default for DeployConfig {
     }
 }
 
-/// Stage 3: the failure detectors and their AUROC.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct DetectConfig {
-    /// Neighbours of the kNN score (the paper: 10).
-    pub k: usize,
-    /// Subsample the index to at most this many training frames.
-    pub max_index_frames: Option<usize>,
-    /// The VAE detector.
-    pub vae: VaeConfig,
-    /// Its training.
-    pub vae_train: TrainConfig,
-    /// The action-chunk variance detector.
-    pub variance: VarianceConfig,
-    /// Score the variance detector on every `variance_stride`-th frame of
-    /// each episode (it samples `variance.samples` chunks per frame).
-    pub variance_stride: usize,
-    /// Bootstrap resamples of each AUROC's CI.
-    pub bootstrap: usize,
-    /// Balanced sampling: at most this many failed and as many successful
-    /// episodes per variant.
-    pub per_class: usize,
-    /// More neighbour counts for the pre-LM kNN score, each saved as
-    /// `knn_pre_lm_k{K}` (one search at the largest k serves all; the
-    /// `k=K` ablations read them).
-    pub extra_k: Vec<usize>,
-}
-
-impl Default for DetectConfig {
-    fn default() -> Self {
-        Self {
-            k: 10,
-            max_index_frames: None,
-            vae: VaeConfig::benchmark(),
-            vae_train: TrainConfig {
-                steps: 400,
-                batch_size: 128,
-                lr: 1e-3,
-                warmup_steps: 20,
-                ..TrainConfig::default()
-            },
-            variance: VarianceConfig::default(),
-            variance_stride: 1,
-            bootstrap: 1000,
-            per_class: 25,
-            extra_k: vec![1, 5, 50],
-        }
-    }
-}
-
 /// Stage 5: the three fine-tunes.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
@@ -145,46 +97,6 @@ impl Default for FinetuneConfig {
             },
             label_dropout: 0.3,
             flow_samples: 1,
-        }
-    }
-}
-
-/// Stage 6: evaluation.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct EvalConfig {
-    /// Test seeds (each runs `episodes_per_variant` episodes per variant).
-    pub seeds: usize,
-    /// Episodes per variant and seed.
-    pub episodes_per_variant: usize,
-    /// When positive, replaces `episodes_per_variant`: this many episodes
-    /// per task and seed, spread round-robin over the task's variants (the
-    /// paper's "50 episodes per task").
-    pub episodes_per_task: usize,
-    /// CFG weights swept on the held-out seed for RECAP and DistAL.
-    pub guidance: Vec<f64>,
-    /// When positive, the held-out seed runs this many episodes per task
-    /// (dealt round-robin over the task's variants) for each swept weight,
-    /// instead of the test seeds' count; 0 = the same count as a test seed.
-    /// The sweep only picks w, so it can be smaller than a test seed.
-    pub sweep_episodes_per_task: usize,
-    /// Evaluate the perturbed variants too (not only the clean tasks).
-    pub perturbed: bool,
-    /// How policies are run (its `guidance`, `label` and `seed` are set
-    /// per policy and seed).
-    pub rollout: RolloutConfig,
-}
-
-impl Default for EvalConfig {
-    fn default() -> Self {
-        Self {
-            seeds: 3,
-            episodes_per_variant: 50,
-            episodes_per_task: 0,
-            guidance: vec![1.0, 1.5, 2.0, 2.5],
-            sweep_episodes_per_task: 0,
-            perturbed: true,
-            rollout: RolloutConfig::default(),
         }
     }
 }
@@ -256,7 +168,7 @@ pub struct ExperimentConfig {
     pub bc: PolicyTrainConfig,
     /// Stage 2.
     pub deploy: DeployConfig,
-    /// Stage 3.
+    /// Stage 3: the failure detectors and their AUROC.
     pub detect: DetectConfig,
     /// DistAL's reward shaping (the kNN distance → [-1, 0]).
     pub reward: DistalRewardConfig,
@@ -266,7 +178,7 @@ pub struct ExperimentConfig {
     pub value: ValueStageConfig,
     /// Stage 5.
     pub finetune: FinetuneConfig,
-    /// Stage 6.
+    /// Stage 6: evaluation.
     pub eval: EvalConfig,
     /// Studies beyond the paper (ablations, rounds, the demo sweep).
     pub studies: StudiesConfig,
@@ -498,6 +410,25 @@ impl ExperimentConfig {
             .collect()
     }
 
+    /// Every deployment variant: each task clean, then (with `perturbed`)
+    /// each perturbation of it at `perturbation_level`.
+    pub fn variants(&self, perturbed: bool) -> Result<Vec<Variant>> {
+        let mut out = Vec::new();
+        let kinds = self.perturb_kinds()?;
+        for t in self.task_kinds()? {
+            out.push(Variant::clean(t));
+            if perturbed {
+                for &k in &kinds {
+                    out.push(
+                        Variant::perturbed(t, k, self.perturbation_level)
+                            .map_err(|e| anyhow::anyhow!("{e}"))?,
+                    );
+                }
+            }
+        }
+        Ok(out)
+    }
+
     /// Checks the settings that would otherwise fail deep inside a stage.
     pub fn validate(&self) -> Result<()> {
         if self.tasks.is_empty() {
@@ -582,20 +513,18 @@ impl ExperimentConfig {
             );
         }
         for a in &self.studies.ablations {
-            for arm in super::studies::expand(a) {
-                let arm: super::studies::Ablation = arm
+            for arm in expand(a) {
+                let arm: Ablation = arm
                     .parse()
                     .with_context(|| format!("config `studies.ablations`: `{a}`"))?;
-                if let super::studies::Ablation::Reward(d) = &arm
-                    && d == "variance"
-                    && self.detect.variance_stride > 1
+                if arm == Ablation::Reward(DetectorId::Variance) && self.detect.variance_stride > 1
                 {
                     bail!(
                         "config `studies.ablations`: `reward=variance` needs a score on every frame; set `detect.variance_stride = 1` (it is {})",
                         self.detect.variance_stride
                     );
                 }
-                if let super::studies::Ablation::K(k) = arm
+                if let Ablation::K(k) = arm
                     && !self.detect.extra_k.contains(&k)
                 {
                     bail!(
@@ -703,6 +632,40 @@ mod tests {
                 ExperimentConfig::with_overrides(&c, &c.to_toml(), Path::new("x.toml")).unwrap();
             assert_eq!(back, c, "{name}");
         }
+    }
+
+    #[test]
+    fn episode_plans_per_variant_and_per_task() {
+        use crate::pipeline::rollout::episode_plan;
+        let cfg = ExperimentConfig::quick();
+        let vars = cfg.variants(true).unwrap();
+        assert_eq!(vars.len(), 8);
+        let pv = episode_plan(&vars, 3, 0);
+        assert_eq!(pv.len(), 24);
+        assert_eq!(&pv[..4], &[(0, 0), (0, 1), (0, 2), (1, 0)]);
+        // 10 per task over 4 variants each: 3, 3, 2, 2, in variant order.
+        let pt = episode_plan(&vars, 3, 10);
+        assert_eq!(pt.len(), 20);
+        for task in 0..2 {
+            let counts: Vec<usize> = (0..4)
+                .map(|k| pt.iter().filter(|(vi, _)| *vi == task * 4 + k).count())
+                .collect();
+            assert_eq!(counts, [3, 3, 2, 2]);
+        }
+        // Every (variant, index) pair is distinct: distinct episode seeds.
+        let mut sorted = pt.clone();
+        sorted.sort_unstable();
+        sorted.dedup();
+        assert_eq!(sorted.len(), pt.len());
+        // The paper preset: 50 rollouts per task of 6 tasks.
+        let paper = ExperimentConfig::paper();
+        let pvars = paper.variants(true).unwrap();
+        let plan = episode_plan(
+            &pvars,
+            paper.deploy.episodes_per_variant,
+            paper.deploy.episodes_per_task,
+        );
+        assert_eq!(plan.len(), 6 * 50);
     }
 
     #[test]

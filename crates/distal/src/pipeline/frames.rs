@@ -5,6 +5,7 @@ use anyhow::{Context, Result, bail};
 use candle_core::{Device, Tensor};
 use distal_core::EpisodeLayout;
 use distal_data::Dataset;
+use distal_nn::image::{self, rgb8_to_chw};
 use distal_sim::record::{EpisodeSummary, SCENE_KEY, WRIST_KEYS};
 
 /// Frames of a dataset, episode after episode.
@@ -254,6 +255,15 @@ impl FrameStore {
         self.len() == 0
     }
 
+    /// The instruction of every frame (its episode's).
+    pub fn frame_prompts(&self) -> Vec<String> {
+        self.layout
+            .episode_of_frames()
+            .iter()
+            .map(|&e| self.episodes[e].instruction.clone())
+            .collect()
+    }
+
     /// Images of `frames` as `(B, cams, 3, size, size)` in [-1, 1], for the
     /// first `cams` cameras (scene, left wrist, right wrist).
     pub fn images_tensor(&self, frames: &[usize], cams: usize, device: &Device) -> Result<Tensor> {
@@ -264,11 +274,17 @@ impl FrameStore {
         let used = cams * self.size * self.size * 3;
         let mut out = Vec::with_capacity(frames.len() * used);
         for &f in frames {
-            out.extend(chw(&self.images[f * per..f * per + used], cams, self.size));
+            out.extend(rgb8_to_chw(
+                &self.images[f * per..f * per + used],
+                cams,
+                self.size,
+            ));
         }
-        Ok(Tensor::from_vec(
+        Ok(image::to_tensor(
             out,
-            (frames.len(), cams, 3, self.size, self.size),
+            frames.len(),
+            cams,
+            self.size,
             device,
         )?)
     }
@@ -307,20 +323,4 @@ impl FrameStore {
         }
         Ok(Tensor::from_vec(v, (frames.len(), h, a), device)?)
     }
-}
-
-/// `cams × H × W × 3` bytes (HWC) → `cams × 3 × H × W` floats in [-1, 1].
-pub fn chw(src: &[u8], cams: usize, size: usize) -> Vec<f32> {
-    let hw = size * size;
-    let mut out = vec![0f32; cams * 3 * hw];
-    for c in 0..cams {
-        let img = &src[c * hw * 3..(c + 1) * hw * 3];
-        let dst = &mut out[c * 3 * hw..(c + 1) * 3 * hw];
-        for (p, px) in img.chunks_exact(3).enumerate() {
-            for ch in 0..3 {
-                dst[ch * hw + p] = f32::from(px[ch]) / 127.5 - 1.0;
-            }
-        }
-    }
-    out
 }

@@ -9,7 +9,6 @@ use candle_nn::VarMap;
 use distal_core::advantage::{AdvantageKind, AdvantageLabels};
 use distal_core::bins::TargetKind;
 use distal_core::returns::{ReturnConfig, Returns};
-use distal_core::reward::DistalRewardConfig;
 use distal_nn::tokenizer::WordTokenizer;
 use distal_nn::train::{StepStats, TrainConfig, Trainer};
 use distal_nn::traits::ValueModel;
@@ -20,19 +19,7 @@ use serde::{Deserialize, Serialize};
 
 use super::frames::FrameStore;
 use super::policy_train::{TokenCache, frame_batch};
-
-/// Where the per-frame reward comes from.
-#[derive(Debug, Clone, PartialEq)]
-pub enum RewardSource {
-    /// DistAL: a per-frame distance (higher = further from the training
-    /// data), shaped by `cfg`.
-    Distance {
-        distances: Vec<f64>,
-        cfg: DistalRewardConfig,
-    },
-    /// RECAP: -1 per step and the terminal rule with `c_fail`.
-    Binary { c_fail: f64 },
-}
+use super::rewards::{RewardRun, RewardSource, advantage_labels, frame_rewards};
 
 /// Settings of the value stage.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -107,8 +94,10 @@ pub fn episode_tasks(store: &FrameStore) -> Vec<usize> {
         .collect()
 }
 
-/// Runs rewards → returns → value net → advantages → labels.
-pub fn label_frames(
+/// The whole labels chain on a deployment set: rewards → returns → value
+/// net → advantages → labels (the threshold step alone is
+/// [`advantage_labels`]).
+pub fn label_deployment(
     store: &FrameStore,
     cache: &TokenCache,
     tok: &WordTokenizer,
@@ -122,9 +111,9 @@ pub fn label_frames(
     if tasks.contains(&usize::MAX) {
         bail!("an episode's task is not one of the benchmark's tasks");
     }
-    let super::rewards::RewardRun {
+    let RewardRun {
         rewards, returns, ..
-    } = super::rewards::frame_rewards(source, layout, &success, &tasks, &cfg.returns)?;
+    } = frame_rewards(source, layout, &success, &tasks, &cfg.returns)?;
 
     // The benchmark's value net reads the frozen policy tower's tokens, the
     // instruction and the state; the paper's (VLM) net runs its own tower
@@ -160,11 +149,7 @@ pub fn label_frames(
         };
     let n = store.len();
     let targets = net.targets(&returns.returns, cfg.targets)?;
-    let prompts: Vec<String> = layout
-        .episode_of_frames()
-        .iter()
-        .map(|&e| store.episodes[e].instruction.clone())
-        .collect();
+    let prompts = store.frame_prompts();
     let mut trainer = Trainer::new(&varmap, cfg.train.clone(), &freeze, n)?;
     let loss_fn =
         |batch: &[usize], _rng: &mut rand_chacha::ChaCha8Rng| -> candle_core::Result<Tensor> {
@@ -198,7 +183,7 @@ pub fn label_frames(
     .flatten()
     .map(f64::from)
     .collect();
-    let (adv, labels) = super::rewards::frame_labels(
+    let (adv, labels) = advantage_labels(
         &returns,
         &values,
         layout,

@@ -14,12 +14,11 @@
 use anyhow::{Result, bail};
 use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
+use distal_nn::image::rgb8_to_chw;
 use distal_nn::policy::{MiniPi05, PolicyConfig};
 use distal_nn::train::{StepStats, TrainConfig, Trainer};
 use distal_sim::{Env, EnvConfig, LAYOUT_DIM, TaskKind, Variant};
 use serde::{Deserialize, Serialize};
-
-use super::frames::chw;
 
 /// Settings of the perception pretraining.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -101,7 +100,7 @@ pub fn render_data(
             while !env.done() {
                 if env.steps().is_multiple_of(cfg.stride) {
                     let o = env.observe();
-                    images.extend(chw(&o.scene.rgb, 1, s));
+                    images.extend(rgb8_to_chw(&o.scene.rgb, 1, s));
                     layouts.extend(env.scene_layout());
                 }
                 let a = env.expert_action();

@@ -1,19 +1,52 @@
 //! Training the flow policy: behaviour cloning of the base policy (everything
 //! trains), and the fine-tunes of the paper (the action expert only, the
 //! backbone frozen, optionally conditioned on advantage labels that are
-//! dropped with probability `p` so that classifier-free guidance works).
+//! dropped with probability `p` so that classifier-free guidance works),
+//! and the files a trained policy is saved as ([`PolicyFiles`]).
+
+use std::path::Path;
 
 use anyhow::{Result, bail};
 use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
 use distal_nn::policy::{BACKBONE_PREFIXES, MiniPi05, ObsBatch, PolicyConfig, flow_inputs};
 use distal_nn::tokenizer::{AdvantageLabel, WordTokenizer, prompt};
-use distal_nn::train::{StepStats, TrainConfig, Trainer};
+use distal_nn::train::{StepStats, TrainConfig, Trainer, load_varmap, save_varmap};
 use rand::RngExt;
 use serde::{Deserialize, Serialize};
 
 use super::frames::FrameStore;
 use super::rollout::tokens;
+use crate::json::{read_json, write_json};
+
+/// A policy's files in a directory: `policy.safetensors` (weights),
+/// `policy.json` (sizes) and `tokenizer.json` (the prompt vocabulary).
+pub struct PolicyFiles;
+
+impl PolicyFiles {
+    /// Writes weights, sizes and tokenizer to `dir`.
+    pub fn save(
+        dir: &Path,
+        varmap: &VarMap,
+        cfg: &PolicyConfig,
+        tok: &WordTokenizer,
+    ) -> Result<()> {
+        save_varmap(varmap, &dir.join("policy.safetensors"))?;
+        write_json(&dir.join("policy.json"), cfg)?;
+        write_json(&dir.join("tokenizer.json"), tok)?;
+        Ok(())
+    }
+
+    /// Loads what [`PolicyFiles::save`] wrote.
+    pub fn load(dir: &Path) -> Result<(VarMap, MiniPi05, WordTokenizer)> {
+        let cfg: PolicyConfig = read_json(&dir.join("policy.json"))?;
+        let tok: WordTokenizer = read_json(&dir.join("tokenizer.json"))?;
+        let varmap = VarMap::new();
+        let policy = MiniPi05::new(&varmap, &cfg, 0, &Device::Cpu)?;
+        load_varmap(&varmap, &dir.join("policy.safetensors"))?;
+        Ok((varmap, policy, tok))
+    }
+}
 
 /// What the fine-tune conditions on.
 #[derive(Debug, Clone, PartialEq)]

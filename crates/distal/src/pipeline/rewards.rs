@@ -1,7 +1,7 @@
 //! Steps 2 and 4 of DistAL on any recorded dataset: per-frame rewards and
 //! normalised returns ([`frame_rewards`]), and, once a value net has
 //! predicted `V(o_t)`, advantages and the per-task labels
-//! ([`frame_labels`]). The experiment's labels stage and the `distal
+//! ([`advantage_labels`]). The experiment's labels stage and the `distal
 //! reward` / `distal advantage` commands run these same functions; the
 //! dataset-facing part ([`DatasetEpisodes`]) reads a LeRobot dataset's
 //! episode layout, tasks and success labels.
@@ -12,10 +12,26 @@ use anyhow::{Context, Result, bail};
 use distal_core::advantage::{AdvantageKind, AdvantageLabels, advantages, label_advantages};
 use distal_core::episodes::EpisodeLayout;
 use distal_core::returns::{ReturnConfig, Returns, normalised_returns};
-use distal_core::reward::{DistalRewards, distal_rewards, recap_rewards};
+use distal_core::reward::{DistalRewardConfig, DistalRewards, distal_rewards, recap_rewards};
 use distal_data::Dataset;
 
-use super::labels::RewardSource;
+/// Where the per-frame reward comes from.
+#[derive(Debug, Clone, PartialEq)]
+pub enum RewardSource {
+    /// DistAL: a per-frame distance (higher = further from the training
+    /// data), shaped by `cfg`.
+    Distance {
+        /// One distance per frame.
+        distances: Vec<f64>,
+        /// The shaping: clip percentiles, rescale, terminal penalty.
+        cfg: DistalRewardConfig,
+    },
+    /// RECAP: -1 per step and the terminal rule with `c_fail`.
+    Binary {
+        /// The terminal failure penalty.
+        c_fail: f64,
+    },
+}
 
 /// Rewards and the returns made from them, per frame.
 #[derive(Debug, Clone, PartialEq)]
@@ -56,7 +72,7 @@ pub fn frame_rewards(
 
 /// Advantages of `kind` and the labels thresholded per task at
 /// `percentile` (70 → 30% positive).
-pub fn frame_labels(
+pub fn advantage_labels(
     returns: &Returns,
     values: &[f64],
     layout: &EpisodeLayout,
@@ -145,7 +161,6 @@ impl DatasetEpisodes {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use distal_core::reward::DistalRewardConfig;
 
     #[test]
     fn distal_rewards_keep_the_terminal_rule_and_returns_lie_in_range() {
@@ -180,7 +195,7 @@ mod tests {
         );
         // Each task's normaliser is its own longest episode.
         assert_eq!(binary.returns.episode_scale, vec![3.0, 4.0]);
-        let (adv, labels) = frame_labels(
+        let (adv, labels) = advantage_labels(
             &binary.returns,
             &[0.0; 7],
             &layout,

@@ -12,16 +12,15 @@ use std::collections::VecDeque;
 use anyhow::Result;
 use candle_core::{Device, Tensor};
 use distal_data::Frame;
+use distal_nn::image::{self, rgb8_to_chw};
 use distal_nn::policy::{MiniPi05, ObsBatch};
 use distal_nn::tokenizer::{AdvantageLabel, WordTokenizer, prompt};
 use distal_sim::record::{self, EpisodeSummary};
-use distal_sim::{ACTION_DIM, Env, EnvConfig, Observation, Variant};
+use distal_sim::{ACTION_DIM, Env, EnvConfig, Observation, TaskKind, Variant};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-
-use super::frames::chw;
 
 /// How to run a policy.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -59,6 +58,70 @@ impl Default for RolloutConfig {
             privileged_layout: false,
         }
     }
+}
+
+/// A record of something that ran on one benchmark variant, named
+/// `task` (clean) or `task/kind/level` (perturbed), e.g. `push_block/camera/2`.
+pub trait VariantRecord {
+    /// The variant's name.
+    fn variant_name(&self) -> &str;
+
+    /// Whether the variant is perturbed (not a clean task).
+    fn is_perturbed(&self) -> bool {
+        self.variant_name().contains('/')
+    }
+
+    /// Whether the variant is perturbed with the perturbation kind `kind`.
+    fn is_perturbed_with(&self, kind: &str) -> bool {
+        self.variant_name().contains(&format!("/{kind}/"))
+    }
+}
+
+impl VariantRecord for EpisodeSummary {
+    fn variant_name(&self) -> &str {
+        &self.variant
+    }
+}
+
+/// The variants named by task or variant names (`push_block`,
+/// `push_block/camera/2`), `all` standing for every clean task.
+pub fn variants_named(names: &[String]) -> Result<Vec<Variant>, String> {
+    let mut variants = Vec::new();
+    for t in names {
+        if t == "all" {
+            variants.extend(TaskKind::ALL.iter().map(|&k| Variant::clean(k)));
+        } else {
+            variants.push(t.parse::<Variant>()?);
+        }
+    }
+    Ok(variants)
+}
+
+/// Which episodes to run: `(variant index, episode index within the
+/// variant)`, `per_variant` of every variant, or, when `per_task` > 0,
+/// `per_task` per task dealt round-robin over the task's variants (clean
+/// first, in `vars` order).
+pub fn episode_plan(vars: &[Variant], per_variant: usize, per_task: usize) -> Vec<(usize, usize)> {
+    if per_task == 0 {
+        return (0..vars.len())
+            .flat_map(|vi| (0..per_variant).map(move |i| (vi, i)))
+            .collect();
+    }
+    let mut out = Vec::new();
+    let mut seen: Vec<TaskKind> = Vec::new();
+    for v in vars {
+        if seen.contains(&v.task) {
+            continue;
+        }
+        seen.push(v.task);
+        let of: Vec<usize> = (0..vars.len())
+            .filter(|&i| vars[i].task == v.task)
+            .collect();
+        for j in 0..per_task {
+            out.push((of[j % of.len()], j / of.len()));
+        }
+    }
+    out
 }
 
 /// A finished episode: its summary and, when recording, its frames.
@@ -101,14 +164,14 @@ pub fn obs_batch(
         for w in o.wrists.iter().take(cams - 1) {
             bytes.extend_from_slice(&w.rgb);
         }
-        images.extend(chw(&bytes, cams, size));
+        images.extend(rgb8_to_chw(&bytes, cams, size));
         state.extend_from_slice(&o.state);
     }
     let sd = obs[0].state.len();
     let (ids, mask) = tokens(prompts, tok);
     let l = tok.max_len;
     Ok(ObsBatch {
-        images: Some(Tensor::from_vec(images, (b, cams, 3, size, size), device)?),
+        images: Some(image::to_tensor(images, b, cams, size, device)?),
         image_tokens: None,
         state: Tensor::from_vec(state, (b, sd), device)?,
         tokens: Tensor::from_vec(ids, (b, l), device)?,

@@ -11,7 +11,7 @@ use plotters::prelude::*;
 use plotters::style::FontStyle;
 
 static FONT: Once = Once::new();
-const FONT_BYTES: &[u8] = include_bytes!("../../assets/DejaVuSans.ttf");
+const FONT_BYTES: &[u8] = include_bytes!("../../../assets/DejaVuSans.ttf");
 
 fn font() {
     FONT.call_once(|| {

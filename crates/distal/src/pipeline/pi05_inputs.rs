@@ -1,0 +1,138 @@
+//! A pi0.5 checkpoint and a LeRobot dataset's frames as its inputs: where
+//! the checkpoint and its tokenizer are ([`Pi05Checkpoint`]), which dataset
+//! camera feeds each of its image slots, and the frames' images as the
+//! model's image tensors ([`frame_images`]). `distal policy`, `distal
+//! embed`, `distal serve --policy pi05:DIR` and [`super::pi05_finetune`]
+//! use these.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result, bail};
+use candle_core::{DType, Device, Tensor};
+use distal_data::{Column, Dataset, Frames};
+use distal_nn::hf_tokenizer::HfTokenizer;
+use distal_nn::image::{Padding, rgb8_to_chw_padded};
+use distal_nn::pi05::prompt::{PromptBuilder, PromptFormat};
+use distal_nn::pi05::{self, Pi05, Pi05Config};
+
+use crate::progress;
+
+/// A pi0.5 checkpoint directory and how its inputs are made.
+#[derive(Debug, Clone)]
+pub struct Pi05Checkpoint {
+    /// A LeRobot pi0.5 checkpoint directory (config.json,
+    /// model.safetensors, the policy_*processor files; sizes.json for
+    /// non-standard sizes).
+    pub model: PathBuf,
+    /// The PaliGemma tokenizer.json (default: `model/tokenizer.json`).
+    pub tokenizer: Option<PathBuf>,
+    /// The prompt the checkpoint was trained with.
+    pub prompt_format: PromptFormat,
+    /// Compute dtype (norms always in f32).
+    pub dtype: DType,
+    /// Dataset camera → image slot mappings, `DATASET_KEY=SLOT_KEY` (the
+    /// CLI's `--camera`); cameras named like a slot map to it.
+    pub cameras: Vec<String>,
+}
+
+impl Pi05Checkpoint {
+    /// The tokenizer file.
+    pub fn tokenizer_path(&self) -> PathBuf {
+        self.tokenizer
+            .clone()
+            .unwrap_or_else(|| self.model.join("tokenizer.json"))
+    }
+
+    /// Loads the checkpoint.
+    pub fn load(&self, device: &Device) -> Result<Pi05> {
+        let sp = progress::spinner("loading pi0.5");
+        let m = pi05::load_dir(&self.model, self.dtype, device)
+            .with_context(|| format!("loading the pi0.5 checkpoint {}", self.model.display()))?;
+        sp.finish_and_clear();
+        Ok(m)
+    }
+
+    /// The prompt builder over the tokenizer.
+    pub fn prompts(&self, cfg: &Pi05Config) -> Result<PromptBuilder> {
+        let tok = HfTokenizer::from_file(&self.tokenizer_path())
+            .context("pass the PaliGemma tokenizer.json with --tokenizer")?;
+        Ok(PromptBuilder::new(
+            tok,
+            self.prompt_format,
+            cfg.tokenizer_max_length,
+            cfg.max_state_dim,
+        ))
+    }
+
+    /// For each image slot of `cfg`, the dataset camera feeding it: a
+    /// camera named like the slot, or the one `cameras` maps to it; slots
+    /// left without a camera are empty (masked out).
+    pub fn slot_cameras(&self, ds: &Dataset, cfg: &Pi05Config) -> Result<Vec<Option<String>>> {
+        let cams: Vec<String> = ds.cameras().iter().map(|f| f.name.clone()).collect();
+        let mut slots: Vec<Option<String>> = cfg
+            .image_keys
+            .iter()
+            .map(|k| cams.iter().find(|c| *c == k).cloned())
+            .collect();
+        for m in &self.cameras {
+            let Some((cam, slot)) = m.split_once('=') else {
+                bail!("--camera {m:?}: expected DATASET_KEY=SLOT_KEY");
+            };
+            if !cams.iter().any(|c| c == cam) {
+                bail!("--camera {m:?}: the dataset has no camera {cam:?} (it has {cams:?})");
+            }
+            let Some(i) = cfg.image_keys.iter().position(|k| k == slot) else {
+                bail!(
+                    "--camera {m:?}: the checkpoint has no image slot {slot:?} (it has {:?})",
+                    cfg.image_keys
+                );
+            };
+            slots[i] = Some(cam.to_string());
+        }
+        if slots.iter().all(Option::is_none) {
+            bail!(
+                "no dataset camera maps to an image slot of the checkpoint (cameras {cams:?}, slots {:?}); use --camera KEY=SLOT",
+                cfg.image_keys
+            );
+        }
+        Ok(slots)
+    }
+}
+
+/// The images `(B, slots, 3, S, S)` and slot masks `(B, slots)` of the
+/// frames read with the slots' cameras, each resized with openpi's padding
+/// to `size` (an empty slot is all padding, masked out).
+pub fn frame_images(
+    frames: &Frames,
+    slots: &[Option<String>],
+    size: usize,
+    device: &Device,
+) -> Result<(Tensor, Tensor)> {
+    let b = frames.len();
+    let s = slots.len();
+    let pad = Padding::Openpi;
+    let mut data = vec![pad.value(); b * s * 3 * size * size];
+    let mut mask = vec![0u8; b * s];
+    for (j, cam) in slots.iter().enumerate() {
+        let Some(cam) = cam else { continue };
+        let Some(Column::Image(imgs)) = frames.column(cam) else {
+            bail!("camera {cam:?}: not read as images");
+        };
+        for (i, img) in imgs.iter().enumerate() {
+            let px = rgb8_to_chw_padded(
+                img.as_bytes(),
+                img.width() as usize,
+                img.height() as usize,
+                size,
+                pad,
+            );
+            let off = (i * s + j) * 3 * size * size;
+            data[off..off + px.len()].copy_from_slice(&px);
+            mask[i * s + j] = 1;
+        }
+    }
+    Ok((
+        distal_nn::image::to_tensor(data, b, s, size, device)?,
+        Tensor::from_vec(mask, (b, s), device)?,
+    ))
+}
