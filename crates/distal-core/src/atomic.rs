@@ -1,8 +1,11 @@
-//! Atomic file output: write beside the destination, rename into place.
+//! Atomic output: write beside the destination, rename into place.
 //!
-//! Every file distal writes goes through [`PendingFile`], so a crash, an
-//! error or a kill never leaves a partial output under the final name, and a
-//! reader (or a memory map) of the old file is never disturbed.
+//! Every file distal writes goes through [`PendingFile`] (or [`write`]), and
+//! every directory it builds (a dataset, a stage of `distal experiment`, a
+//! training checkpoint) is built under a temporary name and moved into place
+//! by [`move_dir`] or [`replace_dir`]. A crash, an error or a kill therefore
+//! never leaves a partial output under the final name, and a reader (or a
+//! memory map) of the old file is never disturbed.
 
 use std::path::{Path, PathBuf};
 
@@ -88,6 +91,48 @@ pub fn write(dest: &Path, bytes: &[u8]) -> Result<()> {
     pending.commit()
 }
 
+/// Moves the finished directory `tmp` onto `dest`, which must not exist or
+/// be an empty directory (an [`Error::Io`] of kind `AlreadyExists` naming
+/// `dest` otherwise). `tmp` and `dest` must be on one filesystem (build
+/// `tmp` beside `dest`).
+pub fn move_dir(tmp: &Path, dest: &Path) -> Result<()> {
+    let io = |source| Error::Io {
+        path: dest.to_path_buf(),
+        source,
+    };
+    match std::fs::remove_dir(dest) {
+        Ok(()) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+        Err(_) => {
+            return Err(io(std::io::Error::new(
+                std::io::ErrorKind::AlreadyExists,
+                "exists and is not an empty directory",
+            )));
+        }
+    }
+    std::fs::rename(tmp, dest).map_err(io)
+}
+
+/// Moves the finished directory `tmp` onto `dest`, replacing the directory
+/// there, if any: the old one is first renamed aside (`old`, beside `dest`,
+/// removed once the new one is in place), so `dest` is at every moment
+/// either the old directory or the new one.
+pub fn replace_dir(tmp: &Path, dest: &Path, old: &Path) -> Result<()> {
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| Error::Io { path, source }
+    };
+    if !dest.exists() {
+        return std::fs::rename(tmp, dest).map_err(io(dest));
+    }
+    if old.exists() {
+        std::fs::remove_dir_all(old).map_err(io(old))?;
+    }
+    std::fs::rename(dest, old).map_err(io(dest))?;
+    std::fs::rename(tmp, dest).map_err(io(dest))?;
+    std::fs::remove_dir_all(old).map_err(io(old))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -106,5 +151,37 @@ mod tests {
         assert_eq!(std::fs::read(&dest).unwrap(), b"done");
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
         assert!(PendingFile::new(&dir.path().join("missing/out.bin")).is_err());
+    }
+
+    #[test]
+    fn directories_move_into_place_or_replace_the_old_one() {
+        let dir = tempfile::tempdir().unwrap();
+        let (tmp, dest, old) = (
+            dir.path().join(".d.tmp"),
+            dir.path().join("d"),
+            dir.path().join(".d.old"),
+        );
+        let build = |text: &[u8]| {
+            std::fs::create_dir(&tmp).unwrap();
+            std::fs::write(tmp.join("f"), text).unwrap();
+        };
+        build(b"1");
+        move_dir(&tmp, &dest).unwrap();
+        assert_eq!(std::fs::read(dest.join("f")).unwrap(), b"1");
+        // A non-empty destination is never overwritten by `move_dir`.
+        build(b"2");
+        let e = move_dir(&tmp, &dest).unwrap_err().to_string();
+        assert!(e.contains("not an empty directory"), "{e}");
+        assert_eq!(std::fs::read(dest.join("f")).unwrap(), b"1");
+        // `replace_dir` swaps it, leaving no trace of the old one.
+        replace_dir(&tmp, &dest, &old).unwrap();
+        assert_eq!(std::fs::read(dest.join("f")).unwrap(), b"2");
+        assert!(!tmp.exists() && !old.exists());
+        // An empty destination counts as absent.
+        std::fs::remove_dir_all(&dest).unwrap();
+        std::fs::create_dir(&dest).unwrap();
+        build(b"3");
+        move_dir(&tmp, &dest).unwrap();
+        assert_eq!(std::fs::read(dest.join("f")).unwrap(), b"3");
     }
 }

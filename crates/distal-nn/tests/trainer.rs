@@ -1005,29 +1005,28 @@ fn kill_run(
     (t, s)
 }
 
-/// The child of the kill tests (a no-op unless it is that child): trains
-/// with checkpoints every `$DISTAL_TRAINER_KILL9_EVERY` steps under
-/// `$DISTAL_TRAINER_KILL9_ROOT`; with every = 4 it sleeps 60 ms a step.
-#[test]
-fn kill9_child_process() {
+/// The child side of the kill tests, not a test of its own: each kill test
+/// starts its own test binary on itself (`--exact <its name>`) with
+/// `$DISTAL_TRAINER_KILL9_ROOT` set, and in that child process this trains
+/// with checkpoints every `$DISTAL_TRAINER_KILL9_EVERY` steps under the root
+/// (with every = 4 it sleeps 60 ms a step) and returns true; the test then
+/// returns at once. In the parent (no variable) it returns false.
+fn run_as_kill_child() -> bool {
     let Some(root) = std::env::var_os(KILL_ENV) else {
-        return;
+        return false;
     };
     let every: usize = std::env::var(KILL_EVERY_ENV).unwrap().parse().unwrap();
     let pause = Duration::from_millis(if every == 1 { 0 } else { 60 });
     kill_run(Some(&PathBuf::from(root)), None, every, pause);
+    true
 }
 
-/// Starts the child; once a checkpoint of at least `min_step` exists, waits
-/// `delay` and kills it with SIGKILL. Returns whether it was killed.
-fn spawn_and_kill(root: &Path, every: usize, min_step: usize, delay: Duration) -> bool {
+/// Starts the child (the test binary running `test` alone, see
+/// [`run_as_kill_child`]); once a checkpoint of at least `min_step` exists,
+/// waits `delay` and kills it with SIGKILL. Returns whether it was killed.
+fn spawn_and_kill(test: &str, root: &Path, every: usize, min_step: usize, delay: Duration) -> bool {
     let mut child = std::process::Command::new(std::env::current_exe().unwrap())
-        .args([
-            "kill9_child_process",
-            "--exact",
-            "--nocapture",
-            "--test-threads=1",
-        ])
+        .args([test, "--exact", "--nocapture", "--test-threads=1"])
         .env(KILL_ENV, root)
         .env(KILL_EVERY_ENV, every.to_string())
         .stdout(std::process::Stdio::null())
@@ -1075,10 +1074,19 @@ fn assert_resume_matches(ck: &Path, every: usize) {
 
 #[test]
 fn kill9_then_resume_matches_uninterrupted() {
+    if run_as_kill_child() {
+        return;
+    }
     let dir = tmp();
     let root = dir.path().join("ckpts");
     assert!(
-        spawn_and_kill(&root, 4, 8, Duration::ZERO),
+        spawn_and_kill(
+            "kill9_then_resume_matches_uninterrupted",
+            &root,
+            4,
+            8,
+            Duration::ZERO
+        ),
         "the child finished before the kill"
     );
     let (step, latest) = list_checkpoints(&root).unwrap().pop().unwrap();
@@ -1091,10 +1099,19 @@ fn kill9_then_resume_matches_uninterrupted() {
 /// is complete and loads, and the newest resumes bitwise.
 #[test]
 fn kill9_during_saves_never_leaves_a_broken_checkpoint() {
+    if run_as_kill_child() {
+        return;
+    }
     for (i, ms) in [0u64, 3, 7, 13, 21].into_iter().enumerate() {
         let dir = tmp();
         let root = dir.path().join(format!("ckpts{i}"));
-        spawn_and_kill(&root, 1, 1, Duration::from_millis(ms));
+        spawn_and_kill(
+            "kill9_during_saves_never_leaves_a_broken_checkpoint",
+            &root,
+            1,
+            1,
+            Duration::from_millis(ms),
+        );
         let all = list_checkpoints(&root).unwrap();
         assert!(!all.is_empty());
         for (_, ck) in &all {

@@ -505,20 +505,21 @@ mod tests {
     }
 
     #[test]
-    fn resize_with_pad_keeps_aspect_and_pads_black() {
-        // An 8×4 white image into 4×4: 4 rows × 2 columns of white, centred.
-        let img = NdArray::from_u8(vec![8, 4, 3], vec![255; 96]).unwrap();
-        let out = image_chw(&img, 4, FloatRange::Unit).unwrap();
-        for y in 0..4 {
-            for x in 0..4 {
-                let v = out[y * 4 + x];
-                if (1..3).contains(&x) {
-                    assert!((v - 1.0).abs() < 1e-5, "({y},{x}) = {v}");
-                } else {
-                    assert_eq!(v, -1.0, "({y},{x})");
-                }
-            }
-        }
+    fn images_of_every_layout_and_dtype_resize_as_the_image_module() {
+        // An 8 high × 4 wide image as HWC bytes and as CHW floats in [0, 1]:
+        // both become what `distal_nn::image` makes of its bytes.
+        let (h, w) = (8, 4);
+        let hwc: Vec<u8> = (0..h * w * 3).map(|i| (i * 37 % 256) as u8).collect();
+        let want = distal_nn::image::rgb8_to_chw_padded(&hwc, w, h, 4, Padding::Openpi);
+        let bytes = NdArray::from_u8(vec![h, w, 3], hwc.clone()).unwrap();
+        assert_eq!(image_chw(&bytes, 4, FloatRange::Unit).unwrap(), want);
+        let chw: Vec<f32> = (0..3)
+            .flat_map(|c| (0..h * w).map(move |p| (c, p)))
+            .map(|(c, p)| f32::from(hwc[p * 3 + c]) / 255.0)
+            .collect();
+        let floats = NdArray::from_f32(vec![3, h, w], &chw).unwrap();
+        let got = image_chw(&floats, 4, FloatRange::Unit).unwrap();
+        assert!(got.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-5));
     }
 
     #[test]

@@ -1,6 +1,9 @@
 //! The whole protocol end to end on the `tiny` preset, and `--resume`.
 
+use std::io::Write as _;
+
 use distal::experiment::{self, ExperimentConfig, report};
+use serde_json::Value;
 
 fn finite(v: &serde_json::Value, path: &str) {
     match v {
@@ -24,6 +27,140 @@ fn finite(v: &serde_json::Value, path: &str) {
     }
 }
 
+/// The SIMD class of this CPU: float results of training depend on which
+/// vector kernels candle's gemm and its other CPU code dispatch to, so a
+/// fixture's floats hold only on a machine of the class that made it.
+fn kernel_class() -> String {
+    #[cfg(target_arch = "x86_64")]
+    let class = if std::is_x86_feature_detected!("avx512f") {
+        "avx512"
+    } else if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        "avx2"
+    } else {
+        "baseline"
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let class = "default";
+    format!("{}-{class}", std::env::consts::ARCH)
+}
+
+/// `report.json` without what depends on the machine or the moment (the
+/// same list as tools/fixtures/gen_tiny_report.py): the version, the commit,
+/// the configuration, the timings and every `seconds` / `steps_per_second`.
+fn strip(mut report: Value) -> Value {
+    let o = report.as_object_mut().expect("report.json is an object");
+    for k in [
+        "version",
+        "git_commit",
+        "config",
+        "timings",
+        "seconds_run",
+        "detector_seconds",
+    ] {
+        o.remove(k);
+    }
+    let timed = |mut t: Value| {
+        let m = t.as_object_mut().unwrap();
+        m.remove("seconds");
+        m.remove("steps_per_second");
+        t
+    };
+    o.insert("base_training".into(), timed(o["base_training"].clone()));
+    let finetunes: serde_json::Map<String, Value> = o["finetunes"]
+        .as_object()
+        .unwrap()
+        .iter()
+        .map(|(k, t)| (k.clone(), timed(t.clone())))
+        .collect();
+    o.insert("finetunes".into(), Value::Object(finetunes));
+    report
+}
+
+/// What of a report holds on any CPU: the keys and array lengths
+/// everywhere, the names (variants, detectors, columns, levels, claims) and
+/// the counts the episode plans fix (`episodes`, `demo_frames`); every
+/// measured value (numbers, booleans, the verdicts, the AUROC cells'
+/// results) is blanked.
+fn plan_only(v: &Value, key: &str) -> Value {
+    match v {
+        Value::Object(o) => Value::Object(
+            o.iter()
+                .map(|(k, x)| {
+                    let x = match k.as_str() {
+                        "episodes" | "demo_frames" if x.is_u64() => x.clone(),
+                        "report" => Value::Null,
+                        _ => plan_only(x, k),
+                    };
+                    (k.clone(), x)
+                })
+                .collect(),
+        ),
+        Value::Array(a) => Value::Array(a.iter().map(|x| plan_only(x, key)).collect()),
+        Value::String(_) if matches!(key, "measured" | "verdict") => Value::Null,
+        Value::String(s) => Value::String(s.clone()),
+        _ => Value::Null,
+    }
+}
+
+/// The tiny preset's numbers against the fixture made from the same run of
+/// the code before the restructure (tools/fixtures/gen_tiny_report.py): all
+/// of them on a CPU of the fixture's kernel class, the plan-fixed part
+/// elsewhere (with a visible SKIPPED line for the rest).
+fn compare_with_fixture(report_json: &Value) {
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/tiny_report.json"
+    );
+    let fixture: Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let want = &fixture["report"];
+    let got = strip(report_json.clone());
+    let class = kernel_class();
+    if fixture["kernel_class"] == class.as_str() {
+        if &got != want {
+            let diff = first_difference(want, &got, "report").unwrap_or_default();
+            panic!("the tiny preset's report.json differs from {path} at {diff}");
+        }
+    } else {
+        assert_eq!(
+            plan_only(&got, ""),
+            plan_only(want, ""),
+            "the tiny preset's report.json differs in structure or plan from {path}"
+        );
+        // Straight to the process's stderr, so that `cargo test` shows it.
+        let _ = writeln!(
+            std::io::stderr(),
+            "SKIPPED the float comparison with {path}: it was made on {}, this CPU is {class}",
+            fixture["kernel_class"]
+        );
+    }
+}
+
+/// Where two JSON values first differ, as a path and the two values.
+fn first_difference(want: &Value, got: &Value, at: &str) -> Option<String> {
+    match (want, got) {
+        (Value::Object(a), Value::Object(b)) => {
+            for (k, x) in a {
+                let Some(y) = b.get(k) else {
+                    return Some(format!("{at}.{k}: missing"));
+                };
+                if let Some(d) = first_difference(x, y, &format!("{at}.{k}")) {
+                    return Some(d);
+                }
+            }
+            b.keys()
+                .find(|k| !a.contains_key(*k))
+                .map(|k| format!("{at}.{k}: not in the fixture"))
+        }
+        (Value::Array(a), Value::Array(b)) if a.len() == b.len() => a
+            .iter()
+            .zip(b)
+            .enumerate()
+            .find_map(|(i, (x, y))| first_difference(x, y, &format!("{at}[{i}]"))),
+        _ if want == got => None,
+        _ => Some(format!("{at}: fixture {want}, this run {got}")),
+    }
+}
+
 #[test]
 fn tiny_preset_runs_end_to_end_and_resumes_without_work() {
     let tmp = tempfile::tempdir().unwrap();
@@ -36,7 +173,7 @@ fn tiny_preset_runs_end_to_end_and_resumes_without_work() {
     eprintln!("tiny preset: {:.1} s", t0.elapsed().as_secs_f64());
 
     let text = std::fs::read_to_string(out.join("report.json")).unwrap();
-    let json: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let json: Value = serde_json::from_str(&text).unwrap();
     for key in [
         "config",
         "seeds",
@@ -54,6 +191,7 @@ fn tiny_preset_runs_end_to_end_and_resumes_without_work() {
         assert!(json.get(key).is_some(), "report.json lacks `{key}`");
     }
     finite(&json, "report");
+    compare_with_fixture(&json);
     // Every detector × column × level has a cell; every policy an evaluation.
     assert_eq!(r.failure_prediction.len(), 5 * 3 * 3);
     assert_eq!(r.claims.len(), 8);

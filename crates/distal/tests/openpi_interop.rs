@@ -4,7 +4,9 @@
 //! The Python tests need a Python with the packages pinned in
 //! tools/openpi/requirements.txt: `$DISTAL_OPENPI_PYTHON`, or the
 //! workspace's `.venv/bin/python` (what .ci/run installs). Without one they
-//! print why and pass without checking anything.
+//! fail under `CI=true` (CI must check the interop), and elsewhere print a
+//! `SKIPPED` line that `cargo test` shows (it bypasses the captured output)
+//! and check nothing.
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -22,8 +24,9 @@ fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
 }
 
-/// A Python that imports openpi_client and openpi_server, or None (and why).
-fn python() -> Option<PathBuf> {
+/// A Python that imports openpi_client and openpi_server, or why there is
+/// none.
+fn python() -> Result<PathBuf, String> {
     let candidates: Vec<PathBuf> = match std::env::var_os("DISTAL_OPENPI_PYTHON") {
         Some(p) => vec![p.into()],
         None => vec![root().join(".venv/bin/python")],
@@ -39,14 +42,31 @@ fn python() -> Option<PathBuf> {
             .status()
             .is_ok_and(|s| s.success());
         if ok {
-            return Some(p.clone());
+            return Ok(p.clone());
         }
     }
-    eprintln!(
-        "SKIPPED: no Python with openpi-client/openpi-server (tried {candidates:?}); \
+    Err(format!(
+        "no Python with openpi-client/openpi-server (tried {candidates:?}); \
          install with: python3 -m venv .venv && .venv/bin/pip install -r tools/openpi/requirements.txt"
-    );
-    None
+    ))
+}
+
+/// The reference Python for `test`; without one, under `CI=true` the test
+/// fails, elsewhere it is skipped with a visible line.
+fn python_or_skip(test: &str) -> Option<PathBuf> {
+    match python() {
+        Ok(p) => Some(p),
+        Err(why) if std::env::var("CI").is_ok_and(|v| v == "true") => {
+            panic!("{test}: {why} (CI=true: the openpi reference is required)")
+        }
+        Err(why) => {
+            // Straight to the process's stderr: libtest captures only the
+            // print macros, so the line shows beside `ok`.
+            use std::io::Write;
+            let _ = writeln!(std::io::stderr(), "SKIPPED {test}: {why}");
+            None
+        }
+    }
 }
 
 /// A running `distal serve` and its URL; SIGTERM and a clean exit on drop.
@@ -140,7 +160,9 @@ fn run_python(py: &Path, args: &[&str]) -> String {
 
 #[test]
 fn openpi_client_drives_distal_serve() {
-    let Some(py) = python() else { return };
+    let Some(py) = python_or_skip("openpi_client_drives_distal_serve") else {
+        return;
+    };
     // The constant policy: shape, dtype, timing; a malformed array raises.
     let s = Serve::start(&["--policy", "constant:10,7"]);
     let out = run_python(
@@ -193,7 +215,9 @@ fn openpi_client_drives_distal_serve() {
 
 #[test]
 fn rust_client_against_the_openpi_reference_server() {
-    let Some(py) = python() else { return };
+    let Some(py) = python_or_skip("rust_client_against_the_openpi_reference_server") else {
+        return;
+    };
     let port = std::net::TcpListener::bind("127.0.0.1:0")
         .unwrap()
         .local_addr()

@@ -160,17 +160,8 @@ pub(crate) fn write_checkpoint(
             .map_err(|e| ckpt_err(tmp.join(TRAINER_FILE), "json", e.to_string()))?;
         write_synced(&tmp.join(TRAINER_FILE), &json)?;
         sync_dir(&tmp)?;
-        if dir.exists() {
-            let old = parent.join(format!(".{name}.old-{pid}"));
-            if old.exists() {
-                std::fs::remove_dir_all(&old).map_err(io_err(&old))?;
-            }
-            std::fs::rename(dir, &old).map_err(io_err(dir))?;
-            std::fs::rename(&tmp, dir).map_err(io_err(dir))?;
-            std::fs::remove_dir_all(&old).map_err(io_err(&old))?;
-        } else {
-            std::fs::rename(&tmp, dir).map_err(io_err(dir))?;
-        }
+        let old = parent.join(format!(".{name}.old-{pid}"));
+        distal_core::atomic::replace_dir(&tmp, dir, &old)?;
         sync_dir(&parent)
     })();
     if result.is_err() {

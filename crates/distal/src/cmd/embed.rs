@@ -5,18 +5,16 @@ use std::io::Read;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
-use candle_core::{DType, Device, Tensor};
+use candle_core::{Device, Tensor};
 use clap::{Args, ValueEnum};
-use distal_data::{Column, Dataset};
-use distal_nn::pi05::Pi05Obs;
-use distal_nn::pi05::normalize::Normalizer;
+use distal_data::Dataset;
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use sha2::{Digest, Sha256};
 
 use super::policy::ModelArgs;
 use crate::progress;
-use distal::pipeline::pi05_inputs::frame_images;
+use distal::pipeline::pi05_inputs::{Pi05Features, embed_frames};
 
 /// Which features (`--features`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -27,6 +25,15 @@ pub enum FeatureKind {
     /// PaliGemma LM outputs mean-pooled over the valid prefix tokens
     /// (images and prompt; 2048-d for Gemma 2B).
     PostLm,
+}
+
+impl From<FeatureKind> for Pi05Features {
+    fn from(k: FeatureKind) -> Self {
+        match k {
+            FeatureKind::Siglip => Self::Siglip,
+            FeatureKind::PostLm => Self::PostLm,
+        }
+    }
 }
 
 /// Embed the frames of a dataset with a pi0.5 checkpoint.
@@ -183,83 +190,19 @@ pub fn run(a: &EmbedArgs) -> Result<()> {
         return Ok(());
     }
 
-    let device = Device::Cpu;
-    let ckpt = a.model.checkpoint();
-    let model = ckpt.load(&device)?;
-    let cfg = model.config().clone();
-    let slots = ckpt.slot_cameras(&ds, &cfg)?;
-    let post = a.features == FeatureKind::PostLm;
-    let (prompts, norm) = if post {
-        (
-            Some(ckpt.prompts(&cfg)?),
-            Some(Normalizer::from_lerobot_dir(&a.model.model)?),
-        )
-    } else {
-        (None, None)
-    };
-    let mut cols: Vec<&str> = slots.iter().flatten().map(String::as_str).collect();
-    let has_state = ds.feature("observation.state").is_some();
-    if post && has_state {
-        cols.push("observation.state");
-    }
-
     let pb = progress::bar(frames.len() as u64, "embedding");
-    let mut feats: Vec<f32> = Vec::new();
-    let mut dim = 0;
-    let mut index = Vec::with_capacity(frames.len());
-    let mut episodes = Vec::with_capacity(frames.len());
-    // Read contiguous runs of the selection in batches.
-    let mut i = 0;
-    while i < frames.len() {
-        let mut j = i + 1;
-        while j < frames.len() && j - i < a.batch && frames[j] == frames[j - 1] + 1 {
-            j += 1;
-        }
-        let fr = ds.read_frames(frames[i]..frames[j - 1] + 1, Some(&cols))?;
-        let (images, masks) = frame_images(&fr, &slots, cfg.vision.image_size, &device)?;
-        let out = if post {
-            let prompts = prompts.as_ref().expect("post-LM has prompts");
-            let norm = norm.as_ref().expect("post-LM has stats");
-            let states = if has_state {
-                let raw = fr
-                    .column("observation.state")
-                    .and_then(Column::as_f32)
-                    .context("observation.state is not float32")?;
-                let w = raw.len() / fr.len().max(1);
-                Some(
-                    raw.chunks(w.max(1))
-                        .map(|s| norm.normalize_state(s))
-                        .collect::<Vec<_>>(),
-                )
-            } else {
-                None
-            };
-            let tasks: Vec<String> = fr
-                .task_index
-                .iter()
-                .map(|&t| ds.task(t).unwrap_or("").to_string())
-                .collect();
-            let tasks: Vec<&str> = tasks.iter().map(String::as_str).collect();
-            let (tokens, token_mask) =
-                prompts.batch(&tasks, states.as_deref(), &vec![None; tasks.len()], &device)?;
-            model.post_lm_features(&Pi05Obs {
-                images,
-                image_masks: masks,
-                tokens,
-                token_mask,
-            })?
-        } else {
-            model.siglip_features(&images, Some(&masks))?
-        };
-        dim = out.dim(1)?;
-        feats.extend(out.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?);
-        index.extend(fr.index.iter().copied());
-        episodes.extend(fr.episode_index.iter().copied());
-        pb.inc((j - i) as u64);
-        i = j;
-    }
+    let e = embed_frames(
+        &a.model.checkpoint(),
+        &ds,
+        &frames,
+        a.features.into(),
+        a.batch,
+        &|n| pb.set_position(n as u64),
+    )?;
     pb.finish_and_clear();
+    let (feats, dim, index, episodes) = (e.features, e.dim, e.index, e.episode_index);
 
+    let device = Device::Cpu;
     let rows = index.len();
     let tensors = [
         ("features", Tensor::from_vec(feats, (rows, dim), &device)?),

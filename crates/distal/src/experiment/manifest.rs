@@ -2,9 +2,10 @@
 //! changed.
 //!
 //! Every stage writes into `<run>/<stage>.partial/` and, once everything is
-//! written, adds `manifest.json` and renames the directory to
-//! `<run>/<stage>/`. A stage directory therefore either is complete or does
-//! not exist. The manifest's `key` hashes the stage's configuration and the
+//! written, adds `manifest.json` and moves the directory to `<run>/<stage>/`
+//! (an older result is swapped out through `<run>/<stage>.old/`, see
+//! [`distal_core::atomic::replace_dir`]). A stage directory therefore
+//! either is complete or does not exist. The manifest's `key` hashes the stage's configuration and the
 //! keys of the stages it read, so a changed knob upstream changes every key
 //! downstream.
 
@@ -124,11 +125,8 @@ impl RunDir {
             serde_json::to_string_pretty(&m)?.as_bytes(),
         )?;
         let dest = self.dir(stage);
-        if dest.exists() {
-            std::fs::remove_dir_all(&dest)
-                .with_context(|| format!("cannot replace {}", dest.display()))?;
-        }
-        std::fs::rename(&work, &dest)
+        let old = self.root.join(format!("{stage}.old"));
+        distal_core::atomic::replace_dir(&work, &dest, &old)
             .with_context(|| format!("cannot move {} into place", work.display()))?;
         Ok(m)
     }

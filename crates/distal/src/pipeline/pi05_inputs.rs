@@ -1,9 +1,9 @@
 //! A pi0.5 checkpoint and a LeRobot dataset's frames as its inputs: where
 //! the checkpoint and its tokenizer are ([`Pi05Checkpoint`]), which dataset
-//! camera feeds each of its image slots, and the frames' images as the
-//! model's image tensors ([`frame_images`]). `distal policy`, `distal
-//! embed`, `distal serve --policy pi05:DIR` and [`super::pi05_finetune`]
-//! use these.
+//! camera feeds each of its image slots, the frames' images as the model's
+//! image tensors ([`frame_images`]), and the frames' features, the kNN
+//! reward's inputs ([`embed_frames`]). `distal policy`, `distal embed`,
+//! `distal serve --policy pi05:DIR` and [`super::pi05_finetune`] use these.
 
 use std::path::PathBuf;
 
@@ -12,8 +12,9 @@ use candle_core::{DType, Device, Tensor};
 use distal_data::{Column, Dataset, Frames};
 use distal_nn::hf_tokenizer::HfTokenizer;
 use distal_nn::image::{Padding, rgb8_to_chw_padded};
+use distal_nn::pi05::normalize::Normalizer;
 use distal_nn::pi05::prompt::{PromptBuilder, PromptFormat};
-use distal_nn::pi05::{self, Pi05, Pi05Config};
+use distal_nn::pi05::{self, Pi05, Pi05Config, Pi05Obs};
 
 use crate::progress;
 
@@ -135,4 +136,125 @@ pub fn frame_images(
         distal_nn::image::to_tensor(data, b, s, size, device)?,
         Tensor::from_vec(mask, (b, s), device)?,
     ))
+}
+
+/// Which pi0.5 features [`embed_frames`] computes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Pi05Features {
+    /// SigLIP final-LayerNorm tokens mean-pooled over all patches of all
+    /// present cameras (pre-LM, 1152-d for So400m).
+    Siglip,
+    /// PaliGemma LM outputs mean-pooled over the valid prefix tokens
+    /// (images and prompt; 2048-d for Gemma 2B).
+    PostLm,
+}
+
+/// Features of dataset frames, row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Embedding {
+    /// `rows × dim` features.
+    pub features: Vec<f32>,
+    /// Feature dimension.
+    pub dim: usize,
+    /// The dataset `index` of each row.
+    pub index: Vec<i64>,
+    /// The `episode_index` of each row.
+    pub episode_index: Vec<i64>,
+}
+
+/// The `kind` features of `frames` (ascending positions in `ds`) under the
+/// checkpoint `ckpt`, read in contiguous runs of at most `batch` frames;
+/// `progress` gets the number of frames done.
+pub fn embed_frames(
+    ckpt: &Pi05Checkpoint,
+    ds: &Dataset,
+    frames: &[usize],
+    kind: Pi05Features,
+    batch: usize,
+    progress: &dyn Fn(usize),
+) -> Result<Embedding> {
+    if batch == 0 {
+        bail!("embedding needs batches of at least one frame");
+    }
+    let device = Device::Cpu;
+    let model = ckpt.load(&device)?;
+    let cfg = model.config().clone();
+    let slots = ckpt.slot_cameras(ds, &cfg)?;
+    let post = kind == Pi05Features::PostLm;
+    let (prompts, norm) = if post {
+        (
+            Some(ckpt.prompts(&cfg)?),
+            Some(Normalizer::from_lerobot_dir(&ckpt.model)?),
+        )
+    } else {
+        (None, None)
+    };
+    let mut cols: Vec<&str> = slots.iter().flatten().map(String::as_str).collect();
+    let has_state = ds.feature("observation.state").is_some();
+    if post && has_state {
+        cols.push("observation.state");
+    }
+
+    let mut out = Embedding {
+        features: Vec::new(),
+        dim: 0,
+        index: Vec::with_capacity(frames.len()),
+        episode_index: Vec::with_capacity(frames.len()),
+    };
+    // Read contiguous runs of the selection in batches.
+    let mut i = 0;
+    while i < frames.len() {
+        let mut j = i + 1;
+        while j < frames.len() && j - i < batch && frames[j] == frames[j - 1] + 1 {
+            j += 1;
+        }
+        let fr = ds.read_frames(frames[i]..frames[j - 1] + 1, Some(&cols))?;
+        let (images, masks) = frame_images(&fr, &slots, cfg.vision.image_size, &device)?;
+        let feats = if post {
+            let prompts = prompts.as_ref().expect("post-LM has prompts");
+            let norm = norm.as_ref().expect("post-LM has stats");
+            let states = if has_state {
+                let raw = fr
+                    .column("observation.state")
+                    .and_then(Column::as_f32)
+                    .context("observation.state is not float32")?;
+                let w = raw.len() / fr.len().max(1);
+                Some(
+                    raw.chunks(w.max(1))
+                        .map(|s| norm.normalize_state(s))
+                        .collect::<Vec<_>>(),
+                )
+            } else {
+                None
+            };
+            let tasks: Vec<String> = fr
+                .task_index
+                .iter()
+                .map(|&t| ds.task(t).unwrap_or("").to_string())
+                .collect();
+            let tasks: Vec<&str> = tasks.iter().map(String::as_str).collect();
+            let (tokens, token_mask) =
+                prompts.batch(&tasks, states.as_deref(), &vec![None; tasks.len()], &device)?;
+            model.post_lm_features(&Pi05Obs {
+                images,
+                image_masks: masks,
+                tokens,
+                token_mask,
+            })?
+        } else {
+            model.siglip_features(&images, Some(&masks))?
+        };
+        out.dim = feats.dim(1)?;
+        out.features.extend(
+            feats
+                .to_dtype(DType::F32)?
+                .flatten_all()?
+                .to_vec1::<f32>()?,
+        );
+        out.index.extend(fr.index.iter().copied());
+        out.episode_index.extend(fr.episode_index.iter().copied());
+        progress(j);
+        i = j;
+    }
+    Ok(out)
 }

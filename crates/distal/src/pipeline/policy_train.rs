@@ -53,9 +53,14 @@ impl PolicyFiles {
 pub enum Conditioning {
     /// The plain instruction (behaviour cloning, success-filtered SFT).
     None,
-    /// "Advantage: positive/negative" per frame (`true` = positive), dropped
-    /// with probability `dropout`.
-    Advantage { labels: Vec<bool>, dropout: f64 },
+    /// "Advantage: positive/negative" per frame, dropped with probability
+    /// `dropout`.
+    Advantage {
+        /// One label per frame of the store (`true` = positive).
+        labels: Vec<bool>,
+        /// Probability of training a frame on the bare instruction.
+        dropout: f64,
+    },
 }
 
 /// Training settings of one policy run.

@@ -106,32 +106,19 @@ pub fn figures(o: &RunOutputs, r: &Report) -> Result<()> {
                 ep.seed,
                 if ep.success { "success" } else { "failure" }
             ),
-            vec![
-                Line {
-                    name: "DistAL V".into(),
-                    points: pts(&o.distal.values),
-                    dashed: false,
-                    color: 0,
-                },
-                Line {
-                    name: "DistAL G".into(),
-                    points: pts(&o.distal.returns),
-                    dashed: true,
-                    color: 0,
-                },
-                Line {
-                    name: "RECAP V".into(),
-                    points: pts(&o.recap.values),
-                    dashed: false,
-                    color: 1,
-                },
-                Line {
-                    name: "RECAP G".into(),
-                    points: pts(&o.recap.returns),
-                    dashed: true,
-                    color: 1,
-                },
-            ],
+            [("DistAL", &o.distal, 0), ("RECAP", &o.recap, 1)]
+                .into_iter()
+                .flat_map(|(method, labels, color)| {
+                    [("V", &labels.values, false), ("G", &labels.returns, true)].map(
+                        |(what, v, dashed)| Line {
+                            name: format!("{method} {what}"),
+                            points: pts(v),
+                            dashed,
+                            color,
+                        },
+                    )
+                })
+                .collect(),
         ));
     }
     plots::line_panels(
