@@ -130,43 +130,40 @@ pub fn run(cfg: &ExperimentConfig, out: &Path, resume: bool, log: Log<'_>) -> Re
     let (eval_base, _) =
         stages::eval_stage(&mut ctx, "eval_base", "base", &base_dir, false, &k_base)?;
     let mut deploy_cache: Option<TokenCache> = None;
-    let arm = |name: &str, labels: Option<Labels>| Arm {
-        name: name.into(),
-        policy: name.into(),
-        what: name.into(),
-        store: &deploy,
-        labels,
-        inputs: vec![&k_deploy],
+    let mut arm = |name: &str, labels: Option<Labels>| {
+        let arm = Arm {
+            name: name.into(),
+            policy: name.into(),
+            what: name.into(),
+            store: &deploy,
+            labels,
+            inputs: vec![&k_deploy],
+        };
+        run_arm(&mut ctx, base, &arm, &mut deploy_cache)
     };
-    let sft = run_arm(&mut ctx, base, &arm("sft", None), &mut deploy_cache)?;
-    let recap_labels = Labels {
-        key: StageKey::new(
-            "labels_recap",
-            &(&cfg.value, &cfg.recap_c_fail),
-            &[&k_deploy],
-        ),
-        source: RewardSource::Binary {
-            c_fail: cfg.recap_c_fail,
-        },
-    };
-    let recap = run_arm(
-        &mut ctx,
-        base,
-        &arm("recap", Some(recap_labels)),
-        &mut deploy_cache,
+    let sft = arm("sft", None)?;
+    let recap = arm(
+        "recap",
+        Some(Labels {
+            key: StageKey::new(
+                "labels_recap",
+                &(&cfg.value, &cfg.recap_c_fail),
+                &[&k_deploy],
+            ),
+            source: RewardSource::Binary {
+                c_fail: cfg.recap_c_fail,
+            },
+        }),
     )?;
-    let distal_labels = Labels {
-        key: StageKey::new("labels_distal", &(&cfg.value, &cfg.reward), &[&k_detect]),
-        source: RewardSource::Distance {
-            distances: scores.get(DetectorId::KNN)?,
-            cfg: cfg.reward,
-        },
-    };
-    let distal = run_arm(
-        &mut ctx,
-        base,
-        &arm("distal", Some(distal_labels)),
-        &mut deploy_cache,
+    let distal = arm(
+        "distal",
+        Some(Labels {
+            key: StageKey::new("labels_distal", &(&cfg.value, &cfg.reward), &[&k_detect]),
+            source: RewardSource::Distance {
+                distances: scores.get(DetectorId::KNN)?,
+                cfg: cfg.reward,
+            },
+        }),
     )?;
     let distal_file = distal.labels.clone().expect("DistAL has labels");
 

@@ -71,6 +71,14 @@ fn render(
     Ok(())
 }
 
+/// The mean of the finite values of `v` (NaN when there are none).
+fn finite_mean(v: impl Iterator<Item = f64>) -> f64 {
+    let (sum, n) = v
+        .filter(|x| x.is_finite())
+        .fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
+    if n == 0 { f64::NAN } else { sum / n as f64 }
+}
+
 /// Mean of an episode's finite scores in each of `bins` equal slices of
 /// its normalised time.
 pub fn resample(scores: &[f64], bins: usize) -> Vec<f64> {
@@ -79,16 +87,7 @@ pub fn resample(scores: &[f64], bins: usize) -> Vec<f64> {
         .map(|b| {
             let lo = b * n / bins;
             let hi = ((b + 1) * n / bins).max(lo + 1).min(n);
-            let v: Vec<f64> = scores[lo.min(n)..hi]
-                .iter()
-                .copied()
-                .filter(|s| s.is_finite())
-                .collect();
-            if v.is_empty() {
-                f64::NAN
-            } else {
-                v.iter().sum::<f64>() / v.len() as f64
-            }
+            finite_mean(scores[lo.min(n)..hi].iter().copied())
         })
         .collect()
 }
@@ -105,18 +104,7 @@ pub fn mean_curve(
         .map(|&e| resample(&scores[layout.range(e)], bins))
         .collect();
     (0..bins)
-        .map(|b| {
-            let v: Vec<f64> = curves
-                .iter()
-                .map(|c| c[b])
-                .filter(|x| x.is_finite())
-                .collect();
-            if v.is_empty() {
-                f64::NAN
-            } else {
-                v.iter().sum::<f64>() / v.len() as f64
-            }
-        })
+        .map(|b| finite_mean(curves.iter().map(|c| c[b])))
         .collect()
 }
 
