@@ -8,7 +8,9 @@
 //! cores) threads.
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
-use distal_nn::policy::{MiniPi05, ObsBatch, PolicyConfig, flow_inputs};
+use distal_nn::flow::flow_inputs;
+use distal_nn::mini_pi05::{MiniPi05, PolicyConfig};
+use distal_nn::obs::ObsBatch;
 use distal_nn::train::{TrainConfig, Trainer};
 
 fn median(mut v: Vec<f64>) -> f64 {

@@ -6,7 +6,9 @@
 //! Run with `RAYON_NUM_THREADS=1` (as the `distal` binary does).
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
-use distal_nn::policy::{EncoderKind, MiniPi05, ObsBatch, PolicyConfig, flow_inputs, sample_noise};
+use distal_nn::flow::{SampleOpts, flow_inputs, sample_noise};
+use distal_nn::mini_pi05::{EncoderKind, MiniPi05, PolicyConfig};
+use distal_nn::obs::ObsBatch;
 use rand::SeedableRng;
 use std::time::Instant;
 
@@ -71,11 +73,11 @@ fn main() -> candle_core::Result<()> {
             let step = t0.elapsed().as_secs_f64() * 1e3;
             let n1 = sample_noise(&mut rng, 1, 8, 8, &dev)?;
             let t1 = Instant::now();
-            policy.sample(&one, None, 1.0, &n1, 10)?;
+            policy.sample(&one, &n1, &SampleOpts::conditional(10))?;
             let s1 = t1.elapsed().as_secs_f64() * 1e3;
             let nb = sample_noise(&mut rng, b, 8, 8, &dev)?;
             let t2 = Instant::now();
-            policy.sample(&train_obs, None, 1.0, &nb, 10)?;
+            policy.sample(&train_obs, &nb, &SampleOpts::conditional(10))?;
             let sb = t2.elapsed().as_secs_f64() * 1e3;
             if i > 0 {
                 t[m][0].push(step);

@@ -1,10 +1,16 @@
 //! Trainable building blocks, written so that gradients flow through every
-//! parameter.
+//! parameter: [`Linear`], [`LayerNorm`], [`rms`] and [`AdaRmsNorm`] (the
+//! adaRMS of both flow policies), [`Mlp`], [`Block`], attention
+//! ([`attention`], [`AttnProj`], [`key_mask`]), the sin-cos time embedding,
+//! and the seeded parameter initialiser ([`seeded_var_builder`]).
 //!
 //! candle 0.11's fused `softmax_last_dim`, `rms_norm`, `layer_norm` (on a
 //! contiguous input with a bias) and `sdpa` have no backward pass: gradients
-//! silently stop there. Everything here uses `candle_nn::ops::softmax` and
-//! explicit mean/variance norms instead.
+//! silently stop there, so nothing here calls them. On `f32` CPU tensors the
+//! softmax, the norms, quick-GELU and the bias add run through this crate's
+//! own fused kernels with hand-written backward passes ([`crate::fused`]);
+//! for any other dtype or device they fall back to differentiable
+//! compositions (`candle_nn::ops::softmax`, explicit mean/variance norms).
 //!
 //! Parameter names follow Hugging Face's SigLIP / Gemma checkpoints
 //! (`q_proj`, `layer_norm1`, `mlp.fc1`, …) so that loading a real checkpoint
@@ -221,10 +227,11 @@ pub fn rms(x: &Tensor, eps: f64) -> Result<Tensor> {
     x.broadcast_div(&(ms + eps)?.sqrt()?)
 }
 
-/// Adaptive RMSNorm (pi0.5's time conditioning): from a conditioning
-/// vector `c`, a zero-initialised dense layer gives `(scale, shift, gate)`;
-/// the output is `rms(x)·(1 + scale) + shift`, and the gate multiplies the
-/// residual branch that follows.
+/// Adaptive RMSNorm (pi0.5's time conditioning), of both flow policies:
+/// from a conditioning vector `c`, a zero-initialised dense layer gives
+/// `(scale, shift, gate)`; the output is `rms(x)·(1 + scale) + shift`, and
+/// the gate multiplies the residual branch that follows. The norm is
+/// computed in f32 and returned in `x`'s dtype (pi0.5 runs in bf16).
 #[derive(Debug, Clone)]
 pub struct AdaRmsNorm {
     dense: Linear,
@@ -243,14 +250,19 @@ impl AdaRmsNorm {
     /// `(normed, gate)` for `x` (B, T, D) and `cond` (B, C).
     pub fn forward(&self, x: &Tensor, cond: &Tensor) -> Result<(Tensor, Tensor)> {
         let d = x.dim(D::Minus1)?;
-        let m = self.dense.forward(cond)?.unsqueeze(1)?; // (B, 1, 3D)
+        let dtype = x.dtype();
+        let m = self
+            .dense
+            .forward(cond)?
+            .to_dtype(DType::F32)?
+            .unsqueeze(1)?; // (B, 1, 3D)
         let scale = m.narrow(D::Minus1, 0, d)?;
         let shift = m.narrow(D::Minus1, d, d)?;
         let gate = m.narrow(D::Minus1, 2 * d, d)?;
-        let y = rms(x, self.eps)?
+        let y = rms(&x.to_dtype(DType::F32)?, self.eps)?
             .broadcast_mul(&(scale + 1.0)?)?
             .broadcast_add(&shift)?;
-        Ok((y, gate))
+        Ok((y.to_dtype(dtype)?, gate.to_dtype(dtype)?))
     }
 }
 

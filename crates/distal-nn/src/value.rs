@@ -5,7 +5,7 @@
 //! * **Inputs:** the same conditioning the policy sees. The image part is
 //!   the *frozen* vision tower's output, cached: patch tokens
 //!   `(B, cameras·patches, vision width)` (e.g. from
-//!   [`crate::policy::MiniPi05::image_tokens`], detached), or pooled features
+//!   [`crate::mini_pi05::MiniPi05::image_tokens`], detached), or pooled features
 //!   `(B, vision width)` read as one token. The net has no vision tower of
 //!   its own, so an [`ObsBatch`] that only carries raw images is refused.
 //!   The tokens are detached: no gradient reaches the tower that made them.
@@ -16,27 +16,25 @@
 //!   masked), then a final LayerNorm. The paper's Gemma trunk is causal; this
 //!   one is bidirectional like the policy's prefix — the last token sees the
 //!   whole sequence either way.
-//! * **Head:** the last token's (the state token's) hidden state →
-//!   `Linear–GELU–Linear` → `num_bins` logits (GELU with erf, as torch's
-//!   `nn.GELU()`).
-//! * **Loss and prediction:** cross-entropy against soft targets over the
-//!   bins of [`ValueBins`] (one-hot, two-hot or HL-Gauss, from
-//!   `distal-core`), computed with `log_softmax` (differentiable); the
-//!   prediction is the expected bin centre under `softmax(logits)`.
+//! * **Head, loss and prediction:** the last token's (the state token's)
+//!   hidden state feeds the shared [`BinHead`] (`Linear–GELU–Linear` →
+//!   `num_bins` logits; cross-entropy against soft targets; the expected
+//!   bin centre), through [`ValueModel`].
 //!
 //! Parameter names (under the builder's prefix): `projector.{weight,bias}`,
 //! `trunk.embed_tokens.weight`, `trunk.state_proj.*`,
 //! `trunk.position_embedding.weight`, `trunk.layers.N.*` (the [`Block`]
 //! names), `trunk.norm.*`, `head.fc1.*`, `head.fc2.*`.
 
-use candle_core::{D, DType, Device, Module, Result, Tensor, bail};
+use candle_core::{DType, Device, Module, Result, Tensor, bail};
 use candle_nn::{Embedding, Init, VarBuilder, VarMap};
-use distal_core::bins::{TargetKind, ValueBins};
 use serde::{Deserialize, Serialize};
 
+use crate::mini_pi05::PolicyConfig;
 use crate::nn::{Block, LayerNorm, Linear, key_mask};
-use crate::policy::{ObsBatch, PolicyConfig};
+use crate::obs::ObsBatch;
 use crate::traits::ValueModel;
+use crate::value_head::BinHead;
 
 /// Sizes of the value net.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -142,25 +140,13 @@ impl ValueConfig {
 /// The value net (see the module docs).
 pub struct ValueNet {
     cfg: ValueConfig,
-    bins: ValueBins,
-    centres: Tensor,
     projector: Linear,
     embed_tokens: Embedding,
     state_proj: Linear,
     position_embedding: Tensor,
     layers: Vec<Block>,
     norm: LayerNorm,
-    head_fc1: Linear,
-    head_fc2: Linear,
-}
-
-/// `num_bins` return bins over [-1, 0] and their centres as an `f32`
-/// tensor `(num_bins,)` (the support of the expected value).
-pub(crate) fn bins_and_centres(num_bins: usize, device: &Device) -> Result<(ValueBins, Tensor)> {
-    let bins = ValueBins::new(num_bins).map_err(candle_core::Error::wrap)?;
-    let centres: Vec<f32> = bins.centres().iter().map(|&c| c as f32).collect();
-    let centres = Tensor::from_vec(centres, num_bins, device)?;
-    Ok((bins, centres))
+    head: BinHead,
 }
 
 impl ValueNet {
@@ -174,7 +160,6 @@ impl ValueNet {
     /// A value net reading (or creating) its parameters through `vb`.
     pub fn from_vb(vb: &VarBuilder, cfg: &ValueConfig) -> Result<Self> {
         cfg.check()?;
-        let (bins, centres) = bins_and_centres(cfg.num_bins, vb.device())?;
         let w = cfg.width;
         let trunk = vb.pp("trunk");
         let embed = trunk.pp("embed_tokens").get_with_hints(
@@ -205,7 +190,6 @@ impl ValueNet {
                 )
             })
             .collect::<Result<Vec<_>>>()?;
-        let head = vb.pp("head");
         Ok(Self {
             projector: Linear::new(&vb.pp("projector"), cfg.image_dim, w, true)?,
             embed_tokens: Embedding::new(embed, w),
@@ -213,11 +197,8 @@ impl ValueNet {
             position_embedding,
             layers,
             norm: LayerNorm::new(&trunk.pp("norm"), w, cfg.eps)?,
-            head_fc1: Linear::new(&head.pp("fc1"), w, cfg.head_hidden, true)?,
-            head_fc2: Linear::new(&head.pp("fc2"), cfg.head_hidden, cfg.num_bins, true)?,
+            head: BinHead::new(&vb.pp("head"), w, cfg.head_hidden, cfg.num_bins)?,
             cfg: cfg.clone(),
-            bins,
-            centres,
         })
     }
 
@@ -324,63 +305,14 @@ impl ValueNet {
         let t = x.dim(1)?;
         self.norm.forward(&x.narrow(1, t - 1, 1)?.squeeze(1)?)
     }
-
-    /// Logits over the bins, `(B, num_bins)`.
-    pub fn logits(&self, obs: &ObsBatch) -> Result<Tensor> {
-        let h = self.last_hidden(obs)?;
-        self.head_fc2
-            .forward(&self.head_fc1.forward(&h)?.gelu_erf()?)
-    }
 }
 
 impl ValueModel for ValueNet {
-    fn bins(&self) -> &ValueBins {
-        &self.bins
+    fn last_hidden(&self, obs: &ObsBatch) -> Result<Tensor> {
+        ValueNet::last_hidden(self, obs)
     }
 
-    fn centres(&self) -> &Tensor {
-        &self.centres
+    fn head(&self) -> &BinHead {
+        &self.head
     }
-
-    fn logits(&self, obs: &ObsBatch) -> Result<Tensor> {
-        ValueNet::logits(self, obs)
-    }
-}
-
-/// Mean over rows of the cross-entropy `-Σ_i t_i log softmax(l)_i` of
-/// `logits` against soft `targets` (both `(B, bins)`), as
-/// `torch.nn.functional.cross_entropy` with probability targets and
-/// `reduction="mean"`. Uses `candle_nn::ops::log_softmax` (a composition of
-/// differentiable ops). Target rows are used as given.
-pub fn cross_entropy(logits: &Tensor, targets: &Tensor) -> Result<Tensor> {
-    let (b, k) = logits.dims2()?;
-    if targets.dims() != [b, k] {
-        bail!(
-            "targets must match the logits' shape ({b}, {k}), got {:?}",
-            targets.dims()
-        );
-    }
-    if b == 0 {
-        bail!("cross-entropy of zero rows");
-    }
-    let logp = candle_nn::ops::log_softmax(logits, D::Minus1)?;
-    let t = targets.to_dtype(logp.dtype())?;
-    (t * logp)?.sum(1)?.mean(0)?.neg()
-}
-
-/// Target distributions for normalised `returns` in [-1, 0], `(n, bins)`
-/// `f32`: [`ValueBins::targets`] (one-hot, two-hot or HL-Gauss) converted to
-/// a tensor on `device`. Errors on a return that is not finite or outside
-/// [-1, 0].
-pub fn targets_tensor(
-    bins: &ValueBins,
-    returns: &[f64],
-    kind: TargetKind,
-    device: &Device,
-) -> Result<Tensor> {
-    let rows = bins
-        .targets(returns, kind)
-        .map_err(candle_core::Error::wrap)?;
-    let rows: Vec<f32> = rows.into_iter().map(|x| x as f32).collect();
-    Tensor::from_vec(rows, (returns.len(), bins.n_bins()), device)
 }

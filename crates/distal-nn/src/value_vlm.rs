@@ -14,12 +14,13 @@
 //! * **State** `(B, state_dim)` becomes one token through `state_proj`.
 //! * **Trunk:** the causal Gemma3 with positions `cumsum(valid) − 1`, so
 //!   padding does not shift the state token's position; the final-norm
-//!   hidden state of the last (state) token feeds the head
+//!   hidden state of the last (state) token feeds the shared [`BinHead`]
 //!   (`head.fc1` → GELU (erf, torch's `nn.GELU()`) → `head.fc2`).
-//! * **Loss and prediction:** cross-entropy against one-hot (the paper),
-//!   two-hot or HL-Gauss targets from `distal-core`
-//!   ([`crate::value::targets_tensor`], [`crate::value::cross_entropy`]);
-//!   the prediction is the expected bin centre under `softmax(logits)`.
+//! * **Loss and prediction** (through [`ValueModel`]): cross-entropy
+//!   against one-hot (the paper), two-hot or HL-Gauss targets from
+//!   `distal-core` ([`crate::value_head::targets_tensor`],
+//!   [`crate::value_head::cross_entropy`]); the prediction is the expected
+//!   bin centre under `softmax(logits)`.
 //! * **What trains** ([`Trainable`]): everything, everything but the
 //!   vision tower, or the head only; optionally not the token embeddings
 //!   (`freeze_embeddings`). Frozen parts are cut from the graph
@@ -36,13 +37,13 @@ use std::collections::HashMap;
 
 use candle_core::{DType, Device, Module, Result, Tensor, bail};
 use candle_nn::{VarBuilder, VarMap};
-use distal_core::bins::ValueBins;
 use serde::{Deserialize, Serialize};
 
 use crate::gemma3::{Gemma3, Gemma3Config};
 use crate::nn::Linear;
-use crate::policy::ObsBatch;
+use crate::obs::ObsBatch;
 use crate::traits::ValueModel;
+use crate::value_head::BinHead;
 use crate::vit::{Vit, VitConfig};
 
 /// Which parameters train.
@@ -137,14 +138,11 @@ impl VlmValueConfig {
 /// The paper's value net (see the module docs).
 pub struct VlmValueNet {
     cfg: VlmValueConfig,
-    bins: ValueBins,
-    centres: Tensor,
     vision: Vit,
     projector: Linear,
     lm: Gemma3,
     state_proj: Linear,
-    head_fc1: Linear,
-    head_fc2: Linear,
+    head: BinHead,
 }
 
 impl VlmValueNet {
@@ -159,19 +157,14 @@ impl VlmValueNet {
     /// missing or misshapen tensor fails with its name.
     pub fn from_vb(vb: &VarBuilder, cfg: &VlmValueConfig) -> Result<Self> {
         cfg.check()?;
-        let (bins, centres) = crate::value::bins_and_centres(cfg.num_bins, vb.device())?;
         let w = cfg.text.hidden_size;
-        let head = vb.pp("head");
         Ok(Self {
             vision: Vit::new(&vb.pp("vision").pp("vision_model"), &cfg.vision)?,
             projector: Linear::new(&vb.pp("projector"), cfg.vision.hidden_size, w, true)?,
             lm: Gemma3::new(&vb.pp("lm"), &cfg.text)?,
             state_proj: Linear::new(&vb.pp("state_proj"), cfg.state_dim, w, true)?,
-            head_fc1: Linear::new(&head.pp("fc1"), w, cfg.head_hidden, true)?,
-            head_fc2: Linear::new(&head.pp("fc2"), cfg.head_hidden, cfg.num_bins, true)?,
+            head: BinHead::new(&vb.pp("head"), w, cfg.head_hidden, cfg.num_bins)?,
             cfg: cfg.clone(),
-            bins,
-            centres,
         })
     }
 
@@ -292,26 +285,15 @@ impl VlmValueNet {
             _ => h,
         })
     }
-
-    /// Logits over the bins, `(B, num_bins)`.
-    pub fn logits(&self, obs: &ObsBatch) -> Result<Tensor> {
-        let h = self.last_hidden(obs)?;
-        self.head_fc2
-            .forward(&self.head_fc1.forward(&h)?.gelu_erf()?)
-    }
 }
 
 impl ValueModel for VlmValueNet {
-    fn bins(&self) -> &ValueBins {
-        &self.bins
+    fn last_hidden(&self, obs: &ObsBatch) -> Result<Tensor> {
+        VlmValueNet::last_hidden(self, obs)
     }
 
-    fn centres(&self) -> &Tensor {
-        &self.centres
-    }
-
-    fn logits(&self, obs: &ObsBatch) -> Result<Tensor> {
-        VlmValueNet::logits(self, obs)
+    fn head(&self) -> &BinHead {
+        &self.head
     }
 }
 

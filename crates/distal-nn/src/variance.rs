@@ -3,8 +3,8 @@
 //! much they disagree.
 //!
 //! For every observation: repeat it `N` times, sample `N` chunks `(H, A)`
-//! from `N` seeded noises through [`FlowPolicy::sample_actions`] (with the
-//! given guidance), take the spread across the `N` samples of every
+//! from `N` seeded noises through one [`FlowPolicy::sample_actions`] call
+//! with `times = N` (and the given guidance), take the spread across the `N` samples of every
 //! (step, action-dimension) entry, and average over steps and dimensions.
 //!
 //! * [`Reduction::Std`] (the default, the paper's "per-step standard
@@ -22,11 +22,12 @@
 //! on the observation, the policy and the seed, not on the batch it is
 //! scored in.
 
-use candle_core::{Result, Tensor, bail};
+use candle_core::{Result, bail};
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 
-use crate::policy::{ObsBatch, sample_noise};
+use crate::flow::{SampleOpts, sample_noise};
+use crate::obs::{ObsBatch, narrow_obs};
 use crate::traits::FlowPolicy;
 
 /// How the spread across samples is reduced to one score.
@@ -140,14 +141,13 @@ impl ChunkVariance {
             let c = narrow_obs(cond, start, g)?;
             let u = uncond.map(|u| narrow_obs(u, start, g)).transpose()?;
             let nz = noise.broadcast_as((n, g, h, a))?.reshape((n * g, h, a))?;
-            let chunks = policy.sample_actions_repeated(
-                &c,
-                u.as_ref(),
-                self.cfg.guidance,
-                &nz,
-                self.cfg.steps,
-                n,
-            )?;
+            let opts = SampleOpts {
+                uncond: u.as_ref(),
+                guidance: self.cfg.guidance,
+                steps: self.cfg.steps,
+                times: n,
+            };
+            let chunks = policy.sample_actions(&c, &nz, &opts)?;
             if chunks.dims() != [n * g, h, a] {
                 bail!(
                     "policy returned chunks {:?}, expected ({}, {h}, {a})",
@@ -183,29 +183,4 @@ impl ChunkVariance {
         }
         total / ha as f64
     }
-}
-
-/// Observations `start..start + len` of a batch.
-pub fn narrow_obs(o: &ObsBatch, start: usize, len: usize) -> Result<ObsBatch> {
-    let n = |t: &Tensor| t.narrow(0, start, len);
-    Ok(ObsBatch {
-        images: o.images.as_ref().map(n).transpose()?,
-        image_tokens: o.image_tokens.as_ref().map(n).transpose()?,
-        state: n(&o.state)?,
-        tokens: n(&o.tokens)?,
-        token_mask: n(&o.token_mask)?,
-    })
-}
-
-/// The batch repeated `times` times along the batch dimension, sample-major:
-/// row `s·B + b` is observation `b`.
-pub fn repeat_obs(o: &ObsBatch, times: usize) -> Result<ObsBatch> {
-    let r = |t: &Tensor| Tensor::cat(&vec![t; times], 0);
-    Ok(ObsBatch {
-        images: o.images.as_ref().map(r).transpose()?,
-        image_tokens: o.image_tokens.as_ref().map(r).transpose()?,
-        state: r(&o.state)?,
-        tokens: r(&o.tokens)?,
-        token_mask: r(&o.token_mask)?,
-    })
 }

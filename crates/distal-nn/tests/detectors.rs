@@ -8,7 +8,9 @@ use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::{Optimizer, VarMap};
 use distal_core::auroc::{Aggregation, auroc_per_timestep, auroc_per_trajectory};
 use distal_core::episodes::EpisodeLayout;
-use distal_nn::policy::{MiniPi05, ObsBatch, PolicyConfig, flow_inputs, sample_noise};
+use distal_nn::flow::{SampleOpts, flow_inputs, sample_noise};
+use distal_nn::mini_pi05::{MiniPi05, PolicyConfig};
+use distal_nn::obs::{ObsBatch, repeat_obs};
 use distal_nn::tokenizer::{AdvantageLabel, WordTokenizer, prompt};
 use distal_nn::traits::{Detector, FlowPolicy};
 use distal_nn::vae::{Standardizer, Vae, VaeConfig};
@@ -610,16 +612,8 @@ impl FlowPolicy for IgnoresNoise {
     fn action_dim(&self) -> usize {
         self.0.action_dim()
     }
-    fn sample_actions(
-        &self,
-        cond: &ObsBatch,
-        uncond: Option<&ObsBatch>,
-        w: f64,
-        noise: &Tensor,
-        steps: usize,
-    ) -> Result<Tensor> {
-        self.0
-            .sample_actions(cond, uncond, w, &noise.zeros_like()?, steps)
+    fn sample_actions(&self, cond: &ObsBatch, noise: &Tensor, opts: &SampleOpts) -> Result<Tensor> {
+        self.0.sample_actions(cond, &noise.zeros_like()?, opts)
     }
 }
 
@@ -634,15 +628,10 @@ impl FlowPolicy for ScaledNoise {
     fn action_dim(&self) -> usize {
         3
     }
-    fn sample_actions(
-        &self,
-        cond: &ObsBatch,
-        _: Option<&ObsBatch>,
-        _: f64,
-        noise: &Tensor,
-        _: usize,
-    ) -> Result<Tensor> {
-        let offset = cond.state.sum_keepdim(1)?.unsqueeze(2)?; // (B, 1, 1)
+    fn sample_actions(&self, cond: &ObsBatch, noise: &Tensor, opts: &SampleOpts) -> Result<Tensor> {
+        // No prefix cache: the observations repeated, one row per sample.
+        let cond = repeat_obs(cond, opts.times)?;
+        let offset = cond.state.sum_keepdim(1)?.unsqueeze(2)?; // (times·B, 1, 1)
         (noise * self.0)?.broadcast_add(&offset)
     }
 }

@@ -10,6 +10,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
+use distal_nn::flow::SampleOpts;
 use distal_nn::hf_tokenizer::HfTokenizer;
 use distal_nn::pi05::normalize::Normalizer;
 use distal_nn::pi05::prompt::{PromptBuilder, PromptFormat};
@@ -156,18 +157,27 @@ fn velocity_and_sampled_actions_match() {
     let noise = inp.get("noise");
     let steps = config().num_inference_steps;
     assert_eq!(steps, 10);
-    let au = m.sample_actions(&u, None, 1.0, &noise, steps).unwrap();
+    let au = m
+        .sample_actions(&u, &noise, &SampleOpts::conditional(steps))
+        .unwrap();
     assert_close("actions_uncond", &au, &out["actions_uncond"]);
-    let ac = m.sample_actions(&c, None, 1.0, &noise, steps).unwrap();
+    let ac = m
+        .sample_actions(&c, &noise, &SampleOpts::conditional(steps))
+        .unwrap();
     assert_close("actions_cond", &ac, &out["actions_cond"]);
     // w = 1 with an unconditional branch is the conditional sample exactly.
-    let a1 = m.sample_actions(&c, Some(&u), 1.0, &noise, steps).unwrap();
+    let guided = |w| SampleOpts {
+        uncond: Some(&u),
+        guidance: w,
+        ..SampleOpts::conditional(steps)
+    };
+    let a1 = m.sample_actions(&c, &noise, &guided(1.0)).unwrap();
     assert_eq!(rel(&a1, &ac), 0.0);
     let meta: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(fixtures().join("meta.json")).unwrap())
             .unwrap();
     let w = meta["cfg_w"].as_f64().unwrap();
-    let acfg = m.sample_actions(&c, Some(&u), w, &noise, steps).unwrap();
+    let acfg = m.sample_actions(&c, &noise, &guided(w)).unwrap();
     assert_close("actions_cfg", &acfg, &out["actions_cfg"]);
     // The advantage suffix matters: the branches differ well beyond the
     // tolerance, so the comparisons above can tell them apart.
@@ -180,7 +190,9 @@ fn batch_rows_are_independent() {
     let inp = Inputs::load();
     let c = inp.obs("cond");
     let noise = inp.get("noise");
-    let both = m.sample_actions(&c, None, 1.0, &noise, 4).unwrap();
+    let both = m
+        .sample_actions(&c, &noise, &SampleOpts::conditional(4))
+        .unwrap();
     for i in 0..2 {
         let one = Pi05Obs {
             images: c.images.narrow(0, i, 1).unwrap(),
@@ -189,7 +201,11 @@ fn batch_rows_are_independent() {
             token_mask: c.token_mask.narrow(0, i, 1).unwrap(),
         };
         let a = m
-            .sample_actions(&one, None, 1.0, &noise.narrow(0, i, 1).unwrap(), 4)
+            .sample_actions(
+                &one,
+                &noise.narrow(0, i, 1).unwrap(),
+                &SampleOpts::conditional(4),
+            )
             .unwrap();
         assert_close("batch row", &a, &both.narrow(0, i, 1).unwrap());
     }
@@ -214,12 +230,23 @@ fn repeated_sampling_reuses_the_prefix_and_equals_repeated_observations() {
     let (b, h, a) = one.dims3().unwrap();
     let noise = Tensor::randn(0f32, 1.0, (times * b, h, a), &Device::Cpu).unwrap();
     for (w, branch) in [(1.0, None), (1.5, Some(&u))] {
-        let once = m
-            .sample_actions_repeated(&c, branch, w, &noise, 4, times)
-            .unwrap();
+        let opts = SampleOpts {
+            uncond: branch,
+            guidance: w,
+            steps: 4,
+            times,
+        };
+        let once = m.sample_actions(&c, &noise, &opts).unwrap();
         let ur = branch.map(rep);
         let each = m
-            .sample_actions(&rep(&c), ur.as_ref(), w, &noise, 4)
+            .sample_actions(
+                &rep(&c),
+                &noise,
+                &SampleOpts {
+                    times: 1,
+                    ..opts.with_uncond(ur.as_ref())
+                },
+            )
             .unwrap();
         assert_close("repeated samples", &once, &each);
         // Samples of one observation differ (different noise).
@@ -262,7 +289,7 @@ fn openpi_naming_loads_the_same_model() {
     let out = outputs();
     let c = inp.obs("cond");
     let a = m
-        .sample_actions(&c, None, 1.0, &inp.get("noise"), 10)
+        .sample_actions(&c, &inp.get("noise"), &SampleOpts::conditional(10))
         .unwrap();
     assert_close("openpi actions_cond", &a, &out["actions_cond"]);
     let w = Weights::read(&fixtures().join("openpi/model.safetensors"), &Device::Cpu).unwrap();
@@ -286,7 +313,11 @@ fn bf16_checkpoint_loads_and_matches_its_rounded_weights() {
     let v = m.velocity(&cache, &inp.get("x_t"), &inp.get("t")).unwrap();
     assert_close("velocity_bf16", &v, &out["velocity_bf16"]);
     let a = m
-        .sample_actions(&inp.obs("cond"), None, 1.0, &inp.get("noise"), 10)
+        .sample_actions(
+            &inp.obs("cond"),
+            &inp.get("noise"),
+            &SampleOpts::conditional(10),
+        )
         .unwrap();
     assert_close("actions_cond_bf16", &a, &out["actions_cond_bf16"]);
     // …and differs from the f32 model by more than the tolerance.

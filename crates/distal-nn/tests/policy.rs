@@ -5,9 +5,9 @@
 use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::{Optimizer, VarMap};
 use distal_nn::cnn::CnnConfig;
-use distal_nn::policy::{
-    BACKBONE_PREFIXES, EncoderKind, MiniPi05, ObsBatch, PolicyConfig, flow_inputs, sample_noise,
-};
+use distal_nn::flow::{SampleOpts, flow_inputs, sample_noise};
+use distal_nn::mini_pi05::{BACKBONE_PREFIXES, EncoderKind, MiniPi05, PolicyConfig};
+use distal_nn::obs::{ObsBatch, repeat_obs};
 use distal_nn::tokenizer::{AdvantageLabel, WordTokenizer, prompt};
 use distal_nn::vit::VitConfig;
 use rand::SeedableRng;
@@ -277,7 +277,7 @@ fn memorises_a_handful_of_chunks() -> Result<()> {
     for _ in 0..600 {
         // Repeat the 4 chunks 8 times with different noise and times.
         let reps = 8;
-        let obs_r = repeat(&obs, reps)?;
+        let obs_r = repeat_obs(&obs, reps)?;
         let act_r = Tensor::cat(&vec![&actions; reps], 0)?;
         let (noise, t) = flow_inputs(
             &mut rng,
@@ -295,7 +295,7 @@ fn memorises_a_handful_of_chunks() -> Result<()> {
         cfg.action_dim,
         &Device::Cpu,
     )?;
-    let sampled = policy.sample(&obs, None, 1.0, &noise, 10)?;
+    let sampled = policy.sample(&obs, &noise, &SampleOpts::conditional(10))?;
     let mse = (sampled - &actions)?
         .sqr()?
         .mean_all()?
@@ -306,17 +306,6 @@ fn memorises_a_handful_of_chunks() -> Result<()> {
         "sampled chunks MSE {mse} vs action variance {var}"
     );
     Ok(())
-}
-
-fn repeat(o: &ObsBatch, n: usize) -> Result<ObsBatch> {
-    let r = |t: &Tensor| Tensor::cat(&vec![t; n], 0);
-    Ok(ObsBatch {
-        images: o.images.as_ref().map(r).transpose()?,
-        image_tokens: o.image_tokens.as_ref().map(r).transpose()?,
-        state: r(&o.state)?,
-        tokens: r(&o.tokens)?,
-        token_mask: r(&o.token_mask)?,
-    })
 }
 
 #[test]
@@ -344,23 +333,28 @@ fn cfg_limits_are_exact() -> Result<()> {
         &Device::Cpu,
     )?;
     let c = policy
-        .sample(&cond, None, 1.0, &noise, 10)?
+        .sample(&cond, &noise, &SampleOpts::conditional(10))?
         .flatten_all()?
         .to_vec1::<f32>()?;
     let u = policy
-        .sample(&uncond, None, 1.0, &noise, 10)?
+        .sample(&uncond, &noise, &SampleOpts::conditional(10))?
         .flatten_all()?
         .to_vec1::<f32>()?;
+    let guided = |w| SampleOpts {
+        uncond: Some(&uncond),
+        guidance: w,
+        ..SampleOpts::conditional(10)
+    };
     let w1 = policy
-        .sample(&cond, Some(&uncond), 1.0, &noise, 10)?
+        .sample(&cond, &noise, &guided(1.0))?
         .flatten_all()?
         .to_vec1::<f32>()?;
     let w0 = policy
-        .sample(&cond, Some(&uncond), 0.0, &noise, 10)?
+        .sample(&cond, &noise, &guided(0.0))?
         .flatten_all()?
         .to_vec1::<f32>()?;
     let w2 = policy
-        .sample(&cond, Some(&uncond), 2.0, &noise, 10)?
+        .sample(&cond, &noise, &guided(2.0))?
         .flatten_all()?
         .to_vec1::<f32>()?;
     assert_eq!(w1, c, "w = 1 is the conditional sample");
@@ -405,13 +399,26 @@ fn repeated_sampling_equals_sampling_repeated_observations() -> Result<()> {
         &Device::Cpu,
     )?;
     for (w, u) in [(1.0, None), (2.0, Some(&uncond))] {
+        let opts = SampleOpts {
+            uncond: u,
+            guidance: w,
+            steps: 5,
+            times,
+        };
         let once = policy
-            .sample_repeated(&cond, u, w, &noise, 5, times)?
+            .sample(&cond, &noise, &opts)?
             .flatten_all()?
             .to_vec1::<f32>()?;
-        let ur = u.map(|u| repeat(u, times)).transpose()?;
+        let ur = u.map(|u| repeat_obs(u, times)).transpose()?;
         let each = policy
-            .sample(&repeat(&cond, times)?, ur.as_ref(), w, &noise, 5)?
+            .sample(
+                &repeat_obs(&cond, times)?,
+                &noise,
+                &SampleOpts {
+                    times: 1,
+                    ..opts.with_uncond(ur.as_ref())
+                },
+            )?
             .flatten_all()?
             .to_vec1::<f32>()?;
         assert_eq!(once.len(), each.len());
@@ -455,7 +462,7 @@ fn flow_samples_loss_equals_the_loss_of_repeated_observations() -> Result<()> {
     // auxiliary term is a mean, unchanged by repetition).
     let reps = Tensor::cat(&vec![&actions; k], 0)?;
     let each = policy
-        .loss(&repeat(&obs, k)?, &reps, &noise, &t)?
+        .loss(&repeat_obs(&obs, k)?, &reps, &noise, &t)?
         .to_scalar::<f32>()?;
     assert!((many - each).abs() <= 1e-5 * each.abs(), "{many} vs {each}");
     // Every parameter still gets a gradient through the repeated cache
@@ -495,11 +502,11 @@ fn save_load_gives_identical_outputs() -> Result<()> {
         &Device::Cpu,
     )?;
     let a = policy
-        .sample(&obs, None, 1.0, &noise, 10)?
+        .sample(&obs, &noise, &SampleOpts::conditional(10))?
         .flatten_all()?
         .to_vec1::<f32>()?;
     let b = policy2
-        .sample(&obs, None, 1.0, &noise, 10)?
+        .sample(&obs, &noise, &SampleOpts::conditional(10))?
         .flatten_all()?
         .to_vec1::<f32>()?;
     assert_eq!(a, b);

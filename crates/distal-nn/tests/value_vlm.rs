@@ -15,10 +15,10 @@ use distal_core::bins::TargetKind;
 use distal_core::episodes::EpisodeLayout;
 use distal_core::returns::{ReturnConfig, normalised_returns};
 use distal_core::reward::recap_rewards;
-use distal_nn::policy::ObsBatch;
+use distal_nn::obs::ObsBatch;
 use distal_nn::train::{TrainConfig, Trainer, gradient_report};
 use distal_nn::traits::ValueModel;
-use distal_nn::value::cross_entropy;
+use distal_nn::value_head::cross_entropy;
 use distal_nn::value_vlm::{Trainable, VlmValueConfig, VlmValueNet, assign_pretrained};
 
 fn fixture(name: &str) -> PathBuf {

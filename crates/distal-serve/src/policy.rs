@@ -6,10 +6,11 @@
 use std::time::Duration;
 
 use candle_core::{Device, Tensor};
+use distal_nn::flow::SampleOpts;
+use distal_nn::obs::ObsBatch;
 use distal_nn::pi05::normalize::Normalizer;
 use distal_nn::pi05::prompt::PromptBuilder;
 use distal_nn::pi05::{Pi05, Pi05Obs};
-use distal_nn::policy::ObsBatch;
 use distal_nn::tokenizer::{AdvantageLabel, WordTokenizer, prompt};
 use distal_nn::traits::FlowPolicy;
 use rand::SeedableRng;
@@ -169,11 +170,13 @@ impl<P: FlowPolicy + Send + 'static> FlowServePolicy<P> {
         } else {
             None
         };
-        let noise =
-            distal_nn::policy::sample_noise(&mut self.rng, items.len(), h, a, &Device::Cpu)?;
-        let out =
-            self.policy
-                .sample_actions(&cond, uncond.as_ref(), c.cfg_weight, &noise, self.steps)?;
+        let noise = distal_nn::flow::sample_noise(&mut self.rng, items.len(), h, a, &Device::Cpu)?;
+        let opts = SampleOpts {
+            uncond: uncond.as_ref(),
+            guidance: c.cfg_weight,
+            ..SampleOpts::conditional(self.steps)
+        };
+        let out = self.policy.sample_actions(&cond, &noise, &opts)?;
         out.to_vec3::<f32>()
             .map(|v| v.into_iter().map(|r| r.concat()).collect())
     }
@@ -333,16 +336,19 @@ impl Pi05ServePolicy {
         } else {
             None
         };
-        let noise = distal_nn::policy::sample_noise(
+        let noise = distal_nn::flow::sample_noise(
             &mut self.rng,
             items.len(),
             cfg.chunk_size,
             cfg.max_action_dim,
             self.model.device(),
         )?;
-        let out =
-            self.model
-                .sample_actions(&cond, uncond.as_ref(), c.cfg_weight, &noise, self.steps)?;
+        let opts = SampleOpts {
+            uncond: uncond.as_ref(),
+            guidance: c.cfg_weight,
+            ..SampleOpts::conditional(self.steps)
+        };
+        let out = self.model.sample_actions(&cond, &noise, &opts)?;
         let out = out.narrow(2, 0, cfg.action_dim)?.to_vec3::<f32>()?;
         Ok(out
             .into_iter()

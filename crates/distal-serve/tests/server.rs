@@ -9,7 +9,7 @@ use std::net::TcpStream;
 use std::time::{Duration, Instant};
 
 use candle_nn::VarMap;
-use distal_nn::policy::{MiniPi05, PolicyConfig};
+use distal_nn::mini_pi05::{MiniPi05, PolicyConfig};
 use distal_nn::tokenizer::{AdvantageLabel, WordTokenizer};
 use distal_serve::codec::{self, Dtype, Map, NdArray, Value};
 use distal_serve::mapping::{InputSpec, PolicyInput};

@@ -5,7 +5,7 @@ mod common;
 use distal::experiment::PolicyFiles;
 use distal::pipeline::rollout::obs_batch;
 use distal::pipeline::{frames::FrameStore, rollout::*};
-use distal_nn::policy::PolicyConfig;
+use distal_nn::mini_pi05::PolicyConfig;
 use distal_nn::tokenizer::WordTokenizer;
 use distal_nn::train::TrainConfig;
 use distal_sim::{Env, TaskKind, Variant, record};

@@ -5,7 +5,8 @@ mod common;
 use candle_core::{Device, Tensor};
 use distal::pipeline::{frames::FrameStore, rollout::obs_batch};
 use distal_core::EpisodeLayout;
-use distal_nn::policy::{MiniPi05, PolicyConfig};
+use distal_nn::flow::SampleOpts;
+use distal_nn::mini_pi05::{MiniPi05, PolicyConfig};
 use distal_nn::tokenizer::{WordTokenizer, prompt};
 use distal_sim::{Env, LAYOUT_DIM, Observation, TaskKind, Variant, record};
 use rand::SeedableRng;
@@ -89,9 +90,9 @@ fn main() -> anyhow::Result<()> {
                         obs_batch(&[&o], cams, &[prompt(env.instruction(), None)], &tok, &dev)?;
                     obs.state =
                         Tensor::from_vec(state_of(&o, &env, private), (1, 8 + LAYOUT_DIM), &dev)?;
-                    let noise = distal_nn::policy::sample_noise(&mut rng, 1, 8, 8, &dev)?;
+                    let noise = distal_nn::flow::sample_noise(&mut rng, 1, 8, 8, &dev)?;
                     let chunk = policy
-                        .sample(&obs, None, 1.0, &noise, 10)?
+                        .sample(&obs, &noise, &SampleOpts::conditional(10))?
                         .to_vec3::<f32>()?;
                     for st in chunk[0].iter().take(4) {
                         let mut act = [0f32; 8];

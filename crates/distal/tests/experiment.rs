@@ -147,7 +147,7 @@ fn pixel_only_protocol_with_perception_pretraining_runs() {
         serde_json::from_str(&std::fs::read_to_string(base.join("perception.json")).unwrap())
             .unwrap();
     assert_eq!(p.steps, 3);
-    let policy: distal_nn::policy::PolicyConfig =
+    let policy: distal_nn::mini_pi05::PolicyConfig =
         serde_json::from_str(&std::fs::read_to_string(base.join("policy.json")).unwrap()).unwrap();
     assert_eq!(
         policy.state_dim,

@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 
 use candle_nn::VarMap;
 use distal::experiment::PolicyFiles;
-use distal_nn::policy::{MiniPi05, PolicyConfig};
+use distal_nn::mini_pi05::{MiniPi05, PolicyConfig};
 use distal_nn::tokenizer::WordTokenizer;
 use distal_serve::Client;
 use distal_serve::codec::{Dtype, Map, NdArray, Value};

@@ -33,7 +33,11 @@ pub mod train;
 
 use std::path::{Path, PathBuf};
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Device, Result as CResult, Tensor};
+
+use crate::flow::SampleOpts;
+use crate::obs::ObsBatch;
+use crate::traits::{Encoder, FlowPolicy};
 
 pub use config::{GemmaSizes, Pi05Config, Sizes, VisionSizes};
 pub use load::{Naming, Weights};
@@ -124,10 +128,10 @@ pub fn load_dir(dir: &Path, dtype: DType, device: &Device) -> Result<Pi05> {
     load::build(&weights, &cfg, dtype, device)
 }
 
-/// A batch of observations from the benchmark tier's [`crate::policy::ObsBatch`]:
-/// every camera present, the prompt ids as given (they must be PaliGemma
-/// ids), the state unused (pi0.5 reads it from the prompt, if at all).
-pub fn obs_from_batch(obs: &crate::policy::ObsBatch) -> candle_core::Result<Pi05Obs> {
+/// A batch of observations from the crate's [`ObsBatch`]: every camera
+/// present, the prompt ids as given (they must be PaliGemma ids), the state
+/// unused (pi0.5 reads it from the prompt, if at all).
+pub fn obs_from_batch(obs: &ObsBatch) -> candle_core::Result<Pi05Obs> {
     let Some(images) = &obs.images else {
         candle_core::bail!(
             "pi0.5 needs images in the observation batch (cached tokens are not supported)"
@@ -142,7 +146,7 @@ pub fn obs_from_batch(obs: &crate::policy::ObsBatch) -> candle_core::Result<Pi05
     })
 }
 
-impl crate::traits::FlowPolicy for Pi05 {
+impl FlowPolicy for Pi05 {
     fn action_horizon(&self) -> usize {
         self.config().chunk_size
     }
@@ -156,39 +160,23 @@ impl crate::traits::FlowPolicy for Pi05 {
 
     fn sample_actions(
         &self,
-        cond: &crate::policy::ObsBatch,
-        uncond: Option<&crate::policy::ObsBatch>,
-        w: f64,
+        cond: &ObsBatch,
         noise: &Tensor,
-        steps: usize,
-    ) -> candle_core::Result<Tensor> {
+        opts: &SampleOpts,
+    ) -> CResult<Tensor> {
         let c = obs_from_batch(cond)?;
-        let u = uncond.map(obs_from_batch).transpose()?;
-        Pi05::sample_actions(self, &c, u.as_ref(), w, noise, steps)
-    }
-
-    fn sample_actions_repeated(
-        &self,
-        cond: &crate::policy::ObsBatch,
-        uncond: Option<&crate::policy::ObsBatch>,
-        w: f64,
-        noise: &Tensor,
-        steps: usize,
-        times: usize,
-    ) -> candle_core::Result<Tensor> {
-        let c = obs_from_batch(cond)?;
-        let u = uncond.map(obs_from_batch).transpose()?;
-        Pi05::sample_actions_repeated(self, &c, u.as_ref(), w, noise, steps, times)
+        let u = opts.uncond.map(obs_from_batch).transpose()?;
+        Pi05::sample_actions(self, &c, noise, &opts.with_uncond(u.as_ref()))
     }
 }
 
-impl crate::traits::Encoder for Pi05 {
+impl Encoder for Pi05 {
     fn feature_dim(&self) -> usize {
         self.config().vision.hidden_size
     }
 
     /// SigLIP tokens mean-pooled over all patches of all cameras.
-    fn encode(&self, images: &Tensor) -> candle_core::Result<Tensor> {
+    fn encode(&self, images: &Tensor) -> CResult<Tensor> {
         self.siglip_features(images, None)
     }
 }

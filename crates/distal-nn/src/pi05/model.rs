@@ -9,8 +9,9 @@ use candle_core::{D, DType, Device, Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use super::config::{GemmaSizes, Pi05Config};
+use crate::flow::{RepeatRows, SampleOpts, sample_cached};
 use crate::gemma::{GemmaMlp, GqaProj, RmsNorm, apply_rope, gqa_attention, rope_cos_sin};
-use crate::nn::{Linear, rms};
+use crate::nn::{AdaRmsNorm, Linear};
 use crate::vit::Vit;
 
 /// The name prefix of the vision tower.
@@ -120,38 +121,9 @@ impl Pi05Cache {
     }
 }
 
-/// adaRMS: `rms(x)·(1 + scale) + shift` with `(scale, shift, gate)` from a
-/// dense layer on the time conditioning; computed in f32.
-#[derive(Debug, Clone)]
-struct AdaRms {
-    dense: Linear,
-    eps: f64,
-}
-
-impl AdaRms {
-    fn new(vb: &VarBuilder, dim: usize, eps: f64) -> Result<Self> {
-        Ok(Self {
-            dense: Linear::zeros(&vb.pp("dense"), dim, 3 * dim)?,
-            eps,
-        })
-    }
-
-    /// `(normed, gate)` for `x` `(B, T, D)` and `cond` `(B, D)`.
-    fn forward(&self, x: &Tensor, cond: &Tensor) -> Result<(Tensor, Tensor)> {
-        let d = x.dim(D::Minus1)?;
-        let dtype = x.dtype();
-        let m = self
-            .dense
-            .forward(cond)?
-            .to_dtype(DType::F32)?
-            .unsqueeze(1)?;
-        let scale = m.narrow(D::Minus1, 0, d)?;
-        let shift = m.narrow(D::Minus1, d, d)?;
-        let gate = m.narrow(D::Minus1, 2 * d, d)?;
-        let y = rms(&x.to_dtype(DType::F32)?, self.eps)?
-            .broadcast_mul(&(scale + 1.0)?)?
-            .broadcast_add(&shift)?;
-        Ok((y.to_dtype(dtype)?, gate.to_dtype(dtype)?))
+impl RepeatRows for Pi05Cache {
+    fn repeat_rows(&self, parts: usize, times: usize) -> Result<Self> {
+        self.repeat(parts, times)
     }
 }
 
@@ -165,9 +137,9 @@ struct LmLayer {
 
 #[derive(Debug, Clone)]
 struct ExpertLayer {
-    input_layernorm: AdaRms,
+    input_layernorm: AdaRmsNorm,
     self_attn: GqaProj,
-    post_attention_layernorm: AdaRms,
+    post_attention_layernorm: AdaRmsNorm,
     mlp: GemmaMlp,
 }
 
@@ -185,7 +157,7 @@ pub struct Pi05 {
     lm_layers: Vec<LmLayer>,
     lm_norm: RmsNorm,
     expert_layers: Vec<ExpertLayer>,
-    expert_norm: AdaRms,
+    expert_norm: AdaRmsNorm,
     action_in_proj: Linear,
     action_out_proj: Linear,
     time_mlp_in: Linear,
@@ -238,10 +210,16 @@ impl Pi05 {
             .map(|i| {
                 let l = ex.pp("layers").pp(i.to_string());
                 Ok(ExpertLayer {
-                    input_layernorm: AdaRms::new(&l.pp("input_layernorm"), e.width, eps)?,
+                    input_layernorm: AdaRmsNorm::new(
+                        &l.pp("input_layernorm"),
+                        e.width,
+                        e.width,
+                        eps,
+                    )?,
                     self_attn: gqa(&l.pp("self_attn"), e)?,
-                    post_attention_layernorm: AdaRms::new(
+                    post_attention_layernorm: AdaRmsNorm::new(
                         &l.pp("post_attention_layernorm"),
+                        e.width,
                         e.width,
                         eps,
                     )?,
@@ -249,7 +227,7 @@ impl Pi05 {
                 })
             })
             .collect::<Result<Vec<_>>>()?;
-        let expert_norm = AdaRms::new(&ex.pp("norm"), e.width, eps)?;
+        let expert_norm = AdaRmsNorm::new(&ex.pp("norm"), e.width, e.width, eps)?;
         Ok(Self {
             cfg: cfg.clone(),
             vision,
@@ -517,62 +495,22 @@ impl Pi05 {
         self.action_out_proj.forward(&xn)?.to_dtype(DType::F32)
     }
 
-    /// Samples chunks `(B, H, max_action_dim)` from `noise` by `steps` Euler
-    /// steps from t = 1 to 0, with the prefix computed once. With `uncond`
-    /// and `w ≠ 1`, both branches run as one batch of 2B sharing `x_t`, and
-    /// every step uses `v_u + w·(v_c − v_u)`.
+    /// Samples chunks `(times·B, H, max_action_dim)` from `noise` as `opts`
+    /// describes (see [`SampleOpts`]), with the prefix computed once per
+    /// observation. With `uncond` and `w ≠ 1`, both branches run as one
+    /// batch of 2B sharing `x_t`, and every step uses `v_u + w·(v_c − v_u)`.
     pub fn sample_actions(
         &self,
         cond: &Pi05Obs,
-        uncond: Option<&Pi05Obs>,
-        w: f64,
         noise: &Tensor,
-        steps: usize,
+        opts: &SampleOpts<'_, Pi05Obs>,
     ) -> Result<Tensor> {
-        self.sample_actions_repeated(cond, uncond, w, noise, steps, 1)
-    }
-
-    /// [`Self::sample_actions`] drawing `times` chunks per observation from
-    /// noise `(times·B, H, max_action_dim)`, sample-major (row `s·B + b` is
-    /// sample `s` of observation `b`), with the prefix computed once per
-    /// observation.
-    pub fn sample_actions_repeated(
-        &self,
-        cond: &Pi05Obs,
-        uncond: Option<&Pi05Obs>,
-        w: f64,
-        noise: &Tensor,
-        steps: usize,
-        times: usize,
-    ) -> Result<Tensor> {
-        let guided = uncond.is_some() && w != 1.0;
-        let cache = match uncond {
-            Some(u) if guided => {
-                self.prefix_from_embeddings(&self.embed_prefix_guided(cond, u)?)?
-            }
-            _ => self.prefix(cond)?,
+        let cache = match opts.guided_uncond() {
+            Some(u) => self.prefix_from_embeddings(&self.embed_prefix_guided(cond, u)?)?,
+            None => self.prefix(cond)?,
         };
-        let cache = if times > 1 {
-            cache.repeat(if guided { 2 } else { 1 }, times)?
-        } else {
-            cache
-        };
-        self.sample_with_cache(&cache, guided, w, noise, steps)
-    }
-
-    /// [`Self::sample_actions`] from a prefix already computed (of batch 2B,
-    /// conditional first, when `guided`).
-    pub fn sample_with_cache(
-        &self,
-        cache: &Pi05Cache,
-        guided: bool,
-        w: f64,
-        noise: &Tensor,
-        steps: usize,
-    ) -> Result<Tensor> {
-        crate::policy::euler_sample(&noise.to_dtype(DType::F32)?, steps, guided, w, |x, t| {
-            self.velocity(cache, x, t)
-        })
+        let noise = noise.to_dtype(DType::F32)?;
+        sample_cached(cache, &noise, opts, |c, x, t| self.velocity(c, x, t))
     }
 
     /// The flow-matching loss for `actions` `(B, H, max_action_dim)` (padded

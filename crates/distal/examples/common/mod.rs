@@ -2,7 +2,7 @@
 
 use distal::pipeline::frames::FrameStore;
 use distal::pipeline::policy_train::{Conditioning, PolicyTrainConfig, train_policy};
-use distal_nn::policy::PolicyConfig;
+use distal_nn::mini_pi05::PolicyConfig;
 use distal_nn::tokenizer::WordTokenizer;
 use distal_nn::train::TrainConfig;
 

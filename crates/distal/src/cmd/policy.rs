@@ -9,6 +9,7 @@ use anyhow::{Context, Result, bail};
 use candle_core::{DType, Device, Tensor};
 use clap::{Args, Subcommand, ValueEnum};
 use distal_data::{Column, Dataset, Frames};
+use distal_nn::flow::SampleOpts;
 use distal_nn::hf_tokenizer::HfTokenizer;
 use distal_nn::pi05::normalize::Normalizer;
 use distal_nn::pi05::prompt::{PromptBuilder, PromptFormat};
@@ -297,10 +298,16 @@ fn sample(a: &SampleArgs) -> Result<()> {
         .transpose()?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(a.seed);
     let noise =
-        distal_nn::policy::sample_noise(&mut rng, 1, cfg.chunk_size, cfg.max_action_dim, &device)?;
+        distal_nn::flow::sample_noise(&mut rng, 1, cfg.chunk_size, cfg.max_action_dim, &device)?;
     let steps = a.steps.unwrap_or(cfg.num_inference_steps);
     let t0 = Instant::now();
-    let actions = model.sample_actions(&cond, uncond.as_ref(), a.cfg_weight, &noise, steps)?;
+    let opts = SampleOpts {
+        uncond: uncond.as_ref(),
+        guidance: a.cfg_weight,
+        steps,
+        times: 1,
+    };
+    let actions = model.sample_actions(&cond, &noise, &opts)?;
     let ms = t0.elapsed().as_secs_f64() * 1e3;
     let mut flat = actions
         .narrow(2, 0, cfg.action_dim)?
@@ -381,13 +388,17 @@ fn bench(a: &BenchArgs) -> Result<()> {
     let uncond = obs.clone();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     let noise =
-        distal_nn::policy::sample_noise(&mut rng, 1, cfg.chunk_size, cfg.max_action_dim, &device)?;
+        distal_nn::flow::sample_noise(&mut rng, 1, cfg.chunk_size, cfg.max_action_dim, &device)?;
     let time = |guided: bool| -> Result<f64> {
         let mut ms = Vec::new();
         for r in 0..=a.runs {
             let t0 = Instant::now();
-            let u = guided.then_some(&uncond);
-            let x = model.sample_actions(&obs, u, 1.5, &noise, a.steps)?;
+            let opts = SampleOpts {
+                uncond: guided.then_some(&uncond),
+                guidance: 1.5,
+                ..SampleOpts::conditional(a.steps)
+            };
+            let x = model.sample_actions(&obs, &noise, &opts)?;
             x.flatten_all()?.to_vec1::<f32>()?;
             if r > 0 {
                 ms.push(t0.elapsed().as_secs_f64() * 1e3);

@@ -27,7 +27,7 @@ use distal_core::bins::TargetKind;
 use distal_core::returns::{ReturnConfig, normalised_returns};
 use distal_data::{Dataset, TableColumn, write_frame_table};
 use distal_nn::gguf::{GgufFile, SpmTokenizer};
-use distal_nn::policy::ObsBatch;
+use distal_nn::obs::ObsBatch;
 use distal_nn::tokenizer::WordTokenizer;
 use distal_nn::train::{TrainConfig, Trainer, latest_checkpoint, save_varmap};
 use distal_nn::traits::ValueModel;

@@ -19,7 +19,7 @@ use std::path::Path;
 
 use anyhow::{Context, Result, bail};
 use distal_core::reward::DistalRewardConfig;
-use distal_nn::policy::PolicyConfig;
+use distal_nn::mini_pi05::PolicyConfig;
 use distal_nn::train::TrainConfig;
 use distal_nn::vae::VaeConfig;
 use distal_nn::variance::VarianceConfig;

@@ -31,7 +31,7 @@ use candle_nn::VarMap;
 use distal_data::{
     Dataset, DatasetWriter, PngCompression, TableColumn, WriterOptions, write_frame_table,
 };
-use distal_nn::policy::{MiniPi05, PolicyConfig};
+use distal_nn::mini_pi05::{MiniPi05, PolicyConfig};
 use distal_nn::tokenizer::{AdvantageLabel, WordTokenizer};
 use distal_nn::train::{StepStats, Trainer, load_varmap, save_varmap};
 use distal_nn::vae::{Standardizer, Vae};

@@ -14,7 +14,7 @@ use std::str::FromStr;
 use anyhow::{Result, bail};
 use candle_nn::VarMap;
 use distal_core::reward::DistalRewardConfig;
-use distal_nn::policy::MiniPi05;
+use distal_nn::mini_pi05::MiniPi05;
 use distal_nn::tokenizer::{AdvantageLabel, WordTokenizer};
 use serde::{Deserialize, Serialize};
 

@@ -14,7 +14,7 @@
 use anyhow::{Result, bail};
 use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
-use distal_nn::policy::{MiniPi05, PolicyConfig};
+use distal_nn::mini_pi05::{MiniPi05, PolicyConfig};
 use distal_nn::train::{StepStats, TrainConfig, Trainer};
 use distal_sim::{Env, EnvConfig, LAYOUT_DIM, TaskKind, Variant};
 use serde::{Deserialize, Serialize};

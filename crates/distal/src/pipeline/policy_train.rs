@@ -6,7 +6,9 @@
 use anyhow::{Result, bail};
 use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
-use distal_nn::policy::{BACKBONE_PREFIXES, MiniPi05, ObsBatch, PolicyConfig, flow_inputs};
+use distal_nn::flow::flow_inputs;
+use distal_nn::mini_pi05::{BACKBONE_PREFIXES, MiniPi05, PolicyConfig};
+use distal_nn::obs::ObsBatch;
 use distal_nn::tokenizer::{AdvantageLabel, WordTokenizer, prompt};
 use distal_nn::train::{StepStats, TrainConfig, Trainer};
 use rand::RngExt;

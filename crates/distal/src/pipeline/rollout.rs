@@ -12,7 +12,9 @@ use std::collections::VecDeque;
 use anyhow::Result;
 use candle_core::{Device, Tensor};
 use distal_data::Frame;
-use distal_nn::policy::{MiniPi05, ObsBatch};
+use distal_nn::flow::SampleOpts;
+use distal_nn::mini_pi05::MiniPi05;
+use distal_nn::obs::ObsBatch;
 use distal_nn::tokenizer::{AdvantageLabel, WordTokenizer, prompt};
 use distal_sim::record::{self, EpisodeSummary};
 use distal_sim::{ACTION_DIM, Env, EnvConfig, Observation, Variant};
@@ -182,7 +184,7 @@ impl ChunkSource for LocalPolicy<'_> {
         // The noise first, in request order, from each episode's stream.
         let mut noise = Vec::with_capacity(reqs.len() * h * a);
         for r in reqs.iter_mut() {
-            let n = distal_nn::policy::sample_noise(r.rng, 1, h, a, &device)?;
+            let n = distal_nn::flow::sample_noise(r.rng, 1, h, a, &device)?;
             noise.extend(n.flatten_all()?.to_vec1::<f32>()?);
         }
         let sel: Vec<&Observation> = reqs.iter().map(|r| r.obs).collect();
@@ -252,7 +254,13 @@ fn sample_chunks(
     } else {
         None
     };
-    let chunks = policy.sample(&cond, uncond.as_ref(), cfg.guidance, noise, cfg.euler_steps)?;
+    let opts = SampleOpts {
+        uncond: uncond.as_ref(),
+        guidance: cfg.guidance,
+        steps: cfg.euler_steps,
+        times: 1,
+    };
+    let chunks = policy.sample(&cond, noise, &opts)?;
     Ok(chunks.to_vec3::<f32>()?)
 }
 
@@ -394,7 +402,7 @@ pub fn run_episodes_with(
 mod tests {
     use super::*;
     use candle_nn::VarMap;
-    use distal_nn::policy::PolicyConfig;
+    use distal_nn::mini_pi05::PolicyConfig;
     use distal_sim::TaskKind;
 
     /// Recorded rollouts of a random tiny policy on a pool of `threads`.

@@ -26,15 +26,16 @@
 
 use candle_core::{D, DType, Device, Module, Result, Tensor};
 use candle_nn::{Embedding, Init, VarBuilder, VarMap};
-use rand::{Rng, RngExt};
-use rand_distr::{Beta, Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use crate::cnn::{CnnConfig, KeypointCnn};
+use crate::flow::{RepeatRows, SampleOpts, sample_cached};
 use crate::nn::{
     Activation, AdaRmsNorm, AttnProj, LayerNorm, Linear, Mlp, attention, expand_rows, key_mask,
     seeded_var_builder, sincos_embedding,
 };
+use crate::obs::ObsBatch;
+use crate::traits::{Encoder, FlowPolicy};
 use crate::vit::{Vit, VitConfig};
 
 /// Which image encoder the policy uses.
@@ -171,22 +172,6 @@ impl PolicyConfig {
 /// prefix stream), frozen when fine-tuning the action expert only.
 pub const BACKBONE_PREFIXES: [&str; 4] = ["vision.", "projector.", "prefix.", "perception_head."];
 
-/// One batch of observations.
-#[derive(Debug, Clone)]
-pub struct ObsBatch {
-    /// Images `(B, cameras, 3, H, W)` in [-1, 1], or `None` when
-    /// `image_tokens` are given (cached features of a frozen tower).
-    pub images: Option<Tensor>,
-    /// Vision-tower patch tokens `(B, cameras·patches, vision width)`.
-    pub image_tokens: Option<Tensor>,
-    /// State `(B, state_dim)`.
-    pub state: Tensor,
-    /// Prompt token ids `(B, max_prompt_len)` (u32).
-    pub tokens: Tensor,
-    /// Prompt validity `(B, max_prompt_len)` (1 = token, 0 = padding).
-    pub token_mask: Tensor,
-}
-
 /// Per-layer keys and values of the prefix, computed once per observation
 /// and reused by every Euler step.
 #[derive(Debug, Clone)]
@@ -220,7 +205,7 @@ impl PrefixCache {
     /// repeated `times` times in place: for `parts = 2` (a guided cache,
     /// conditional rows then unconditional ones) the rows become
     /// `[c; c; …; u; u; …]`, so row `s·B + b` of each half is observation
-    /// `b` (sample-major, as [`MiniPi05::sample_repeated`] lays out noise).
+    /// `b` (sample-major, as [`SampleOpts::times`] lays out noise).
     pub fn repeat(&self, parts: usize, times: usize) -> Result<Self> {
         let rep = |t: &Tensor| crate::nn::repeat_blocks(t, parts, times);
         Ok(Self {
@@ -629,7 +614,7 @@ impl MiniPi05 {
     }
 
     /// The training loss for actions `(B, H, A)` with given noise and times
-    /// (draw them with [`flow_inputs`]): the flow-matching MSE plus
+    /// (draw them with [`crate::flow::flow_inputs`]): the flow-matching MSE plus
     /// `aux_weight` times an auxiliary MSE of a linear head on the pooled
     /// prefix output that regresses the chunk.
     ///
@@ -750,39 +735,13 @@ impl MiniPi05 {
         (v - target)?.sqr()?.mean_all()
     }
 
-    /// Samples action chunks by `steps` Euler steps from t = 1 to 0, starting
-    /// from `noise` (B, H, A). With `uncond` (the same observations with the
-    /// unconditional prompt: only its state, tokens and token mask are read,
-    /// the images are `cond`'s) and guidance `w`, every step uses
-    /// `v_u + w·(v_c − v_u)`; `w = 1` is the conditional velocity alone and
-    /// `w = 0` the unconditional one, exactly.
-    pub fn sample(
-        &self,
-        cond: &ObsBatch,
-        uncond: Option<&ObsBatch>,
-        w: f64,
-        noise: &Tensor,
-        steps: usize,
-    ) -> Result<Tensor> {
-        self.sample_repeated(cond, uncond, w, noise, steps, 1)
-    }
-
-    /// [`MiniPi05::sample`] drawing `times` chunks per observation from
-    /// noise `(times·B, H, A)`, sample-major (row `s·B + b` is sample `s` of
-    /// observation `b`). The prefix runs once per observation; the result
-    /// equals `sample` on the observations repeated `times` times.
-    pub fn sample_repeated(
-        &self,
-        cond: &ObsBatch,
-        uncond: Option<&ObsBatch>,
-        w: f64,
-        noise: &Tensor,
-        steps: usize,
-        times: usize,
-    ) -> Result<Tensor> {
-        let guided = uncond.is_some() && w != 1.0;
-        let cache = match (guided, uncond) {
-            (true, Some(u)) => {
+    /// Samples action chunks `(times·B, H, A)` from `noise` as `opts`
+    /// describes (see [`SampleOpts`]), with the prefix computed once per
+    /// observation. The unconditional batch's images are not read: both
+    /// branches see `cond`'s.
+    pub fn sample(&self, cond: &ObsBatch, noise: &Tensor, opts: &SampleOpts) -> Result<Tensor> {
+        let cache = match opts.guided_uncond() {
+            Some(u) => {
                 // Both branches see the same images: the tower runs once and
                 // its tokens serve the conditional and unconditional rows.
                 let img = self.obs_image_tokens(cond)?;
@@ -795,85 +754,38 @@ impl MiniPi05 {
                 };
                 self.prefix_with_tokens(&both, &Tensor::cat(&[&img, &img], 0)?)?
             }
-            _ => self.prefix(cond)?,
+            None => self.prefix(cond)?,
         };
-        let cache = if times > 1 {
-            cache.repeat(if guided { 2 } else { 1 }, times)?
-        } else {
-            cache
-        };
-        euler_sample(noise, steps, guided, w, |x, t| self.velocity(&cache, x, t))
+        sample_cached(cache, noise, opts, |c, x, t| self.velocity(c, x, t))
     }
 }
 
-/// Integrates a flow from `noise` (B, H, A) at t = 1 to t = 0 in `steps`
-/// Euler steps, `velocity(x_t, t)` taking `t` as `(rows,)`. With `guided`,
-/// both CFG branches run as one batch of 2B sharing `x_t` (the velocity's
-/// cache holds the conditional rows, then the unconditional ones) and every
-/// step uses [`guide`] with weight `w`. The one sampler of both flow
-/// policies (the benchmark's and pi0.5).
-pub fn euler_sample(
-    noise: &Tensor,
-    steps: usize,
-    guided: bool,
-    w: f64,
-    velocity: impl Fn(&Tensor, &Tensor) -> Result<Tensor>,
-) -> Result<Tensor> {
-    let steps = steps.max(1);
-    let b = noise.dim(0)?;
-    let dt = -1.0 / steps as f64;
-    let mut x = noise.clone();
-    for s in 0..steps {
-        let t = 1.0 + s as f64 * dt;
-        let v = if guided {
-            let xx = Tensor::cat(&[&x, &x], 0)?;
-            let vv = velocity(&xx, &Tensor::full(t as f32, 2 * b, x.device())?)?;
-            guide(&vv.narrow(0, 0, b)?, &vv.narrow(0, b, b)?, w)?
-        } else {
-            velocity(&x, &Tensor::full(t as f32, b, x.device())?)?
-        };
-        x = (x + (v * dt)?)?;
-    }
-    Ok(x)
-}
-
-/// `v_u + w·(v_c − v_u)`, exactly `v_c` for w = 1 and `v_u` for w = 0.
-pub fn guide(vc: &Tensor, vu: &Tensor, w: f64) -> Result<Tensor> {
-    if w == 1.0 {
-        Ok(vc.clone())
-    } else if w == 0.0 {
-        Ok(vu.clone())
-    } else {
-        vu + ((vc - vu)? * w)?
+impl RepeatRows for PrefixCache {
+    fn repeat_rows(&self, parts: usize, times: usize) -> Result<Self> {
+        self.repeat(parts, times)
     }
 }
 
-/// Noise `(B, H, A)` and flow times `(B,)` with
-/// `t ~ Beta(1.5, 1)·0.999 + 0.001`, drawn from `rng`.
-pub fn flow_inputs<R: Rng>(
-    rng: &mut R,
-    b: usize,
-    h: usize,
-    a: usize,
-    device: &Device,
-) -> Result<(Tensor, Tensor)> {
-    let noise: Vec<f32> = (0..b * h * a).map(|_| rng.sample(StandardNormal)).collect();
-    let beta = Beta::new(1.5f32, 1.0).expect("valid Beta parameters");
-    let t: Vec<f32> = (0..b).map(|_| beta.sample(rng) * 0.999 + 0.001).collect();
-    Ok((
-        Tensor::from_vec(noise, (b, h, a), device)?,
-        Tensor::from_vec(t, b, device)?,
-    ))
+impl FlowPolicy for MiniPi05 {
+    fn action_horizon(&self) -> usize {
+        self.cfg.action_horizon
+    }
+
+    fn action_dim(&self) -> usize {
+        self.cfg.action_dim
+    }
+
+    fn sample_actions(&self, cond: &ObsBatch, noise: &Tensor, opts: &SampleOpts) -> Result<Tensor> {
+        self.sample(cond, noise, opts)
+    }
 }
 
-/// Standard normal noise `(B, H, A)` for sampling.
-pub fn sample_noise<R: Rng>(
-    rng: &mut R,
-    b: usize,
-    h: usize,
-    a: usize,
-    device: &Device,
-) -> Result<Tensor> {
-    let noise: Vec<f32> = (0..b * h * a).map(|_| rng.sample(StandardNormal)).collect();
-    Tensor::from_vec(noise, (b, h, a), device)
+impl Encoder for MiniPi05 {
+    fn feature_dim(&self) -> usize {
+        self.cfg.feature_dim()
+    }
+
+    fn encode(&self, images: &Tensor) -> Result<Tensor> {
+        self.encoder_features(images)
+    }
 }
