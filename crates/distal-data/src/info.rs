@@ -506,6 +506,16 @@ impl<'de> Deserialize<'de> for OrderedMap {
     }
 }
 
+/// The `(chunk_index, file_index)` after this one: the next file of the
+/// chunk, or the first of the next chunk after `chunks_size` files.
+pub(crate) fn next_file((chunk, file): (usize, usize), chunks_size: usize) -> (usize, usize) {
+    if file + 1 >= chunks_size {
+        (chunk + 1, 0)
+    } else {
+        (chunk, file + 1)
+    }
+}
+
 /// A value for a path-template placeholder.
 #[derive(Clone, Debug)]
 pub(crate) enum PathArg<'a> {

@@ -33,12 +33,15 @@
 
 mod arrowutil;
 pub mod copy;
+mod episode;
 mod error;
 mod feature;
 pub mod frametable;
+mod fsutil;
 mod imagecodec;
 mod info;
 pub mod labels;
+mod meta_v30;
 mod reader;
 pub mod sidecar;
 pub mod stats;
@@ -49,6 +52,7 @@ mod videoenc;
 mod writer;
 
 pub use copy::{ColumnNaming, write_copy_with_columns, write_copy_with_sidecar};
+pub use episode::{Episode, VideoSpan};
 pub use error::{Error, Result};
 pub use feature::{DEFAULT_FEATURES, Dtype, FeatureSpec};
 pub use frametable::{FrameTable, TableColumn, read_frame_table, write_frame_table};
@@ -64,7 +68,7 @@ pub use info::{
     DEFAULT_DATA_PATH, DEFAULT_VIDEO_PATH, EPISODES_PATH, INFO_PATH, Info, STATS_PATH, TASKS_PATH,
 };
 pub use labels::{SuccessLabels, VARIANT_NAMES_PATH};
-pub use reader::{Dataset, Episode, FrameStream, Frames, VideoSpan};
+pub use reader::{Dataset, FrameStream, Frames};
 pub use stats::FeatureStats;
 pub use value::{Column, Frame, RgbImage, Value};
 pub use video::{DEFAULT_FRAME_CACHE_BYTES, decode_all_frames};

@@ -13,59 +13,17 @@ use parquet::arrow::ProjectionMask;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use serde_json::Value as Json;
 
-use crate::arrowutil::{flatten_row, float_at, int_at, str_at, str_list_at};
+use crate::arrowutil::{flatten_row, str_at};
+use crate::episode::Episode;
 use crate::error::{Error, Result};
 use crate::feature::{DEFAULT_FEATURES, Dtype, FeatureSpec};
 use crate::imagecodec::decode_png;
 use crate::info::{EPISODES_DIR, INFO_PATH, Info, STATS_PATH, TASKS_PATH};
+use crate::meta_v30::{VIDEO_CHUNK_INDEX, video_column};
 use crate::sidecar::{SIDECAR_PATH, parse_sidecar};
 use crate::stats::{FeatureStats, parse_stats_json};
 use crate::value::{Column, RgbImage};
 use crate::video::{DEFAULT_FRAME_CACHE_BYTES, FrameCache, SharedCache, VideoReader};
-
-/// Where an episode's frames of one video feature are (v3.0: many
-/// episodes per mp4; v2.1: one mp4 per episode, `from_timestamp` 0).
-#[derive(Clone, Debug, PartialEq)]
-pub struct VideoSpan {
-    /// `videos/{key}/chunk_index`.
-    pub chunk_index: usize,
-    /// `videos/{key}/file_index`.
-    pub file_index: usize,
-    /// `videos/{key}/from_timestamp`, seconds into the file.
-    pub from_timestamp: f64,
-    /// `videos/{key}/to_timestamp`.
-    pub to_timestamp: f64,
-}
-
-/// One episode's metadata (a row of `meta/episodes/…parquet`).
-#[derive(Clone, Debug, PartialEq)]
-pub struct Episode {
-    /// `episode_index` (equal to its position).
-    pub episode_index: usize,
-    /// The distinct tasks of its frames.
-    pub tasks: Vec<String>,
-    /// Number of frames.
-    pub length: usize,
-    /// `data/chunk_index`.
-    pub data_chunk_index: usize,
-    /// `data/file_index`.
-    pub data_file_index: usize,
-    /// Global index of its first frame.
-    pub dataset_from_index: usize,
-    /// One past the global index of its last frame.
-    pub dataset_to_index: usize,
-    /// Video locations by feature name (empty for image datasets).
-    pub videos: BTreeMap<String, VideoSpan>,
-    /// Its `stats/<feature>/<stat>` columns, by feature.
-    pub stats: BTreeMap<String, FeatureStats>,
-}
-
-impl Episode {
-    /// Its global frame range.
-    pub fn frames(&self) -> Range<usize> {
-        self.dataset_from_index..self.dataset_to_index
-    }
-}
 
 /// A run of frames: the default columns, plus the requested features.
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -242,7 +200,7 @@ impl Dataset {
         let tasks = if v21 {
             crate::v21::read_tasks(&root)?
         } else {
-            read_tasks(&root.join(TASKS_PATH))?
+            crate::meta_v30::read_tasks(&root.join(TASKS_PATH))?
         };
         if tasks.len() != info.total_tasks {
             return Err(Error::format(
@@ -259,7 +217,7 @@ impl Dataset {
         let (episodes, episode_fields) = if v21 {
             crate::v21::read_episodes(&root, &info, &tasks)?
         } else {
-            read_episodes(&root, &info, &tasks)?
+            crate::meta_v30::read_episodes(&root, &info, &tasks)?
         };
         if episodes.len() != info.total_episodes {
             return Err(Error::format(
@@ -564,7 +522,7 @@ impl Dataset {
         let span = ep.videos.get(key).ok_or_else(|| {
             Error::format(
                 self.root.join(meta),
-                format!("videos/{key}/chunk_index"),
+                video_column(key, VIDEO_CHUNK_INDEX),
                 format!("episode {episode_index} has no video location for `{key}`"),
             )
         })?;
@@ -1087,358 +1045,6 @@ fn read_text(path: &Path, what: &'static str) -> Result<String> {
         }),
         Err(e) => Err(Error::io(path, e)),
     }
-}
-
-/// Every row of a (small, metadata) parquet file.
-fn read_all(path: &Path, what: &'static str) -> Result<(SchemaRef, Vec<RecordBatch>)> {
-    let f = match File::open(path) {
-        Ok(f) => f,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            return Err(Error::Missing {
-                path: path.to_path_buf(),
-                what,
-            });
-        }
-        Err(e) => return Err(Error::io(path, e)),
-    };
-    let b = ParquetRecordBatchReaderBuilder::try_new(f).map_err(|e| Error::parquet(path, e))?;
-    let schema = b.schema().clone();
-    let reader = b.build().map_err(|e| Error::parquet(path, e))?;
-    let batches = reader
-        .collect::<std::result::Result<Vec<_>, _>>()
-        .map_err(|e| Error::parquet(path, e.into()))?;
-    Ok((schema, batches))
-}
-
-/// `meta/tasks.parquet`: task strings by `task_index`.
-fn read_tasks(path: &Path) -> Result<Vec<String>> {
-    let (schema, batches) = match read_all(path, "task table (meta/tasks.parquet)") {
-        // A string column that is not UTF-8 fails inside the decoder.
-        Err(Error::Parquet { source, .. }) if source.to_string().to_lowercase().contains("utf") => {
-            return Err(Error::format(
-                path,
-                "task",
-                format!("is not valid UTF-8 ({source})"),
-            ));
-        }
-        r => r?,
-    };
-    // pandas stores the index (the task strings) as a column named in its
-    // metadata: `__index_level_0__` for LeRobot's unnamed index.
-    let from_pandas = schema.metadata().get("pandas").and_then(|m| {
-        let v: Json = serde_json::from_str(m).ok()?;
-        v.get("index_columns")?.get(0)?.as_str().map(str::to_string)
-    });
-    let name = from_pandas
-        .filter(|n| schema.column_with_name(n).is_some())
-        .or_else(|| {
-            ["task", "__index_level_0__"]
-                .into_iter()
-                .find(|n| schema.column_with_name(n).is_some())
-                .map(str::to_string)
-        })
-        .ok_or_else(|| {
-            Error::format(
-                path,
-                "task",
-                "no task column (pandas index, `task` or `__index_level_0__`)",
-            )
-        })?;
-    if schema.column_with_name("task_index").is_none() {
-        return Err(Error::format(path, "task_index", "column missing"));
-    }
-    let mut tasks = Vec::new();
-    for b in &batches {
-        let t = b.column_by_name(&name).expect("in schema");
-        let ti = b.column_by_name("task_index").expect("in schema");
-        for i in 0..b.num_rows() {
-            let row = tasks.len();
-            let s = str_at(t.as_ref(), i)
-                .map_err(|e| Error::format(path, "task", format!("row {row}: {e}")))?;
-            let idx = int_at(ti.as_ref(), i).map_err(|e| Error::format(path, "task_index", e))?;
-            if idx != row as i64 {
-                return Err(Error::format(
-                    path,
-                    "task_index",
-                    format!(
-                        "row {row} has task_index {idx}; LeRobot looks tasks up by row, so they must be 0, 1, 2, …"
-                    ),
-                ));
-            }
-            tasks.push(s);
-        }
-    }
-    Ok(tasks)
-}
-
-/// All `meta/episodes/chunk-*/file-*.parquet`, sorted by path (as LeRobot
-/// globs them).
-fn episode_files(root: &Path) -> Result<Vec<PathBuf>> {
-    let dir = root.join(EPISODES_DIR);
-    let mut out = Vec::new();
-    let rd = match std::fs::read_dir(&dir) {
-        Ok(r) => r,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            return Err(Error::Missing {
-                path: dir,
-                what: "episode metadata (meta/episodes/chunk-*/file-*.parquet)",
-            });
-        }
-        Err(e) => return Err(Error::io(&dir, e)),
-    };
-    for chunk in rd {
-        let chunk = chunk.map_err(|e| Error::io(&dir, e))?.path();
-        if !chunk.is_dir() {
-            continue;
-        }
-        for f in std::fs::read_dir(&chunk).map_err(|e| Error::io(&chunk, e))? {
-            let f = f.map_err(|e| Error::io(&chunk, e))?.path();
-            if f.extension().is_some_and(|x| x == "parquet") {
-                out.push(f);
-            }
-        }
-    }
-    out.sort();
-    if out.is_empty() {
-        return Err(Error::Missing {
-            path: dir,
-            what: "episode metadata (meta/episodes/chunk-*/file-*.parquet)",
-        });
-    }
-    Ok(out)
-}
-
-pub(crate) type EpisodeFields = Vec<serde_json::Map<String, Json>>;
-
-fn read_episodes(
-    root: &Path,
-    info: &Info,
-    tasks: &[String],
-) -> Result<(Vec<Episode>, EpisodeFields)> {
-    let mut episodes: Vec<Episode> = Vec::new();
-    let mut fields: EpisodeFields = Vec::new();
-    for path in episode_files(root)? {
-        let (schema, batches) = read_all(&path, "episode metadata")?;
-        for c in [
-            "episode_index",
-            "tasks",
-            "length",
-            "data/chunk_index",
-            "data/file_index",
-            "dataset_from_index",
-            "dataset_to_index",
-        ] {
-            if schema.column_with_name(c).is_none() {
-                return Err(Error::format(&path, c, "column missing"));
-            }
-        }
-        // stats/<feature>/<stat> and videos/<feature>/<key> columns.
-        let mut stat_cols: BTreeMap<String, Vec<(String, usize)>> = BTreeMap::new();
-        let mut video_keys: Vec<String> = Vec::new();
-        for (i, fld) in schema.fields().iter().enumerate() {
-            if let Some(rest) = fld.name().strip_prefix("stats/")
-                && let Some((feat, stat)) = rest.rsplit_once('/')
-            {
-                stat_cols
-                    .entry(feat.to_string())
-                    .or_default()
-                    .push((stat.to_string(), i));
-            }
-            if let Some(rest) = fld.name().strip_prefix("videos/")
-                && let Some(key) = rest.strip_suffix("/chunk_index")
-            {
-                video_keys.push(key.to_string());
-            }
-        }
-        for b in &batches {
-            let col = |c: &str| b.column_by_name(c).expect("checked in schema");
-            for i in 0..b.num_rows() {
-                let row = episodes.len();
-                let fmt = |c: &str, m: String| Error::format(&path, c, m);
-                let get = |c: &str| -> Result<usize> {
-                    let v = int_at(col(c).as_ref(), i).map_err(|e| fmt(c, e))?;
-                    usize::try_from(v).map_err(|_| fmt(c, format!("row {i}: negative ({v})")))
-                };
-                let ep = Episode {
-                    episode_index: get("episode_index")?,
-                    tasks: str_list_at(col("tasks").as_ref(), i).map_err(|e| fmt("tasks", e))?,
-                    length: get("length")?,
-                    data_chunk_index: get("data/chunk_index")?,
-                    data_file_index: get("data/file_index")?,
-                    dataset_from_index: get("dataset_from_index")?,
-                    dataset_to_index: get("dataset_to_index")?,
-                    videos: {
-                        let mut m = BTreeMap::new();
-                        for k in &video_keys {
-                            let c = |s: &str| format!("videos/{k}/{s}");
-                            let span = (|| -> Result<VideoSpan, (String, String)> {
-                                let g = |s: &str| {
-                                    let name = c(s);
-                                    b.column_by_name(&name)
-                                        .ok_or_else(|| (name.clone(), "column missing".to_string()))
-                                        .map(|a| (name, a))
-                                };
-                                let (n1, a) = g("chunk_index")?;
-                                let (n2, f) = g("file_index")?;
-                                let (n3, t0) = g("from_timestamp")?;
-                                let (n4, t1) = g("to_timestamp")?;
-                                Ok(VideoSpan {
-                                    chunk_index: int_at(a.as_ref(), i).map_err(|e| (n1, e))?.max(0)
-                                        as usize,
-                                    file_index: int_at(f.as_ref(), i).map_err(|e| (n2, e))?.max(0)
-                                        as usize,
-                                    from_timestamp: float_at(t0.as_ref(), i)
-                                        .map_err(|e| (n3, e))?,
-                                    to_timestamp: float_at(t1.as_ref(), i).map_err(|e| (n4, e))?,
-                                })
-                            })()
-                            .map_err(|(n, e)| fmt(&n, e))?;
-                            m.insert(k.clone(), span);
-                        }
-                        m
-                    },
-                    stats: {
-                        let mut m = BTreeMap::new();
-                        for (feat, cols) in &stat_cols {
-                            m.insert(
-                                feat.clone(),
-                                episode_stats(b, cols, i)
-                                    .map_err(|(c, e)| fmt(&format!("stats/{feat}/{c}"), e))?,
-                            );
-                        }
-                        m
-                    },
-                };
-                // Consistency, in LeRobot's terms.
-                if ep.episode_index != row {
-                    return Err(fmt(
-                        "episode_index",
-                        format!(
-                            "row {i} has episode_index {}, expected {row} (episodes are stored in order)",
-                            ep.episode_index
-                        ),
-                    ));
-                }
-                let prev_to = episodes.last().map(|e| e.dataset_to_index).unwrap_or(0);
-                if ep.dataset_from_index != prev_to {
-                    return Err(fmt(
-                        "dataset_from_index",
-                        format!(
-                            "episode {row} starts at {}, the previous episode ends at {prev_to}",
-                            ep.dataset_from_index
-                        ),
-                    ));
-                }
-                if ep.dataset_to_index < ep.dataset_from_index
-                    || ep.dataset_to_index - ep.dataset_from_index != ep.length
-                {
-                    return Err(fmt(
-                        "length",
-                        format!(
-                            "episode {row} has length {} but spans {}..{}",
-                            ep.length, ep.dataset_from_index, ep.dataset_to_index
-                        ),
-                    ));
-                }
-                if let Some(t) = ep.tasks.iter().find(|t| !tasks.contains(t)) {
-                    return Err(fmt(
-                        "tasks",
-                        format!("episode {row} has task {t:?}, which meta/tasks.parquet lacks"),
-                    ));
-                }
-                for k in ep.videos.keys() {
-                    if !info.feature(k).is_some_and(|f| f.dtype == Dtype::Video) {
-                        return Err(fmt(
-                            &format!("videos/{k}/chunk_index"),
-                            "not a video feature in info.json".into(),
-                        ));
-                    }
-                }
-                let mut extra = serde_json::Map::new();
-                for (j, fld) in schema.fields().iter().enumerate() {
-                    let n = fld.name();
-                    let known = [
-                        "episode_index",
-                        "tasks",
-                        "length",
-                        "dataset_from_index",
-                        "dataset_to_index",
-                    ]
-                    .contains(&n.as_str())
-                        || ["stats/", "videos/", "data/", "meta/"]
-                            .iter()
-                            .any(|p| n.starts_with(p));
-                    if !known && let Some(v) = scalar_json(b.column(j).as_ref(), i) {
-                        extra.insert(n.clone(), v);
-                    }
-                }
-                fields.push(extra);
-                episodes.push(ep);
-            }
-        }
-    }
-    Ok((episodes, fields))
-}
-
-/// A scalar cell (bool, integer, float, string) as JSON; `None` for other
-/// types and nulls.
-fn scalar_json(a: &dyn Array, i: usize) -> Option<Json> {
-    if a.is_null(i) {
-        return None;
-    }
-    match a.data_type() {
-        DataType::Boolean => Some(Json::Bool(a.as_boolean().value(i))),
-        DataType::Int8 | DataType::Int16 | DataType::Int32 | DataType::Int64 => {
-            int_at(a, i).ok().map(Json::from)
-        }
-        DataType::UInt8 | DataType::UInt16 | DataType::UInt32 | DataType::UInt64 => {
-            int_at(a, i).ok().map(Json::from)
-        }
-        DataType::Float32 | DataType::Float64 => float_at(a, i).ok().map(Json::from),
-        DataType::Utf8 | DataType::LargeUtf8 | DataType::Utf8View => {
-            str_at(a, i).ok().map(Json::from)
-        }
-        _ => None,
-    }
-}
-
-fn episode_stats(
-    b: &RecordBatch,
-    cols: &[(String, usize)],
-    row: usize,
-) -> Result<FeatureStats, (String, String)> {
-    let mut st = FeatureStats {
-        shape: Vec::new(),
-        min: Vec::new(),
-        max: Vec::new(),
-        mean: Vec::new(),
-        std: Vec::new(),
-        count: 0,
-        quantiles: Vec::new(),
-    };
-    for (stat, idx) in cols {
-        let (v, shape) = flatten_row(b.column(*idx).as_ref(), row)
-            .map_err(|e| (stat.clone(), format!("row {row}: {e}")))?;
-        match stat.as_str() {
-            "min" => {
-                st.shape = shape;
-                st.min = v;
-            }
-            "max" => st.max = v,
-            "mean" => st.mean = v,
-            "std" => st.std = v,
-            "count" => st.count = v.first().copied().unwrap_or(0.0) as u64,
-            q if q.len() > 1
-                && q.starts_with('q')
-                && q[1..].bytes().all(|c| c.is_ascii_digit()) =>
-            {
-                st.quantiles.push((q.to_string(), v));
-            }
-            _ => {}
-        }
-    }
-    st.quantiles.sort_by(|a, b| a.0.cmp(&b.0));
-    Ok(st)
 }
 
 /// Group episodes by data file and check each file's footer against them.

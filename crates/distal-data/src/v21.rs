@@ -12,10 +12,10 @@ use std::path::Path;
 
 use serde_json::Value as Json;
 
+use crate::episode::{Episode, EpisodeFields, VideoSpan};
 use crate::error::{Error, Result};
 use crate::feature::Dtype;
 use crate::info::{EPISODES_JSONL_PATH, EPISODES_STATS_JSONL_PATH, Info, TASKS_JSONL_PATH};
-use crate::reader::{Episode, VideoSpan};
 use crate::stats::parse_stats_json;
 
 /// The lines of a JSONL file as JSON values (1-based line numbers in
@@ -90,7 +90,7 @@ pub(crate) fn read_episodes(
     root: &Path,
     info: &Info,
     tasks: &[String],
-) -> Result<(Vec<Episode>, crate::reader::EpisodeFields)> {
+) -> Result<(Vec<Episode>, EpisodeFields)> {
     let path = root.join(EPISODES_JSONL_PATH);
     let mut episodes: Vec<Episode> = Vec::new();
     let mut extra = Vec::new();

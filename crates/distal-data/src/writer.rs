@@ -7,25 +7,28 @@ use std::sync::Arc;
 
 use arrow_array::{
     ArrayRef, BinaryArray, BooleanArray, FixedSizeListArray, Float32Array, Float64Array,
-    Int64Array, LargeStringArray, ListArray, RecordBatch, StringArray, StructArray,
+    Int64Array, RecordBatch, StringArray, StructArray,
 };
-use arrow_buffer::OffsetBuffer;
-use arrow_schema::{DataType, Field, Schema, SchemaRef};
+use arrow_schema::{Field, Schema, SchemaRef};
 use parquet::arrow::ArrowWriter;
 use parquet::basic::Compression;
 use parquet::file::properties::WriterProperties;
 use parquet::schema::types::ColumnPath;
 use serde_json::Value as Json;
 
-use crate::arrowutil::{column_type, element, hf_features_json, image_fields, nested_list};
+use crate::arrowutil::{column_type, element, hf_features_json, image_fields};
+use crate::episode::{EpisodeRecord, VideoSpan};
 use crate::error::{Error, Result};
 use crate::feature::{Dtype, FeatureSpec, default_feature_specs};
+use crate::fsutil::{create_file, write_bytes};
 use crate::imagecodec::{PngCompression, decode_png, encode_png};
+use crate::info::next_file;
 use crate::info::{
     CODEBASE_VERSION, DEFAULT_CHUNKS_SIZE, DEFAULT_DATA_FILE_SIZE_IN_MB, DEFAULT_DATA_PATH,
-    DEFAULT_VIDEO_FILE_SIZE_IN_MB, DEFAULT_VIDEO_PATH, EPISODES_PATH, INFO_PATH, Info, PathArg,
-    STATS_PATH, TASKS_PATH, format_path, to_json_4,
+    DEFAULT_VIDEO_FILE_SIZE_IN_MB, DEFAULT_VIDEO_PATH, INFO_PATH, Info, STATS_PATH, TASKS_PATH,
+    to_json_4,
 };
+use crate::meta_v30::{EpisodeTableLayout, write_episodes, write_tasks};
 use crate::sidecar::{SIDECAR_PATH, sidecar_text};
 use crate::stats::{
     FeatureStats, MinMaxKind, aggregate, image_sample_indices, image_stats, numeric_stats,
@@ -112,18 +115,6 @@ struct OpenFile {
     writer: ArrowWriter<File>,
     path: PathBuf,
     frames: usize,
-}
-
-struct EpisodeRecord {
-    tasks: Vec<String>,
-    length: usize,
-    chunk: usize,
-    file: usize,
-    from: usize,
-    /// In `info.features` order, features with stats only.
-    stats: Vec<(String, FeatureStats, MinMaxKind)>,
-    /// Per video feature (in `videos` order): chunk, file, from, to.
-    videos: Vec<(usize, usize, f64, f64)>,
 }
 
 /// Writes a LeRobot v3.0 dataset (images in parquet).
@@ -576,10 +567,35 @@ impl DatasetWriter {
     fn save_inner(&mut self, task: &str, extra: Option<Json>, len: usize) -> Result<usize> {
         let ep = self.episodes.len();
         let from = self.total_frames;
+        let (ep_tasks, task_idx) = self.assign_tasks(task);
+        let index_cols = index_columns(ep, from, len, task_idx);
+        let stats = self.episode_stats(&index_cols)?;
+        let batch = self.episode_batch(&index_cols)?;
+        let (chunk, file) = self.write_data(&batch, len)?;
+        let videos = self.encode_videos(len)?;
 
-        // Tasks: first-appearance order within the episode.
+        self.episodes.push(EpisodeRecord {
+            tasks: ep_tasks,
+            length: len,
+            chunk,
+            file,
+            from,
+            stats,
+            videos,
+        });
+        self.extras.push(extra);
+        self.total_frames += len;
+        self.clear_episode();
+        tracing::debug!(episode = ep, frames = len, "saved episode");
+        Ok(ep)
+    }
+
+    /// The episode's distinct tasks in first-appearance order (frames
+    /// without their own task get `task`), and every frame's task index;
+    /// new tasks join the dataset's task table.
+    fn assign_tasks(&mut self, task: &str) -> (Vec<String>, Vec<i64>) {
         let mut ep_tasks: Vec<String> = Vec::new();
-        let mut task_idx = Vec::with_capacity(len);
+        let mut task_idx = Vec::with_capacity(self.frame_tasks.len());
         for t in &self.frame_tasks {
             let t = t.as_deref().unwrap_or(task);
             if !ep_tasks.iter().any(|x| x == t) {
@@ -596,45 +612,69 @@ impl DatasetWriter {
             };
             task_idx.push(i as i64);
         }
+        (ep_tasks, task_idx)
+    }
 
-        // Columns.
+    /// The episode's data columns in schema order: the caller's features
+    /// (video features are not in the parquet), then the defaults.
+    fn episode_batch(&self, index_cols: &[Vec<i64>; 4]) -> Result<RecordBatch> {
         let mut cols: Vec<ArrayRef> = Vec::with_capacity(self.info.features.len());
-        let mut stats: Vec<(String, FeatureStats, MinMaxKind)> = Vec::new();
         for (f, buf) in self.user.iter().zip(&self.bufs) {
             let d = f.num_values();
-            let (arr, st): (ArrayRef, Option<(FeatureStats, MinMaxKind)>) = match buf {
-                Buf::F32(v) => (
-                    vector_array(Arc::new(Float32Array::from(v.clone())), d),
-                    Some((
-                        numeric_stats(&v.iter().map(|&x| x as f64).collect::<Vec<_>>(), d, true),
-                        MinMaxKind::Float,
-                    )),
-                ),
-                Buf::F64(v) => (
-                    vector_array(Arc::new(Float64Array::from(v.clone())), d),
-                    Some((numeric_stats(v, d, false), MinMaxKind::Float)),
-                ),
-                Buf::I64(v) => (
-                    vector_array(Arc::new(Int64Array::from(v.clone())), d),
-                    Some((
-                        numeric_stats(&v.iter().map(|&x| x as f64).collect::<Vec<_>>(), d, false),
-                        MinMaxKind::Int,
-                    )),
-                ),
-                Buf::Bool(v) => (
-                    vector_array(Arc::new(BooleanArray::from(v.clone())), d),
-                    Some((
-                        numeric_stats(
-                            &v.iter()
-                                .map(|&x| if x { 1.0 } else { 0.0 })
-                                .collect::<Vec<_>>(),
-                            d,
-                            false,
-                        ),
-                        MinMaxKind::Bool,
-                    )),
-                ),
-                Buf::Str(v) => (Arc::new(StringArray::from(v.clone())) as ArrayRef, None),
+            cols.push(match buf {
+                Buf::F32(v) => vector_array(Arc::new(Float32Array::from(v.clone())), d),
+                Buf::F64(v) => vector_array(Arc::new(Float64Array::from(v.clone())), d),
+                Buf::I64(v) => vector_array(Arc::new(Int64Array::from(v.clone())), d),
+                Buf::Bool(v) => vector_array(Arc::new(BooleanArray::from(v.clone())), d),
+                Buf::Str(v) => Arc::new(StringArray::from(v.clone())),
+                Buf::Png(v) => {
+                    let paths: Vec<String> =
+                        (0..v.len()).map(|i| format!("frame-{i:06}.png")).collect();
+                    let bytes = BinaryArray::from_iter_values(v.iter().map(|b| b.as_slice()));
+                    Arc::new(StructArray::new(
+                        image_fields(),
+                        vec![
+                            Arc::new(bytes) as ArrayRef,
+                            Arc::new(StringArray::from(paths)) as ArrayRef,
+                        ],
+                        None,
+                    ))
+                }
+                Buf::Raw(_) => continue,
+            });
+        }
+        let ts32: Vec<f32> = self.timestamps.iter().map(|&t| t as f32).collect();
+        cols.push(Arc::new(Float32Array::from(ts32)));
+        for c in index_cols {
+            cols.push(Arc::new(Int64Array::from(c.clone())));
+        }
+        RecordBatch::try_new(self.schema.clone(), cols)
+            .map_err(|e| Error::Usage(format!("internal: building the episode's columns: {e}")))
+    }
+
+    /// The episode's stats, in `info.features` order, features with stats
+    /// only: numeric features over every frame, images and videos over the
+    /// sampled frames (LeRobot's), then the defaults.
+    fn episode_stats(
+        &self,
+        index_cols: &[Vec<i64>; 4],
+    ) -> Result<Vec<(String, FeatureStats, MinMaxKind)>> {
+        let as_f64 = |v: &[i64]| v.iter().map(|&x| x as f64).collect::<Vec<_>>();
+        let mut stats = Vec::new();
+        for (f, buf) in self.user.iter().zip(&self.bufs) {
+            let d = f.num_values();
+            let (s, kind) = match buf {
+                Buf::F32(v) => {
+                    let x: Vec<f64> = v.iter().map(|&x| x as f64).collect();
+                    (numeric_stats(&x, d, true), MinMaxKind::Float)
+                }
+                Buf::F64(v) => (numeric_stats(v, d, false), MinMaxKind::Float),
+                Buf::I64(v) => (numeric_stats(&as_f64(v), d, false), MinMaxKind::Int),
+                Buf::Bool(v) => {
+                    let x: Vec<f64> = v.iter().map(|&x| if x { 1.0 } else { 0.0 }).collect();
+                    (numeric_stats(&x, d, false), MinMaxKind::Bool)
+                }
+                Buf::Str(_) => continue,
                 Buf::Png(v) => {
                     let mut sampled = Vec::new();
                     for i in image_sample_indices(v.len()) {
@@ -642,21 +682,7 @@ impl DatasetWriter {
                             Error::input(&f.name, format!("re-decoding frame {i} for stats: {e}"))
                         })?);
                     }
-                    let paths: Vec<String> =
-                        (0..v.len()).map(|i| format!("frame-{i:06}.png")).collect();
-                    let bytes = BinaryArray::from_iter_values(v.iter().map(|b| b.as_slice()));
-                    let arr = StructArray::new(
-                        image_fields(),
-                        vec![
-                            Arc::new(bytes) as ArrayRef,
-                            Arc::new(StringArray::from(paths)) as ArrayRef,
-                        ],
-                        None,
-                    );
-                    (
-                        Arc::new(arr) as ArrayRef,
-                        Some((image_stats(&sampled), MinMaxKind::Float)),
-                    )
+                    (image_stats(&sampled), MinMaxKind::Float)
                 }
                 Buf::Raw(v) => {
                     // LeRobot's video stats: the sampled frames before
@@ -665,56 +691,28 @@ impl DatasetWriter {
                         .into_iter()
                         .map(|i| v[i].clone())
                         .collect();
-                    stats.push((f.name.clone(), image_stats(&sampled), MinMaxKind::Float));
-                    continue;
+                    (image_stats(&sampled), MinMaxKind::Float)
                 }
             };
-            cols.push(arr);
-            if let Some((s, k)) = st {
-                stats.push((f.name.clone(), s, k));
-            }
+            stats.push((f.name.clone(), s, kind));
         }
-        let frame_index: Vec<i64> = (0..len as i64).collect();
-        let index: Vec<i64> = (from as i64..(from + len) as i64).collect();
-        let ts32: Vec<f32> = self.timestamps.iter().map(|&t| t as f32).collect();
-        let as_f64 = |v: &[i64]| v.iter().map(|&x| x as f64).collect::<Vec<_>>();
-        let defaults: [(ArrayRef, FeatureStats, MinMaxKind); 5] = [
-            (
-                Arc::new(Float32Array::from(ts32)),
-                numeric_stats(&self.timestamps, 1, false),
-                MinMaxKind::Float,
-            ),
-            (
-                Arc::new(Int64Array::from(frame_index.clone())),
-                numeric_stats(&as_f64(&frame_index), 1, false),
-                MinMaxKind::Int,
-            ),
-            (
-                Arc::new(Int64Array::from(vec![ep as i64; len])),
-                numeric_stats(&vec![ep as f64; len], 1, false),
-                MinMaxKind::Int,
-            ),
-            (
-                Arc::new(Int64Array::from(index.clone())),
-                numeric_stats(&as_f64(&index), 1, false),
-                MinMaxKind::Int,
-            ),
-            (
-                Arc::new(Int64Array::from(task_idx.clone())),
-                numeric_stats(&as_f64(&task_idx), 1, false),
-                MinMaxKind::Int,
-            ),
-        ];
-        for ((arr, s, k), name) in defaults.into_iter().zip(crate::feature::DEFAULT_FEATURES) {
-            cols.push(arr);
-            stats.push((name.to_string(), s, k));
+        let mut defaults = crate::feature::DEFAULT_FEATURES.into_iter();
+        let mut push = |s, kind| {
+            let name = defaults.next().expect("one name per default column");
+            stats.push((name.to_string(), s, kind));
+        };
+        push(numeric_stats(&self.timestamps, 1, false), MinMaxKind::Float);
+        for c in index_cols {
+            push(numeric_stats(&as_f64(c), 1, false), MinMaxKind::Int);
         }
-        let batch = RecordBatch::try_new(self.schema.clone(), cols)
-            .map_err(|e| Error::Usage(format!("internal: building the episode's columns: {e}")))?;
+        Ok(stats)
+    }
 
-        // Roll over to a new file the way LeRobot does: when the current
-        // file's size plus this episode at the file's average frame size
-        // would reach the limit.
+    /// Writes the episode's rows to the open data file, first rolling over
+    /// to a new file the way LeRobot does: when the current file's size
+    /// plus this episode at the file's average frame size would reach the
+    /// limit. Returns the file's `(chunk_index, file_index)`.
+    fn write_data(&mut self, batch: &RecordBatch, len: usize) -> Result<(usize, usize)> {
         let limit = self.options.data_files_size_in_mb * 1024.0 * 1024.0;
         if let Some(open) = &self.open
             && open.frames > 0
@@ -739,35 +737,19 @@ impl DatasetWriter {
                 frames: 0,
             });
         }
-        let (chunk, file) = self.next_file;
         let open = self.open.as_mut().expect("opened above");
         open.writer
-            .write(&batch)
+            .write(batch)
             .and_then(|_| open.writer.flush())
             .map_err(|e| Error::parquet(&open.path, e))?;
         open.frames += len;
-        let videos = self.encode_videos(len)?;
-
-        self.episodes.push(EpisodeRecord {
-            tasks: ep_tasks,
-            length: len,
-            chunk,
-            file,
-            from,
-            stats,
-            videos,
-        });
-        self.extras.push(extra);
-        self.total_frames += len;
-        self.clear_episode();
-        tracing::debug!(episode = ep, frames = len, "saved episode");
-        Ok(ep)
+        Ok(self.next_file)
     }
 
     /// Append the episode's frames of every video feature to its mp4
     /// (rolling over to a new file at `video_files_size_in_mb`, as LeRobot
     /// does); returns each feature's (chunk, file, from, to).
-    fn encode_videos(&mut self, len: usize) -> Result<Vec<(usize, usize, f64, f64)>> {
+    fn encode_videos(&mut self, len: usize) -> Result<Vec<VideoSpan>> {
         let fps = self.info.fps;
         let limit = self.info.video_files_size_in_mb * 1024.0 * 1024.0;
         let tmp = self.tmp_path().to_path_buf();
@@ -808,7 +790,12 @@ impl DatasetWriter {
             for img in frames {
                 enc.push(img)?;
             }
-            out.push((vo.at.0, vo.at.1, from, from + len as f64 / f64::from(fps)));
+            out.push(VideoSpan {
+                chunk_index: vo.at.0,
+                file_index: vo.at.1,
+                from_timestamp: from,
+                to_timestamp: from + len as f64 / f64::from(fps),
+            });
         }
         Ok(out)
     }
@@ -862,7 +849,13 @@ impl DatasetWriter {
         write_tasks(&tmp.join(TASKS_PATH), &self.tasks)?;
 
         // meta/episodes/chunk-*/file-*.parquet
-        self.write_episodes(&tmp)?;
+        let videos: Vec<&str> = self.videos.iter().map(|v| v.name.as_str()).collect();
+        let layout = EpisodeTableLayout {
+            videos: &videos,
+            file_limit_bytes: self.options.data_files_size_in_mb * 1024.0 * 1024.0,
+            chunks_size: self.options.chunks_size,
+        };
+        write_episodes(&tmp, &self.episodes, &layout)?;
 
         // meta/stats.json
         let mut agg = Vec::new();
@@ -931,201 +924,6 @@ impl DatasetWriter {
         );
         Ok(self.root.clone())
     }
-
-    fn write_episodes(&self, tmp: &Path) -> Result<()> {
-        // Column layout, as LeRobot 0.4.4 writes it.
-        let stat_names: Vec<(String, Vec<usize>, MinMaxKind)> = self.episodes[0]
-            .stats
-            .iter()
-            .map(|(n, s, k)| (n.clone(), s.shape.clone(), *k))
-            .collect();
-        let mut fields = vec![
-            Field::new("episode_index", DataType::Int64, true),
-            Field::new("tasks", DataType::List(element(DataType::Utf8)), true),
-            Field::new("length", DataType::Int64, true),
-            Field::new("data/chunk_index", DataType::Int64, true),
-            Field::new("data/file_index", DataType::Int64, true),
-            Field::new("dataset_from_index", DataType::Int64, true),
-            Field::new("dataset_to_index", DataType::Int64, true),
-        ];
-        for v in &self.videos {
-            for (k, t) in [
-                ("chunk_index", DataType::Int64),
-                ("file_index", DataType::Int64),
-                ("from_timestamp", DataType::Float64),
-                ("to_timestamp", DataType::Float64),
-            ] {
-                fields.push(Field::new(format!("videos/{}/{k}", v.name), t, true));
-            }
-        }
-        let nested_type = |shape: &[usize], leaf: DataType| {
-            let mut t = leaf;
-            for _ in shape {
-                t = DataType::List(element(t));
-            }
-            t
-        };
-        for (name, shape, kind) in &stat_names {
-            let mm = match kind {
-                MinMaxKind::Float => DataType::Float64,
-                MinMaxKind::Int => DataType::Int64,
-                MinMaxKind::Bool => DataType::Boolean,
-            };
-            for stat in ["min", "max"] {
-                fields.push(Field::new(
-                    format!("stats/{name}/{stat}"),
-                    nested_type(shape, mm.clone()),
-                    true,
-                ));
-            }
-            for stat in ["mean", "std"] {
-                fields.push(Field::new(
-                    format!("stats/{name}/{stat}"),
-                    nested_type(shape, DataType::Float64),
-                    true,
-                ));
-            }
-            fields.push(Field::new(
-                format!("stats/{name}/count"),
-                DataType::List(element(DataType::Int64)),
-                true,
-            ));
-            for (q, _) in crate::stats::QUANTILES {
-                fields.push(Field::new(
-                    format!("stats/{name}/{q}"),
-                    nested_type(shape, DataType::Float64),
-                    true,
-                ));
-            }
-        }
-        fields.push(Field::new(
-            "meta/episodes/chunk_index",
-            DataType::Int64,
-            true,
-        ));
-        fields.push(Field::new(
-            "meta/episodes/file_index",
-            DataType::Int64,
-            true,
-        ));
-        let schema = Arc::new(Schema::new(fields));
-        let props = WriterProperties::builder()
-            .set_compression(Compression::SNAPPY)
-            .set_created_by(format!("distal-data {}", env!("CARGO_PKG_VERSION")))
-            .build();
-
-        let limit = self.options.data_files_size_in_mb * 1024.0 * 1024.0;
-        let mut at = (0usize, 0usize);
-        let mut open: Option<(ArrowWriter<File>, PathBuf, usize)> = None;
-        // LeRobot buffers 10 episodes per write.
-        for (g, group) in self.episodes.chunks(10).enumerate() {
-            let first = g * 10;
-            if let Some((w, _, rows)) = &open {
-                let size = w.bytes_written() as f64;
-                if size + size / *rows as f64 * group.len() as f64 >= limit {
-                    let (w, p, _) = open.take().expect("checked");
-                    w.close().map_err(|e| Error::parquet(&p, e))?;
-                    at = next_file(at, self.options.chunks_size);
-                }
-            }
-            if open.is_none() {
-                let rel = format_path(
-                    EPISODES_PATH,
-                    &[
-                        ("chunk_index", PathArg::Int(at.0)),
-                        ("file_index", PathArg::Int(at.1)),
-                    ],
-                );
-                let path = tmp.join(rel);
-                let file = create_file(&path)?;
-                let w = ArrowWriter::try_new(file, schema.clone(), Some(props.clone()))
-                    .map_err(|e| Error::parquet(&path, e))?;
-                open = Some((w, path, 0));
-            }
-            let ints = |f: &dyn Fn(usize, &EpisodeRecord) -> usize| -> ArrayRef {
-                Arc::new(Int64Array::from(
-                    group
-                        .iter()
-                        .enumerate()
-                        .map(|(i, e)| f(first + i, e) as i64)
-                        .collect::<Vec<_>>(),
-                ))
-            };
-            let mut cols: Vec<ArrayRef> = vec![
-                ints(&|i, _| i),
-                {
-                    let values: Vec<&str> = group
-                        .iter()
-                        .flat_map(|e| e.tasks.iter().map(String::as_str))
-                        .collect();
-                    let offsets = OffsetBuffer::from_lengths(group.iter().map(|e| e.tasks.len()));
-                    Arc::new(ListArray::new(
-                        element(DataType::Utf8),
-                        offsets,
-                        Arc::new(StringArray::from(values)),
-                        None,
-                    ))
-                },
-                ints(&|_, e| e.length),
-                ints(&|_, e| e.chunk),
-                ints(&|_, e| e.file),
-                ints(&|_, e| e.from),
-                ints(&|_, e| e.from + e.length),
-            ];
-            for vi in 0..self.videos.len() {
-                cols.push(ints(&|_, e| e.videos[vi].0));
-                cols.push(ints(&|_, e| e.videos[vi].1));
-                cols.push(Arc::new(Float64Array::from(
-                    group.iter().map(|e| e.videos[vi].2).collect::<Vec<_>>(),
-                )));
-                cols.push(Arc::new(Float64Array::from(
-                    group.iter().map(|e| e.videos[vi].3).collect::<Vec<_>>(),
-                )));
-            }
-            for (si, (_, shape, kind)) in stat_names.iter().enumerate() {
-                fn pick(e: &EpisodeRecord, si: usize) -> &FeatureStats {
-                    &e.stats[si].1
-                }
-                let st = |e| pick(e, si);
-                let rows = |get: &dyn Fn(&FeatureStats) -> &[f64]| -> Vec<Vec<f64>> {
-                    group.iter().map(|e| get(st(e)).to_vec()).collect()
-                };
-                let arr = |rows: Vec<Vec<f64>>, k: MinMaxKind| {
-                    let r: Vec<&[f64]> = rows.iter().map(Vec::as_slice).collect();
-                    nested_list(&r, shape, k)
-                };
-                cols.push(arr(rows(&|s| &s.min), *kind));
-                cols.push(arr(rows(&|s| &s.max), *kind));
-                cols.push(arr(rows(&|s| &s.mean), MinMaxKind::Float));
-                cols.push(arr(rows(&|s| &s.std), MinMaxKind::Float));
-                let counts: Vec<Vec<f64>> =
-                    group.iter().map(|e| vec![st(e).count as f64]).collect();
-                let r: Vec<&[f64]> = counts.iter().map(Vec::as_slice).collect();
-                cols.push(nested_list(&r, &[1], MinMaxKind::Int));
-                for (q, _) in crate::stats::QUANTILES {
-                    let qrows: Vec<Vec<f64>> = group
-                        .iter()
-                        .map(|e| st(e).quantile(q).unwrap_or_default().to_vec())
-                        .collect();
-                    cols.push(arr(qrows, MinMaxKind::Float));
-                }
-            }
-            cols.push(ints(&|_, _| at.0));
-            cols.push(ints(&|_, _| at.1));
-            let batch = RecordBatch::try_new(schema.clone(), cols).map_err(|e| {
-                Error::Usage(format!("internal: building the episode metadata: {e}"))
-            })?;
-            let (w, path, rows) = open.as_mut().expect("opened above");
-            w.write(&batch)
-                .and_then(|_| w.flush())
-                .map_err(|e| Error::parquet(&*path, e))?;
-            *rows += group.len();
-        }
-        if let Some((w, p, _)) = open {
-            w.close().map_err(|e| Error::parquet(&p, e))?;
-        }
-        Ok(())
-    }
 }
 
 impl Drop for DatasetWriter {
@@ -1143,6 +941,17 @@ impl Drop for DatasetWriter {
     }
 }
 
+/// The integer default columns of episode `ep` (`len` frames from global
+/// frame `from`): `frame_index`, `episode_index`, `index`, `task_index`.
+fn index_columns(ep: usize, from: usize, len: usize, task_idx: Vec<i64>) -> [Vec<i64>; 4] {
+    [
+        (0..len as i64).collect(),
+        vec![ep as i64; len],
+        (from as i64..(from + len) as i64).collect(),
+        task_idx,
+    ]
+}
+
 /// Wrap flat values as a scalar column (`d == 1`) or a fixed-size list.
 fn vector_array(values: ArrayRef, d: usize) -> ArrayRef {
     if d == 1 {
@@ -1150,14 +959,6 @@ fn vector_array(values: ArrayRef, d: usize) -> ArrayRef {
     } else {
         let field = element(values.data_type().clone());
         Arc::new(FixedSizeListArray::new(field, d as i32, values, None))
-    }
-}
-
-fn next_file((chunk, file): (usize, usize), chunks_size: usize) -> (usize, usize) {
-    if file + 1 >= chunks_size {
-        (chunk + 1, 0)
-    } else {
-        (chunk, file + 1)
     }
 }
 
@@ -1190,71 +991,4 @@ pub(crate) fn make_temp_dir(root: &Path) -> Result<PathBuf> {
         "could not create a temporary directory beside {}",
         root.display()
     )))
-}
-
-fn create_file(path: &Path) -> Result<File> {
-    if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-    }
-    File::create(path).map_err(|e| Error::io(path, e))
-}
-
-fn write_bytes(path: &Path, bytes: &[u8]) -> Result<()> {
-    if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-    }
-    std::fs::write(path, bytes).map_err(|e| Error::io(path, e))
-}
-
-/// `meta/tasks.parquet` as pandas writes `DataFrame({"task_index": …},
-/// index=tasks).to_parquet()`: the index becomes the column
-/// `__index_level_0__`, and the `pandas` schema metadata makes
-/// `pd.read_parquet` restore it as the index.
-fn write_tasks(path: &Path, tasks: &[String]) -> Result<()> {
-    let pandas_meta = serde_json::json!({
-        "index_columns": ["__index_level_0__"],
-        "column_indexes": [{
-            "name": null, "field_name": null, "pandas_type": "unicode",
-            "numpy_type": "object", "metadata": {"encoding": "UTF-8"}
-        }],
-        "columns": [
-            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
-             "numpy_type": "int64", "metadata": null},
-            {"name": null, "field_name": "__index_level_0__", "pandas_type": "unicode",
-             "numpy_type": "object", "metadata": null}
-        ],
-        "attributes": {},
-        "creator": {"library": "distal-data", "version": env!("CARGO_PKG_VERSION")},
-        "pandas_version": "2.2.3"
-    });
-    let mut md = HashMap::new();
-    md.insert("pandas".to_string(), pandas_meta.to_string());
-    let schema = Arc::new(Schema::new_with_metadata(
-        vec![
-            Field::new("task_index", DataType::Int64, true),
-            Field::new("__index_level_0__", DataType::LargeUtf8, true),
-        ],
-        md,
-    ));
-    let batch = RecordBatch::try_new(
-        schema.clone(),
-        vec![
-            Arc::new(Int64Array::from(
-                (0..tasks.len() as i64).collect::<Vec<_>>(),
-            )),
-            Arc::new(LargeStringArray::from(
-                tasks.iter().map(String::as_str).collect::<Vec<_>>(),
-            )),
-        ],
-    )
-    .map_err(|e| Error::Usage(format!("internal: building tasks: {e}")))?;
-    let file = create_file(path)?;
-    let props = WriterProperties::builder()
-        .set_compression(Compression::SNAPPY)
-        .build();
-    let mut w =
-        ArrowWriter::try_new(file, schema, Some(props)).map_err(|e| Error::parquet(path, e))?;
-    w.write(&batch).map_err(|e| Error::parquet(path, e))?;
-    w.close().map_err(|e| Error::parquet(path, e))?;
-    Ok(())
 }
