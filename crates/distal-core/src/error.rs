@@ -13,15 +13,20 @@ pub enum Error {
     /// An input holds NaN or infinity.
     #[error("{what} holds a non-finite value ({value}) at position {index}")]
     NonFinite {
+        /// The input.
         what: String,
+        /// The position of the value.
         index: usize,
+        /// The value.
         value: f64,
     },
 
     /// A file could not be read or written.
     #[error("{}: {source}", path.display())]
     Io {
+        /// The file.
         path: PathBuf,
+        /// The underlying error.
         #[source]
         source: std::io::Error,
     },
@@ -29,8 +34,11 @@ pub enum Error {
     /// A file exists but its content is not what it should be.
     #[error("{}: field `{field}`: {msg}", path.display())]
     Format {
+        /// The file.
         path: PathBuf,
+        /// The field concerned.
         field: String,
+        /// What is wrong.
         msg: String,
     },
 }

@@ -15,6 +15,8 @@
 //! | [`auroc`] | failure prediction: sklearn-exact AUROC, per trajectory and per timestep, bootstrap CI |
 //! | [`mahalanobis`] | the Mahalanobis detector: per-task means, tied Ledoit-Wolf covariance |
 
+#![warn(missing_docs)]
+
 pub mod advantage;
 pub mod atomic;
 pub mod auroc;

@@ -19,6 +19,8 @@
 //! assert_eq!((obs.scene.width, obs.wrists.len()), (64, 2));
 //! ```
 
+#![warn(missing_docs)]
+
 pub mod env;
 pub mod perturb;
 pub mod record;

@@ -9,7 +9,7 @@ use rand::{Rng, RngExt};
 use serde::{Deserialize, Serialize};
 
 use crate::render::{Camera, Look, Texture};
-use crate::tasks::TaskKind;
+use crate::tasks::kind::TaskKind;
 
 /// The seven perturbation axes of LIBERO-plus.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]

@@ -130,12 +130,20 @@ pub enum Texture {
     /// Plain (the training distribution).
     #[default]
     Plain,
-    /// Stripes of this period (m) and contrast (0–1).
-    Stripes { period: f32, contrast: f32 },
-    /// A checkerboard of this period (m) and contrast, tinted.
-    Checker {
+    /// Stripes of this period and contrast.
+    Stripes {
+        /// Period (m).
         period: f32,
+        /// Contrast (0–1).
         contrast: f32,
+    },
+    /// A checkerboard of this period and contrast, tinted.
+    Checker {
+        /// Period (m).
+        period: f32,
+        /// Contrast (0–1).
+        contrast: f32,
+        /// Colour of the light squares (RGB); the dark ones are it times `1 − contrast`.
         tint: [u8; 3],
     },
 }
@@ -169,28 +177,42 @@ impl Default for Look {
 pub enum Prim {
     /// A filled polygon.
     Poly {
+        /// Vertices (m).
         pts: Vec<[f32; 2]>,
+        /// Fill colour (RGB).
         color: [u8; 3],
+        /// Opacity (0–1).
         alpha: f32,
     },
     /// A filled disc.
     Disc {
+        /// Centre (m).
         c: [f32; 2],
+        /// Radius (m).
         r: f32,
+        /// Fill colour (RGB).
         color: [u8; 3],
+        /// Opacity (0–1).
         alpha: f32,
     },
     /// A circle outline.
     Ring {
+        /// Centre (m).
         c: [f32; 2],
+        /// Radius (m).
         r: f32,
+        /// Stroke width (m).
         width: f32,
+        /// Stroke colour (RGB).
         color: [u8; 3],
     },
     /// A polygon outline.
     Outline {
+        /// Vertices (m).
         pts: Vec<[f32; 2]>,
+        /// Stroke width (m).
         width: f32,
+        /// Stroke colour (RGB).
         color: [u8; 3],
     },
 }

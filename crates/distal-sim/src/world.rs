@@ -158,22 +158,37 @@ pub struct Effector {
 pub enum WorldEvent {
     /// Effector `effector` closed on object `object` with this quality.
     Grasped {
+        /// The effector.
         effector: usize,
+        /// The object.
         object: usize,
+        /// The grasp quality in (0, 1].
         quality: f32,
     },
     /// The object slipped out of the effector's hand: the force it needed
     /// exceeded what the grip could hold.
     Slipped {
+        /// The effector.
         effector: usize,
+        /// The object.
         object: usize,
+        /// The force the object needed.
         needed: f32,
+        /// The force the grip could hold.
         capacity: f32,
     },
     /// The effector opened and let go of the object.
-    Released { effector: usize, object: usize },
+    Released {
+        /// The effector.
+        effector: usize,
+        /// The object.
+        object: usize,
+    },
     /// A breakable link parted.
-    LinkBroke { link: usize },
+    LinkBroke {
+        /// The link.
+        link: usize,
+    },
 }
 
 /// A joint between two objects that breaks above a force.
