@@ -112,6 +112,17 @@ impl Error {
         }
     }
 
+    /// An error opening a required file or directory: [`Error::Missing`]
+    /// (`what` names it) when it does not exist, else [`Error::Io`].
+    pub(crate) fn open(path: impl AsRef<Path>, what: &'static str, source: std::io::Error) -> Self {
+        let path = path.as_ref().to_path_buf();
+        if source.kind() == std::io::ErrorKind::NotFound {
+            Error::Missing { path, what }
+        } else {
+            Error::Io { path, source }
+        }
+    }
+
     pub(crate) fn parquet(path: impl AsRef<Path>, source: parquet::errors::ParquetError) -> Self {
         Error::Parquet {
             path: path.as_ref().to_path_buf(),

@@ -215,13 +215,7 @@ impl Dataset {
 
 /// A JSON or CSV success mapping (see the module docs).
 pub fn read_mapping(path: &Path, episodes: usize) -> Result<Vec<bool>> {
-    let bytes = std::fs::read(path).map_err(|e| match e.kind() {
-        std::io::ErrorKind::NotFound => Error::Missing {
-            path: path.to_path_buf(),
-            what: "success mapping file",
-        },
-        _ => Error::io(path, e),
-    })?;
+    let bytes = std::fs::read(path).map_err(|e| Error::open(path, "success mapping file", e))?;
     let text =
         String::from_utf8(bytes).map_err(|_| Error::format(path, "", "is not valid UTF-8"))?;
     let mut got: Vec<Option<bool>> = vec![None; episodes];

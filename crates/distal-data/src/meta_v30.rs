@@ -102,16 +102,7 @@ fn stats_column(feature: &str, stat: &str) -> String {
 
 /// Every row of a (small, metadata) parquet file.
 fn read_all(path: &Path, what: &'static str) -> Result<(SchemaRef, Vec<RecordBatch>)> {
-    let f = match File::open(path) {
-        Ok(f) => f,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            return Err(Error::Missing {
-                path: path.to_path_buf(),
-                what,
-            });
-        }
-        Err(e) => return Err(Error::io(path, e)),
-    };
+    let f = File::open(path).map_err(|e| Error::open(path, what, e))?;
     let b = ParquetRecordBatchReaderBuilder::try_new(f).map_err(|e| Error::parquet(path, e))?;
     let schema = b.schema().clone();
     let reader = b.build().map_err(|e| Error::parquet(path, e))?;
@@ -187,16 +178,8 @@ pub(crate) fn read_tasks(path: &Path) -> Result<Vec<String>> {
 fn episode_files(root: &Path) -> Result<Vec<PathBuf>> {
     let dir = root.join(EPISODES_DIR);
     let mut out = Vec::new();
-    let rd = match std::fs::read_dir(&dir) {
-        Ok(r) => r,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            return Err(Error::Missing {
-                path: dir,
-                what: "episode metadata (meta/episodes/chunk-*/file-*.parquet)",
-            });
-        }
-        Err(e) => return Err(Error::io(&dir, e)),
-    };
+    let what = "episode metadata (meta/episodes/chunk-*/file-*.parquet)";
+    let rd = std::fs::read_dir(&dir).map_err(|e| Error::open(&dir, what, e))?;
     for chunk in rd {
         let chunk = chunk.map_err(|e| Error::io(&dir, e))?.path();
         if !chunk.is_dir() {
@@ -211,10 +194,7 @@ fn episode_files(root: &Path) -> Result<Vec<PathBuf>> {
     }
     out.sort();
     if out.is_empty() {
-        return Err(Error::Missing {
-            path: dir,
-            what: "episode metadata (meta/episodes/chunk-*/file-*.parquet)",
-        });
+        return Err(Error::Missing { path: dir, what });
     }
     Ok(out)
 }

@@ -1037,14 +1037,7 @@ fn images(
 }
 
 fn read_text(path: &Path, what: &'static str) -> Result<String> {
-    match std::fs::read_to_string(path) {
-        Ok(t) => Ok(t),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Err(Error::Missing {
-            path: path.to_path_buf(),
-            what,
-        }),
-        Err(e) => Err(Error::io(path, e)),
-    }
+    std::fs::read_to_string(path).map_err(|e| Error::open(path, what, e))
 }
 
 /// Group episodes by data file and check each file's footer against them.

@@ -21,16 +21,7 @@ use crate::stats::parse_stats_json;
 /// The lines of a JSONL file as JSON values (1-based line numbers in
 /// errors; blank lines skipped). `what` names the file when missing.
 fn read_jsonl(path: &Path, what: &'static str) -> Result<Vec<(usize, Json)>> {
-    let bytes = match std::fs::read(path) {
-        Ok(b) => b,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            return Err(Error::Missing {
-                path: path.to_path_buf(),
-                what,
-            });
-        }
-        Err(e) => return Err(Error::io(path, e)),
-    };
+    let bytes = std::fs::read(path).map_err(|e| Error::open(path, what, e))?;
     crate::sidecar::parse_jsonl(&bytes, path)
 }
 

@@ -31,8 +31,8 @@ use serde::{Deserialize, Serialize};
 use crate::cnn::{CnnConfig, KeypointCnn};
 use crate::flow::{RepeatRows, SampleOpts, sample_cached};
 use crate::nn::{
-    Activation, AdaRmsNorm, AttnProj, LayerNorm, Linear, Mlp, attention, expand_rows, key_mask,
-    seeded_var_builder, sincos_embedding,
+    Activation, AdaRmsNorm, AttnProj, LayerKv, LayerNorm, Linear, Mlp, attention, expand_rows,
+    key_mask, seeded_var_builder, sequence_validity, sincos_embedding,
 };
 use crate::obs::ObsBatch;
 use crate::traits::{Encoder, FlowPolicy};
@@ -176,7 +176,7 @@ pub const BACKBONE_PREFIXES: [&str; 4] = ["vision.", "projector.", "prefix.", "p
 /// and reused by every Euler step.
 #[derive(Debug, Clone)]
 pub struct PrefixCache {
-    kv: Vec<(Tensor, Tensor)>,
+    kv: LayerKv,
     /// The action queries' additive key mask over [prefix, action] keys
     /// `(B, 1, 1, T + H)`, the same at every Euler step.
     expert_mask: Tensor,
@@ -186,15 +186,19 @@ pub struct PrefixCache {
 }
 
 impl PrefixCache {
+    /// The final prefix hidden states mean-pooled over the valid prefix
+    /// tokens, `(B, width)` (the "post-LM" features).
+    pub fn pooled(&self) -> Result<Tensor> {
+        let v = self.valid.unsqueeze(D::Minus1)?;
+        let sum = self.hidden.broadcast_mul(&v)?.sum(1)?;
+        sum.broadcast_div(&v.sum(1)?)
+    }
+
     /// The same cache cut from the autograd graph: training the action
     /// expert with a frozen backbone sends no gradient into the prefix.
     pub fn detach(&self) -> Self {
         Self {
-            kv: self
-                .kv
-                .iter()
-                .map(|(k, v)| (k.detach(), v.detach()))
-                .collect(),
+            kv: self.kv.detach(),
             expert_mask: self.expert_mask.clone(),
             hidden: self.hidden.detach(),
             valid: self.valid.clone(),
@@ -209,11 +213,7 @@ impl PrefixCache {
     pub fn repeat(&self, parts: usize, times: usize) -> Result<Self> {
         let rep = |t: &Tensor| crate::nn::repeat_blocks(t, parts, times);
         Ok(Self {
-            kv: self
-                .kv
-                .iter()
-                .map(|(k, v)| Ok((rep(k)?, rep(v)?)))
-                .collect::<Result<_>>()?,
+            kv: self.kv.repeat_blocks(parts, times)?,
             expert_mask: rep(&self.expert_mask)?,
             hidden: rep(&self.hidden)?,
             valid: rep(&self.valid)?,
@@ -469,10 +469,7 @@ impl MiniPi05 {
     /// The "post-LM" features: prefix outputs mean-pooled over the valid
     /// prefix tokens, `(B, width)`.
     pub fn post_lm_features(&self, obs: &ObsBatch) -> Result<Tensor> {
-        let cache = self.prefix(obs)?;
-        let v = cache.valid.unsqueeze(D::Minus1)?;
-        let sum = cache.hidden.broadcast_mul(&v)?.sum(1)?;
-        sum.broadcast_div(&v.sum(1)?)
+        self.prefix(obs)?.pooled()
     }
 
     /// Runs the prefix stream once: its per-layer keys and values and its
@@ -542,14 +539,7 @@ impl MiniPi05 {
         }
         let mut x = (x + expand_rows(&self.prefix_pos, b)?.reshape((b, t, self.cfg.width))?)?;
         let n_img = img.dim(1)?;
-        let valid = Tensor::cat(
-            &[
-                Tensor::ones((b, n_img), DType::F32, &dev)?,
-                obs.token_mask.to_dtype(DType::F32)?,
-                Tensor::ones((b, 1), DType::F32, &dev)?,
-            ],
-            1,
-        )?;
+        let valid = sequence_validity(b, n_img, &obs.token_mask, &dev)?;
         let mask = key_mask(&valid)?;
         let mut kv = Vec::with_capacity(self.prefix_layers.len());
         for layer in &self.prefix_layers {
@@ -566,7 +556,7 @@ impl MiniPi05 {
         let expert_valid = Tensor::ones((b, self.cfg.action_horizon), DType::F32, &dev)?;
         let expert_mask = key_mask(&Tensor::cat(&[&valid, &expert_valid], 1)?)?;
         Ok(PrefixCache {
-            kv,
+            kv: LayerKv::new(kv),
             expert_mask,
             hidden,
             valid,
@@ -599,7 +589,7 @@ impl MiniPi05 {
             );
         }
         let mask = &cache.expert_mask;
-        for (layer, (pk, pv)) in self.expert_layers.iter().zip(&cache.kv) {
+        for (layer, (pk, pv)) in self.expert_layers.iter().zip(cache.kv.layers()) {
             let (xn, gate) = layer.input_layernorm.forward(&x, &cond)?;
             let (q, k, v) = layer.self_attn.qkv(&xn)?;
             let k = Tensor::cat(&[pk, &k], 2)?;
@@ -692,13 +682,10 @@ impl MiniPi05 {
         if self.cfg.aux_weight == 0.0 {
             return Ok(flow);
         }
-        let v = cache.valid.unsqueeze(D::Minus1)?;
-        let pooled = cache
-            .hidden
-            .broadcast_mul(&v)?
-            .sum(1)?
-            .broadcast_div(&v.sum(1)?)?;
-        let pred = self.aux_head.forward(&pooled)?.reshape(actions.shape())?;
+        let pred = self
+            .aux_head
+            .forward(&cache.pooled()?)?
+            .reshape(actions.shape())?;
         let aux = (pred - actions)?.sqr()?.mean_all()?;
         flow + (aux * self.cfg.aux_weight)?
     }
@@ -706,13 +693,7 @@ impl MiniPi05 {
     /// The auxiliary head's chunk regression `(B, H, A)` (a diagnostic of
     /// what the backbone has learnt).
     pub fn regress(&self, obs: &ObsBatch) -> Result<Tensor> {
-        let cache = self.prefix(obs)?;
-        let v = cache.valid.unsqueeze(D::Minus1)?;
-        let pooled = cache
-            .hidden
-            .broadcast_mul(&v)?
-            .sum(1)?
-            .broadcast_div(&v.sum(1)?)?;
+        let pooled = self.prefix(obs)?.pooled()?;
         let b = pooled.dim(0)?;
         self.aux_head
             .forward(&pooled)?

@@ -320,6 +320,41 @@ pub fn repeat_blocks(t: &Tensor, parts: usize, times: usize) -> Result<Tensor> {
     Tensor::cat(&blocks, 0)
 }
 
+/// Per-layer attention keys and values of a prefix, computed once per
+/// observation and read by every Euler step (both flow policies' prefix
+/// caches).
+#[derive(Debug, Clone)]
+pub struct LayerKv(Vec<(Tensor, Tensor)>);
+
+impl LayerKv {
+    /// The keys and values `(k, v)` of every layer, in order.
+    pub fn new(kv: Vec<(Tensor, Tensor)>) -> Self {
+        Self(kv)
+    }
+
+    /// The layers' `(k, v)`.
+    pub fn layers(&self) -> &[(Tensor, Tensor)] {
+        &self.0
+    }
+
+    /// The same keys and values cut from the autograd graph.
+    pub fn detach(&self) -> Self {
+        Self(
+            self.0
+                .iter()
+                .map(|(k, v)| (k.detach(), v.detach()))
+                .collect(),
+        )
+    }
+
+    /// Every key and value with its batch repeated as [`repeat_blocks`].
+    pub fn repeat_blocks(&self, parts: usize, times: usize) -> Result<Self> {
+        let rep = |t: &Tensor| repeat_blocks(t, parts, times);
+        let kv = self.0.iter().map(|(k, v)| Ok((rep(k)?, rep(v)?)));
+        Ok(Self(kv.collect::<Result<_>>()?))
+    }
+}
+
 /// The two-layer MLP of SigLIP / ViT blocks: `fc2(act(fc1(x)))`.
 #[derive(Debug, Clone)]
 pub struct Mlp {
@@ -439,6 +474,26 @@ pub fn attention_scaled(
         candle_nn::ops::softmax(&scores, D::Minus1)?
     };
     p.matmul(v)
+}
+
+/// The `(B, n_img + L + 1)` f32 validity of a `[image tokens, prompt,
+/// state]` sequence (the flow policy's prefix, both value nets' trunks):
+/// every image token and the state token are valid, the prompt's `L`
+/// tokens as `token_mask` `(B, L)` says.
+pub fn sequence_validity(
+    b: usize,
+    n_img: usize,
+    token_mask: &Tensor,
+    dev: &Device,
+) -> Result<Tensor> {
+    Tensor::cat(
+        &[
+            Tensor::ones((b, n_img), DType::F32, dev)?,
+            token_mask.to_dtype(DType::F32)?,
+            Tensor::ones((b, 1), DType::F32, dev)?,
+        ],
+        1,
+    )
 }
 
 /// An additive key mask (B, 1, 1, T) from a (B, T) 0/1 validity tensor.

@@ -31,7 +31,7 @@ use candle_nn::{Embedding, Init, VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
 use crate::mini_pi05::PolicyConfig;
-use crate::nn::{Block, LayerNorm, Linear, key_mask};
+use crate::nn::{Block, LayerNorm, Linear, key_mask, sequence_validity};
 use crate::obs::ObsBatch;
 use crate::traits::ValueModel;
 use crate::value_head::BinHead;
@@ -290,14 +290,7 @@ impl ValueNet {
         );
         let x = Tensor::cat(&parts, 1)?;
         let mut x = x.broadcast_add(&self.position_embedding.unsqueeze(0)?)?;
-        let valid = Tensor::cat(
-            &[
-                Tensor::ones((b, n_img), DType::F32, &dev)?,
-                obs.token_mask.to_dtype(DType::F32)?,
-                Tensor::ones((b, 1), DType::F32, &dev)?,
-            ],
-            1,
-        )?;
+        let valid = sequence_validity(b, n_img, &obs.token_mask, &dev)?;
         let mask = key_mask(&valid)?;
         for block in &self.layers {
             x = block.forward(&x, Some(&mask))?;

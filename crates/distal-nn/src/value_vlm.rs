@@ -40,7 +40,7 @@ use candle_nn::{VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
 use crate::gemma3::{Gemma3, Gemma3Config};
-use crate::nn::Linear;
+use crate::nn::{Linear, sequence_validity};
 use crate::obs::ObsBatch;
 use crate::traits::ValueModel;
 use crate::value_head::BinHead;
@@ -269,14 +269,7 @@ impl VlmValueNet {
                 .unsqueeze(1)?,
         );
         let x = Tensor::cat(&parts, 1)?;
-        let valid = Tensor::cat(
-            &[
-                Tensor::ones((b, n_img), DType::F32, &dev)?,
-                obs.token_mask.to_dtype(DType::F32)?,
-                Tensor::ones((b, 1), DType::F32, &dev)?,
-            ],
-            1,
-        )?;
+        let valid = sequence_validity(b, n_img, &obs.token_mask, &dev)?;
         let positions = (valid.cumsum(1)? - 1.0)?.relu()?;
         let h = self.lm.forward_embeds(&x, Some(&valid), Some(&positions))?;
         let h = crate::gemma3::last_position(&h)?;

@@ -11,7 +11,7 @@ use candle_nn::{Init, VarBuilder};
 use super::config::{GemmaSizes, Pi05Config};
 use crate::flow::{RepeatRows, SampleOpts, sample_cached};
 use crate::gemma::{GemmaMlp, GqaProj, RmsNorm, apply_rope, gqa_attention, rope_cos_sin};
-use crate::nn::{AdaRmsNorm, Linear};
+use crate::nn::{AdaRmsNorm, LayerKv, Linear};
 use crate::vit::Vit;
 
 /// The name prefix of the vision tower.
@@ -64,7 +64,7 @@ pub struct PrefixEmbeddings {
 /// once per observation and reused by every Euler step.
 #[derive(Debug, Clone)]
 pub struct Pi05Cache {
-    kv: Vec<(Tensor, Tensor)>,
+    kv: LayerKv,
     /// `(B, T)` f32 prefix validity.
     pub pad: Tensor,
     /// `(B,)` valid prefix tokens (the first action token's position).
@@ -77,11 +77,7 @@ impl Pi05Cache {
     /// The same cache cut from the autograd graph (a frozen backbone).
     pub fn detach(&self) -> Self {
         Self {
-            kv: self
-                .kv
-                .iter()
-                .map(|(k, v)| (k.detach(), v.detach()))
-                .collect(),
+            kv: self.kv.detach(),
             pad: self.pad.clone(),
             offsets: self.offsets.clone(),
             hidden: self.hidden.detach(),
@@ -94,11 +90,7 @@ impl Pi05Cache {
     pub fn repeat(&self, parts: usize, times: usize) -> Result<Self> {
         let rep = |t: &Tensor| crate::nn::repeat_blocks(t, parts, times);
         Ok(Self {
-            kv: self
-                .kv
-                .iter()
-                .map(|(k, v)| Ok((rep(k)?, rep(v)?)))
-                .collect::<Result<_>>()?,
+            kv: self.kv.repeat_blocks(parts, times)?,
             pad: rep(&self.pad)?,
             offsets: rep(&self.offsets)?,
             hidden: rep(&self.hidden)?,
@@ -421,7 +413,7 @@ impl Pi05 {
         }
         let hidden = self.lm_norm.forward(&x)?;
         Ok(Pi05Cache {
-            kv,
+            kv: LayerKv::new(kv),
             pad: pad.clone(),
             offsets: pad.sum(1)?,
             hidden,
@@ -479,7 +471,7 @@ impl Pi05 {
         let (cos, sin) = rope_cos_sin(&pos, self.cfg.paligemma.head_dim, self.cfg.rope_theta)?;
         let valid = Tensor::cat(&[&cache.pad, &Tensor::ones((b, h), DType::F32, dev)?], 1)?;
         let mask = self.key_mask(&valid)?;
-        for (layer, (pk, pv)) in self.expert_layers.iter().zip(&cache.kv) {
+        for (layer, (pk, pv)) in self.expert_layers.iter().zip(cache.kv.layers()) {
             let (xn, gate) = layer.input_layernorm.forward(&x, &cond)?;
             let q = apply_rope(&layer.self_attn.q(&xn)?, &cos, &sin)?;
             let k = apply_rope(&layer.self_attn.k(&xn)?, &cos, &sin)?;
