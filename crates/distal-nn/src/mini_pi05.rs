@@ -23,6 +23,10 @@
 //! drops the state; LeRobot writes it into the prompt as discretised text);
 //! that is the one deliberate difference from pi0.5, made because the
 //! benchmark's word tokenizer has no number tokens.
+//!
+//! [`MiniPi05`] implements [`FlowPolicy`] (sampling through the shared
+//! [`crate::flow`] sampler) and [`Encoder`] (the detectors' pre-LM
+//! features); it reads the crate's [`ObsBatch`].
 
 use candle_core::{D, DType, Device, Module, Result, Tensor};
 use candle_nn::{Embedding, Init, VarBuilder, VarMap};
