@@ -12,25 +12,16 @@ use std::path::Path;
 
 use serde_json::Value as Json;
 
+use crate::episode::{Episode, EpisodeFields, VideoSpan};
 use crate::error::{Error, Result};
 use crate::feature::Dtype;
 use crate::info::{EPISODES_JSONL_PATH, EPISODES_STATS_JSONL_PATH, Info, TASKS_JSONL_PATH};
-use crate::reader::{Episode, VideoSpan};
 use crate::stats::parse_stats_json;
 
 /// The lines of a JSONL file as JSON values (1-based line numbers in
 /// errors; blank lines skipped). `what` names the file when missing.
 fn read_jsonl(path: &Path, what: &'static str) -> Result<Vec<(usize, Json)>> {
-    let bytes = match std::fs::read(path) {
-        Ok(b) => b,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            return Err(Error::Missing {
-                path: path.to_path_buf(),
-                what,
-            });
-        }
-        Err(e) => return Err(Error::io(path, e)),
-    };
+    let bytes = std::fs::read(path).map_err(|e| Error::open(path, what, e))?;
     crate::sidecar::parse_jsonl(&bytes, path)
 }
 
@@ -90,7 +81,7 @@ pub(crate) fn read_episodes(
     root: &Path,
     info: &Info,
     tasks: &[String],
-) -> Result<(Vec<Episode>, crate::reader::EpisodeFields)> {
+) -> Result<(Vec<Episode>, EpisodeFields)> {
     let path = root.join(EPISODES_JSONL_PATH);
     let mut episodes: Vec<Episode> = Vec::new();
     let mut extra = Vec::new();

@@ -1,10 +1,16 @@
 //! Trainable building blocks, written so that gradients flow through every
-//! parameter.
+//! parameter: [`Linear`], [`LayerNorm`], [`rms`] and [`AdaRmsNorm`] (the
+//! adaRMS of both flow policies), [`Mlp`], [`Block`], attention
+//! ([`attention`], [`AttnProj`], [`key_mask`]), the sin-cos time embedding,
+//! and the seeded parameter initialiser ([`seeded_var_builder`]).
 //!
 //! candle 0.11's fused `softmax_last_dim`, `rms_norm`, `layer_norm` (on a
 //! contiguous input with a bias) and `sdpa` have no backward pass: gradients
-//! silently stop there. Everything here uses `candle_nn::ops::softmax` and
-//! explicit mean/variance norms instead.
+//! silently stop there, so nothing here calls them. On `f32` CPU tensors the
+//! softmax, the norms, quick-GELU and the bias add run through this crate's
+//! own fused kernels with hand-written backward passes ([`crate::fused`]);
+//! for any other dtype or device they fall back to differentiable
+//! compositions (`candle_nn::ops::softmax`, explicit mean/variance norms).
 //!
 //! Parameter names follow Hugging Face's SigLIP / Gemma checkpoints
 //! (`q_proj`, `layer_norm1`, `mlp.fc1`, …) so that loading a real checkpoint
@@ -221,10 +227,11 @@ pub fn rms(x: &Tensor, eps: f64) -> Result<Tensor> {
     x.broadcast_div(&(ms + eps)?.sqrt()?)
 }
 
-/// Adaptive RMSNorm (pi0.5's time conditioning): from a conditioning
-/// vector `c`, a zero-initialised dense layer gives `(scale, shift, gate)`;
-/// the output is `rms(x)·(1 + scale) + shift`, and the gate multiplies the
-/// residual branch that follows.
+/// Adaptive RMSNorm (pi0.5's time conditioning), of both flow policies:
+/// from a conditioning vector `c`, a zero-initialised dense layer gives
+/// `(scale, shift, gate)`; the output is `rms(x)·(1 + scale) + shift`, and
+/// the gate multiplies the residual branch that follows. The norm is
+/// computed in f32 and returned in `x`'s dtype (pi0.5 runs in bf16).
 #[derive(Debug, Clone)]
 pub struct AdaRmsNorm {
     dense: Linear,
@@ -243,14 +250,19 @@ impl AdaRmsNorm {
     /// `(normed, gate)` for `x` (B, T, D) and `cond` (B, C).
     pub fn forward(&self, x: &Tensor, cond: &Tensor) -> Result<(Tensor, Tensor)> {
         let d = x.dim(D::Minus1)?;
-        let m = self.dense.forward(cond)?.unsqueeze(1)?; // (B, 1, 3D)
+        let dtype = x.dtype();
+        let m = self
+            .dense
+            .forward(cond)?
+            .to_dtype(DType::F32)?
+            .unsqueeze(1)?; // (B, 1, 3D)
         let scale = m.narrow(D::Minus1, 0, d)?;
         let shift = m.narrow(D::Minus1, d, d)?;
         let gate = m.narrow(D::Minus1, 2 * d, d)?;
-        let y = rms(x, self.eps)?
+        let y = rms(&x.to_dtype(DType::F32)?, self.eps)?
             .broadcast_mul(&(scale + 1.0)?)?
             .broadcast_add(&shift)?;
-        Ok((y, gate))
+        Ok((y.to_dtype(dtype)?, gate.to_dtype(dtype)?))
     }
 }
 
@@ -306,6 +318,41 @@ pub fn repeat_blocks(t: &Tensor, parts: usize, times: usize) -> Result<Tensor> {
         blocks.extend(std::iter::repeat_n(block, times));
     }
     Tensor::cat(&blocks, 0)
+}
+
+/// Per-layer attention keys and values of a prefix, computed once per
+/// observation and read by every Euler step (both flow policies' prefix
+/// caches).
+#[derive(Debug, Clone)]
+pub struct LayerKv(Vec<(Tensor, Tensor)>);
+
+impl LayerKv {
+    /// The keys and values `(k, v)` of every layer, in order.
+    pub fn new(kv: Vec<(Tensor, Tensor)>) -> Self {
+        Self(kv)
+    }
+
+    /// The layers' `(k, v)`.
+    pub fn layers(&self) -> &[(Tensor, Tensor)] {
+        &self.0
+    }
+
+    /// The same keys and values cut from the autograd graph.
+    pub fn detach(&self) -> Self {
+        Self(
+            self.0
+                .iter()
+                .map(|(k, v)| (k.detach(), v.detach()))
+                .collect(),
+        )
+    }
+
+    /// Every key and value with its batch repeated as [`repeat_blocks`].
+    pub fn repeat_blocks(&self, parts: usize, times: usize) -> Result<Self> {
+        let rep = |t: &Tensor| repeat_blocks(t, parts, times);
+        let kv = self.0.iter().map(|(k, v)| Ok((rep(k)?, rep(v)?)));
+        Ok(Self(kv.collect::<Result<_>>()?))
+    }
 }
 
 /// The two-layer MLP of SigLIP / ViT blocks: `fc2(act(fc1(x)))`.
@@ -427,6 +474,26 @@ pub fn attention_scaled(
         candle_nn::ops::softmax(&scores, D::Minus1)?
     };
     p.matmul(v)
+}
+
+/// The `(B, n_img + L + 1)` f32 validity of a `[image tokens, prompt,
+/// state]` sequence (the flow policy's prefix, both value nets' trunks):
+/// every image token and the state token are valid, the prompt's `L`
+/// tokens as `token_mask` `(B, L)` says.
+pub fn sequence_validity(
+    b: usize,
+    n_img: usize,
+    token_mask: &Tensor,
+    dev: &Device,
+) -> Result<Tensor> {
+    Tensor::cat(
+        &[
+            Tensor::ones((b, n_img), DType::F32, dev)?,
+            token_mask.to_dtype(DType::F32)?,
+            Tensor::ones((b, 1), DType::F32, dev)?,
+        ],
+        1,
+    )
 }
 
 /// An additive key mask (B, 1, 1, T) from a (B, T) 0/1 validity tensor.

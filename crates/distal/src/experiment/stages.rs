@@ -10,7 +10,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use candle_nn::VarMap;
 use distal_data::{Dataset, TableColumn, write_frame_table};
-use distal_nn::policy::MiniPi05;
+use distal_nn::mini_pi05::MiniPi05;
 use distal_nn::tokenizer::{AdvantageLabel, WordTokenizer};
 use distal_nn::train::TrainConfig;
 use distal_sim::EnvConfig;
@@ -144,7 +144,7 @@ fn train_and_save(
     store: &FrameStore,
     frames: &[usize],
     tok: &WordTokenizer,
-    policy_cfg: &distal_nn::policy::PolicyConfig,
+    policy_cfg: &distal_nn::mini_pi05::PolicyConfig,
     train: &PolicyTrainConfig,
     init: Option<&VarMap>,
     cond: &Conditioning,

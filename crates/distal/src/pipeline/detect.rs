@@ -14,7 +14,7 @@ use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
 use distal_core::knn::{BuildOptions, KnnIndex};
 use distal_core::mahalanobis::{Mahalanobis, MahalanobisConfig};
-use distal_nn::policy::MiniPi05;
+use distal_nn::mini_pi05::MiniPi05;
 use distal_nn::tokenizer::WordTokenizer;
 use distal_nn::train::{TrainConfig, Trainer};
 use distal_nn::vae::{Standardizer, Vae, VaeConfig};

@@ -7,7 +7,7 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use anyhow::Result;
-use distal_nn::policy::MiniPi05;
+use distal_nn::mini_pi05::MiniPi05;
 use distal_nn::tokenizer::{AdvantageLabel, WordTokenizer};
 use distal_sim::{EnvConfig, Variant};
 use serde::{Deserialize, Serialize};

@@ -6,7 +6,7 @@ use std::path::Path;
 
 use anyhow::{Result, bail};
 use distal_data::{DatasetWriter, PngCompression, WriterOptions};
-use distal_nn::policy::MiniPi05;
+use distal_nn::mini_pi05::MiniPi05;
 use distal_nn::tokenizer::WordTokenizer;
 use distal_sim::record::{self, EpisodeSummary};
 use distal_sim::{Env, EnvConfig, TaskKind, Variant};
