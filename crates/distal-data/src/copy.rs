@@ -123,16 +123,7 @@ fn start(ds: &Dataset, dst: &Path) -> Result<PathBuf> {
 }
 
 fn finish(tmp: &Path, dst: &Path) -> Result<PathBuf> {
-    match std::fs::remove_dir(dst) {
-        Ok(()) => {}
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
-        Err(_) => {
-            return Err(Error::Exists {
-                path: dst.to_path_buf(),
-            });
-        }
-    }
-    std::fs::rename(tmp, dst).map_err(|e| Error::io(dst, e))?;
+    crate::fsutil::move_into_place(tmp, dst)?;
     Ok(dst.to_path_buf())
 }
 

@@ -95,28 +95,18 @@ pub fn write_frame_table(
     }
     let batch = RecordBatch::try_new(Arc::new(Schema::new(fields)), arrays)
         .map_err(|e| Error::Usage(format!("internal: building {}: {e}", path.display())))?;
-    // Atomic: a temporary file beside `path`, renamed into place.
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let tmp = path.with_file_name(format!(".{name}.partial"));
-    let write = || -> Result<()> {
-        let file = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
-        let props = WriterProperties::builder()
-            .set_compression(Compression::SNAPPY)
-            .build();
-        let mut w = ArrowWriter::try_new(file, batch.schema(), Some(props))
-            .map_err(|e| Error::parquet(path, e))?;
-        w.write(&batch).map_err(|e| Error::parquet(path, e))?;
-        w.close().map_err(|e| Error::parquet(path, e))?;
-        std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
-    };
-    let r = write();
-    if r.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    r
+    // Atomic: a temporary file beside `path` (removed on error), renamed
+    // into place.
+    let pending = crate::fsutil::pending_file(path)?;
+    let file = std::fs::File::create(pending.path()).map_err(|e| Error::io(path, e))?;
+    let props = WriterProperties::builder()
+        .set_compression(Compression::SNAPPY)
+        .build();
+    let mut w = ArrowWriter::try_new(file, batch.schema(), Some(props))
+        .map_err(|e| Error::parquet(path, e))?;
+    w.write(&batch).map_err(|e| Error::parquet(path, e))?;
+    w.close().map_err(|e| Error::parquet(path, e))?;
+    crate::fsutil::commit(pending)
 }
 
 /// A per-frame table read back: its key columns and its result columns,

@@ -904,16 +904,7 @@ impl DatasetWriter {
         write_bytes(&tmp.join(INFO_PATH), self.info.to_json().as_bytes())?;
 
         // Into place.
-        match std::fs::remove_dir(&self.root) {
-            Ok(()) => {}
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
-            Err(_) => {
-                return Err(Error::Exists {
-                    path: self.root.clone(),
-                });
-            }
-        }
-        std::fs::rename(&tmp, &self.root).map_err(|e| Error::io(&self.root, e))?;
+        crate::fsutil::move_into_place(&tmp, &self.root)?;
         self.tmp = None;
         tracing::info!(
             root = %self.root.display(),
