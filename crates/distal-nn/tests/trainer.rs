@@ -444,6 +444,9 @@ fn ema_closed_form_on_a_scalar() {
                 .sum::<f64>();
     let got = ema.get("w").unwrap().to_vec1::<f64>().unwrap()[0];
     assert!((got - expect).abs() < 1e-12, "{got} vs {expect}");
+    // The shadow is outside autograd: a tracked shadow would chain every
+    // step's operands to the next one (a leak of ~3 model copies per step).
+    assert!(!ema.get("w").unwrap().track_op());
 
     // Swap: the var holds the EMA, and swapping back restores it bitwise.
     ema.swap(&vars).unwrap();
@@ -451,6 +454,7 @@ fn ema_closed_form_on_a_scalar() {
     assert_eq!(ema.get("w").unwrap().to_vec1::<f64>().unwrap(), vec![0.5]);
     ema.swap(&vars).unwrap();
     assert_eq!(var.as_tensor().to_vec1::<f64>().unwrap(), vec![0.5]);
+    assert!(!ema.get("w").unwrap().track_op());
 
     // In the trainer: the EMA follows the recorded weights by the same law,
     // swap_ema exchanges, and copy_into writes another model's VarMap.

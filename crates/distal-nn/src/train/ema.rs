@@ -38,11 +38,13 @@ impl Ema {
         let mut shadow = Vec::with_capacity(vars.len());
         for (name, var) in vars {
             names.push(name.clone());
-            // A deep copy: a clone of the var's tensor would share storage.
+            // A deep copy (a clone of the var's tensor would share storage),
+            // detached: the shadow never takes part in autograd.
             shadow.push(
                 var.as_tensor()
                     .to_dtype(shadow_dtype(var.dtype()))?
-                    .copy()?,
+                    .copy()?
+                    .detach(),
             );
         }
         Ok(Self {
@@ -65,8 +67,12 @@ impl Ema {
         }
         let d = self.decay;
         for (e, (_, var)) in self.shadow.iter_mut().zip(vars) {
-            let theta = var.as_tensor().to_dtype(e.dtype())?;
-            *e = ((&*e * d)? + (theta * (1.0 - d))?)?;
+            // Detached: an op on the var's tensor would record a backprop
+            // node holding this step's operands, and each new shadow would
+            // hold the previous one, so every step would keep three copies
+            // of the weights alive (a leak of ~3x the model per step).
+            let theta = var.as_tensor().detach().to_dtype(e.dtype())?;
+            *e = ((&*e * d)? + (theta * (1.0 - d))?)?.detach();
         }
         Ok(())
     }
@@ -117,7 +123,7 @@ impl Ema {
             return Err(config_err("EMA::swap: not the vars it was made for"));
         }
         for (e, (_, var)) in self.shadow.iter_mut().zip(vars) {
-            let live = var.as_tensor().to_dtype(e.dtype())?.copy()?;
+            let live = var.as_tensor().to_dtype(e.dtype())?.copy()?.detach();
             var.set(&e.to_dtype(var.dtype())?)?;
             *e = live;
         }
