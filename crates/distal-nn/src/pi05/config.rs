@@ -96,6 +96,44 @@ impl VisionSizes {
     }
 }
 
+/// `config.json`'s `input_features`, in file order (the rest of the file
+/// is skipped).
+#[derive(Deserialize)]
+struct OrderedInputs {
+    input_features: OrderedMap,
+}
+
+/// A JSON object as `(key, value)` pairs in file order.
+struct OrderedMap(Vec<(String, serde_json::Value)>);
+
+impl<'de> Deserialize<'de> for OrderedMap {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        struct Visit;
+        impl<'de> serde::de::Visitor<'de> for Visit {
+            type Value = OrderedMap;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("an object")
+            }
+            fn visit_map<A: serde::de::MapAccess<'de>>(
+                self,
+                mut map: A,
+            ) -> std::result::Result<OrderedMap, A::Error> {
+                let mut out: Vec<(String, serde_json::Value)> = Vec::new();
+                while let Some((k, v)) = map.next_entry::<String, serde_json::Value>()? {
+                    // A repeated key keeps its first place and its last
+                    // value, as Python's json module does.
+                    match out.iter_mut().find(|(key, _)| *key == k) {
+                        Some(slot) => slot.1 = v,
+                        None => out.push((k, v)),
+                    }
+                }
+                Ok(OrderedMap(out))
+            }
+        }
+        d.deserialize_map(Visit)
+    }
+}
+
 /// pi0.5's configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Pi05Config {
@@ -179,17 +217,36 @@ impl Pi05Config {
 
     /// Reads a LeRobot pi0.5 `config.json` (`"type": "pi05"`). The sizes
     /// come from `paligemma_variant` / `action_expert_variant` and SigLIP
-    /// So400m/14, unless `sizes` overrides them.
+    /// So400m/14, unless `sizes` overrides them. The image slots keep the
+    /// order of `input_features` in the file, as LeRobot feeds them.
     pub fn from_lerobot_json(path: &Path, sizes: Option<&Sizes>) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(io_err(path))?;
-        let v: serde_json::Value =
-            serde_json::from_str(&text).map_err(|e| format_err(path, "json", e.to_string()))?;
-        Self::from_lerobot_value(&v, path, sizes)
+        Self::from_lerobot_str(&text, path, sizes)
     }
 
-    /// [`Self::from_lerobot_json`] on parsed JSON (`path` names it in errors).
-    pub fn from_lerobot_value(
+    /// [`Self::from_lerobot_json`] on the file's text (`path` names it in
+    /// errors).
+    ///
+    /// The camera order is read from the text itself: `serde_json::Value`
+    /// (without the crate-wide `preserve_order` feature) sorts object keys,
+    /// and the slot order changes the image tokens' positions, so a parsed
+    /// `Value` cannot give it.
+    pub fn from_lerobot_str(text: &str, path: &Path, sizes: Option<&Sizes>) -> Result<Self> {
+        let v: serde_json::Value =
+            serde_json::from_str(text).map_err(|e| format_err(path, "json", e.to_string()))?;
+        if !v.get("input_features").is_some_and(|f| f.is_object()) {
+            return Err(format_err(path, "input_features", "expected an object"));
+        }
+        let ordered: OrderedInputs = serde_json::from_str(text)
+            .map_err(|e| format_err(path, "input_features", e.to_string()))?;
+        Self::from_parts(&v, &ordered.input_features.0, path, sizes)
+    }
+
+    /// The config from parsed JSON `v`, with `input_features` as
+    /// `(name, feature)` pairs in file order.
+    fn from_parts(
         v: &serde_json::Value,
+        inputs: &[(String, serde_json::Value)],
         path: &Path,
         sizes: Option<&Sizes>,
     ) -> Result<Self> {
@@ -271,16 +328,18 @@ impl Pi05Config {
             hidden_act: Activation::GeluTanh,
             sincos_init: false,
         };
-        let inputs = field("input_features")?
-            .as_object()
-            .ok_or_else(|| format_err(path, "input_features", "expected an object"))?;
         let mut image_keys: Vec<String> = inputs
             .iter()
             .filter(|(_, f)| f.get("type").and_then(|t| t.as_str()) == Some("VISUAL"))
             .map(|(k, _)| k.clone())
             .collect();
+        // LeRobot's `validate_features` sets these keys in `input_features`
+        // (a dict: a key already there keeps its place).
         for i in 0..v.get("empty_cameras").and_then(|x| x.as_u64()).unwrap_or(0) {
-            image_keys.push(format!("observation.images.empty_camera_{i}"));
+            let key = format!("observation.images.empty_camera_{i}");
+            if !image_keys.contains(&key) {
+                image_keys.push(key);
+            }
         }
         if image_keys.is_empty() {
             return Err(format_err(
