@@ -68,6 +68,10 @@ impl NormStats {
                 "{what}: the statistics must be non-empty and of equal length"
             ));
         }
+        let all = [&self.mean, &self.std, &self.q01, &self.q99];
+        if all.iter().any(|v| v.iter().any(|x| !x.is_finite())) {
+            return Err(format!("{what}: every statistic must be finite"));
+        }
         Ok(())
     }
 
@@ -222,12 +226,107 @@ pub struct PolicyInput {
     pub cond: Conditioning,
 }
 
+/// Why an observation was not mapped.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum MapError {
+    /// Not what the mapping expects (a missing key, a wrong type, dtype or
+    /// shape): the server sends the error frame and closes, as openpi does.
+    #[error("{0}")]
+    Malformed(String),
+    /// Well-formed, but with values no policy should act on (NaN, ±inf, or
+    /// a state far outside the range its statistics describe): the server
+    /// sends the error frame and keeps the connection open.
+    #[error("{0}")]
+    Rejected(String),
+}
+
+impl From<String> for MapError {
+    fn from(msg: String) -> Self {
+        MapError::Malformed(msg)
+    }
+}
+
+/// How far outside its statistics' band a state value may lie: normalised
+/// so that the band (q01..q99, min..max, or mean ± std) is [-1, 1], a value
+/// must be within ±`STATE_LIMIT`. Real readings stay far inside it; a
+/// sensor fault (1e38) or a unit mix-up does not.
+pub const STATE_LIMIT: f64 = 100.0;
+
+/// The band of state values a policy's normalisation statistics describe:
+/// per dimension, the values that normalise to -1 (`lo`) and +1 (`hi`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct StateRange {
+    /// Which statistics, for error messages (e.g. "q01..q99 of
+    /// policy_preprocessor_step_0_normalizer_processor.safetensors").
+    pub source: String,
+    /// Per dimension, the value normalised to -1.
+    pub lo: Vec<f32>,
+    /// Per dimension, the value normalised to +1.
+    pub hi: Vec<f32>,
+}
+
+impl StateRange {
+    /// The band of [`NormStats`]: q01..q99, or mean ± std.
+    pub fn from_stats(n: &NormStats, source: &str) -> Self {
+        let (lo, hi, what) = match n.mode {
+            NormMode::Z => (
+                n.mean.iter().zip(&n.std).map(|(m, s)| m - s).collect(),
+                n.mean.iter().zip(&n.std).map(|(m, s)| m + s).collect(),
+                "mean ± std",
+            ),
+            NormMode::Quantile => (n.q01.clone(), n.q99.clone(), "q01..q99"),
+        };
+        Self {
+            source: format!("{what} of {source}"),
+            lo,
+            hi,
+        }
+    }
+
+    /// Checks the first `lo.len()` values of `x` (the state under `key`).
+    pub fn check(&self, key: &str, x: &[f32]) -> Result<(), MapError> {
+        for (i, &v) in x.iter().enumerate().take(self.lo.len()) {
+            let (lo, hi) = (f64::from(self.lo[i]), f64::from(self.hi[i]));
+            let mid = (lo + hi) / 2.0;
+            // A zero-width band (a constant dimension) still allows ±1e-6.
+            let half = ((hi - lo) / 2.0).abs().max(1e-6);
+            let (min, max) = (mid - STATE_LIMIT * half, mid + STATE_LIMIT * half);
+            if !(min..=max).contains(&f64::from(v)) {
+                return Err(MapError::Rejected(format!(
+                    "{key:?}[{i}] = {v:e} is out of range: it must lie in [{min:.6e}, {max:.6e}], \
+                     within {STATE_LIMIT} half-widths of the centre of the band [{lo}, {hi}] \
+                     ({})",
+                    self.source
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// `Ok` when every value is finite; else a rejection naming `key` and the
+/// first bad element.
+fn check_finite(key: &str, what: &str, x: &[f32]) -> Result<(), MapError> {
+    match x.iter().position(|v| !v.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(MapError::Rejected(format!(
+            "{key:?}: {what} element {i} is {} (every value must be finite)",
+            x[i]
+        ))),
+    }
+}
+
 /// A validated mapping for one policy.
 #[derive(Debug, Clone)]
 pub struct Mapping {
     cfg: MappingConfig,
     spec: Option<InputSpec>,
     defaults: Conditioning,
+    /// The band of the mapping's own `state_norm` (checked on the raw state).
+    raw_state_range: Option<StateRange>,
+    /// The band of the policy's own statistics (checked on the state the
+    /// policy gets, after `state_norm`).
+    policy_state_range: Option<StateRange>,
 }
 
 impl Mapping {
@@ -260,11 +359,24 @@ impl Mapping {
         if cfg.action_dim == Some(0) {
             return Err("mapping.action_dim must be at least 1".into());
         }
+        let raw_state_range = cfg
+            .state_norm
+            .as_ref()
+            .map(|n| StateRange::from_stats(n, "mapping.state_norm"));
         Ok(Self {
             cfg,
             spec,
             defaults,
+            raw_state_range,
+            policy_state_range: None,
         })
+    }
+
+    /// Also checks the state the policy gets against the band of the
+    /// policy's own statistics (see [`STATE_LIMIT`]).
+    pub fn with_policy_state_range(mut self, range: Option<StateRange>) -> Self {
+        self.policy_state_range = range;
+        self
     }
 
     /// The configuration.
@@ -320,8 +432,10 @@ impl Mapping {
         Ok(c)
     }
 
-    /// Maps one observation.
-    pub fn apply(&self, obs: &Map) -> Result<PolicyInput, String> {
+    /// Maps one observation. Float arrays must be finite, float images in
+    /// their declared range and the state within [`STATE_LIMIT`] of its
+    /// statistics' band ([`MapError::Rejected`] otherwise).
+    pub fn apply(&self, obs: &Map) -> Result<PolicyInput, MapError> {
         let cond = self.conditioning(obs)?;
         let Some(spec) = self.spec else {
             return Ok(PolicyInput {
@@ -335,22 +449,30 @@ impl Mapping {
         let mut images = Vec::with_capacity(spec.cameras * 3 * s * s);
         for key in self.cfg.images.iter().take(spec.cameras) {
             match self.lookup(obs, key) {
-                Some(Value::Array(a)) => images.extend(
-                    image_chw(a, s, self.cfg.float_images).map_err(|e| format!("{key:?}: {e}"))?,
-                ),
-                Some(o) => return Err(format!("{key:?} must be an image array, got {}", o.kind())),
+                Some(Value::Array(a)) => {
+                    check_float_image(key, a, self.cfg.float_images)?;
+                    images.extend(
+                        image_chw(a, s, self.cfg.float_images)
+                            .map_err(|e| format!("{key:?}: {e}"))?,
+                    )
+                }
+                Some(o) => {
+                    return Err(
+                        format!("{key:?} must be an image array, got {}", o.kind()).into(),
+                    );
+                }
                 None if self.cfg.missing_image == MissingImage::Zeros => {
                     // Black in [-1, 1].
                     images.extend(std::iter::repeat_n(-1.0f32, 3 * s * s));
                 }
-                None => return Err(missing(obs, key)),
+                None => return Err(missing(obs, key).into()),
             }
         }
         let key = &self.cfg.state;
         let mut state = match self.lookup(obs, key) {
             Some(Value::Array(a)) => {
                 if a.dtype() == Dtype::Bool {
-                    return Err(format!("{key:?}: state must be numeric, got bool"));
+                    return Err(format!("{key:?}: state must be numeric, got bool").into());
                 }
                 a.to_f32().map_err(|e| format!("{key:?}: {e}"))?
             }
@@ -359,18 +481,28 @@ impl Mapping {
                 .map(|v| v.as_f64().map(|x| x as f32))
                 .collect::<Option<Vec<_>>>()
                 .ok_or_else(|| format!("{key:?}: a list of numbers expected"))?,
-            Some(o) => return Err(format!("{key:?} must be a float array, got {}", o.kind())),
-            None => return Err(missing(obs, key)),
+            Some(o) => {
+                return Err(format!("{key:?} must be a float array, got {}", o.kind()).into());
+            }
+            None => return Err(missing(obs, key).into()),
         };
         if state.len() != spec.state_dim {
             return Err(format!(
                 "{key:?} has {} values, the policy takes {}",
                 state.len(),
                 spec.state_dim
-            ));
+            )
+            .into());
+        }
+        check_finite(key, "state", &state)?;
+        if let Some(r) = &self.raw_state_range {
+            r.check(key, &state)?;
         }
         if let Some(n) = &self.cfg.state_norm {
             n.normalize(&mut state);
+        }
+        if let Some(r) = &self.policy_state_range {
+            r.check(key, &state)?;
         }
         let prompt = match (self.lookup(obs, &self.cfg.prompt), &self.cfg.default_prompt) {
             (Some(Value::Str(p)), _) => p.clone(),
@@ -381,10 +513,11 @@ impl Mapping {
                     "{:?} must be a str, got {}",
                     self.cfg.prompt,
                     o.kind()
-                ));
+                )
+                .into());
             }
             (None, Some(d)) => d.clone(),
-            (None, None) => return Err(missing(obs, &self.cfg.prompt)),
+            (None, None) => return Err(missing(obs, &self.cfg.prompt).into()),
         };
         Ok(PolicyInput {
             images,
@@ -395,13 +528,15 @@ impl Mapping {
     }
 
     /// A policy's chunk `(H, D)` → the reply's `actions` array: cut to
-    /// `action_dim` and unnormalised.
-    pub fn actions(&self, h: usize, d: usize, mut values: Vec<f32>) -> Result<NdArray, String> {
+    /// `action_dim` and unnormalised. Every action sent must be finite
+    /// ([`MapError::Rejected`] otherwise: a robot would execute it).
+    pub fn actions(&self, h: usize, d: usize, mut values: Vec<f32>) -> Result<NdArray, MapError> {
         if h.checked_mul(d) != Some(values.len()) || d == 0 {
             return Err(format!(
                 "the policy returned {} values for a ({h}, {d}) chunk",
                 values.len()
-            ));
+            )
+            .into());
         }
         if let Some(n) = &self.cfg.action_norm {
             n.unnormalize(&mut values, d);
@@ -413,13 +548,45 @@ impl Mapping {
                 .flat_map(|r| r[..keep].to_vec())
                 .collect();
         }
-        NdArray::from_f32(vec![h, keep], &values).map_err(|e| e.to_string())
+        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+            return Err(MapError::Rejected(format!(
+                "the policy's action chunk is not finite ({} at step {}, dimension {}); \
+                 nothing was sent to execute",
+                values[i],
+                i / keep,
+                i % keep
+            )));
+        }
+        NdArray::from_f32(vec![h, keep], &values).map_err(|e| MapError::Malformed(e.to_string()))
     }
 }
 
 fn missing(obs: &Map, key: &str) -> String {
     let keys: Vec<&str> = obs.keys().collect();
     format!("missing key {key:?} (the observation has {keys:?})")
+}
+
+/// A float image must be finite and in its declared range (with a margin
+/// of 1% of the range for rounding); integer images always are.
+fn check_float_image(key: &str, a: &NdArray, range: FloatRange) -> Result<(), MapError> {
+    if !matches!(a.dtype(), Dtype::F16 | Dtype::F32 | Dtype::F64) {
+        return Ok(());
+    }
+    let v = a.to_f32().map_err(|e| format!("{key:?}: {e}"))?;
+    check_finite(key, "image", &v)?;
+    let (lo, hi, name) = match range {
+        FloatRange::Unit => (0.0f32, 1.0f32, "unit"),
+        FloatRange::Signed => (-1.0, 1.0, "signed"),
+    };
+    let margin = (hi - lo) * 0.01;
+    if let Some(i) = v.iter().position(|&x| x < lo - margin || x > hi + margin) {
+        return Err(MapError::Rejected(format!(
+            "{key:?}: image element {i} is {}, outside [{lo}, {hi}] \
+             (mapping.float_images = \"{name}\"; send uint8 images, or floats in that range)",
+            v[i]
+        )));
+    }
+    Ok(())
 }
 
 /// An image array → `3 × S × S` floats in [-1, 1]: HWC or CHW, uint8 or
@@ -596,20 +763,105 @@ mod tests {
         let img = NdArray::from_u8(vec![4, 4, 3], vec![0; 48]).unwrap();
         let mut o = obs(img.clone());
         o.remove("observation/state");
-        let e = m.apply(&o).unwrap_err();
+        let e = m.apply(&o).unwrap_err().to_string();
         assert!(e.contains("missing key \"observation/state\""), "{e}");
         let mut o = obs(img.clone());
         o.insert(
             "observation/state",
             Value::Array(NdArray::from_f32(vec![2], &[1.0, 2.0]).unwrap()),
         );
-        assert!(m.apply(&o).unwrap_err().contains("has 2 values"));
+        assert!(m.apply(&o).unwrap_err().to_string().contains("has 2 values"));
         let mut o = obs(img);
         o.insert(
             "observation/image",
             Value::Array(NdArray::new(Dtype::I32, vec![2, 2], vec![0; 16]).unwrap()),
         );
-        assert!(m.apply(&o).unwrap_err().contains("image shape"));
+        assert!(m.apply(&o).unwrap_err().to_string().contains("image shape"));
+    }
+
+    #[test]
+    fn non_finite_and_out_of_range_values_are_rejected_naming_the_key() {
+        let cfg = MappingConfig {
+            state_norm: Some(NormStats {
+                mode: NormMode::Quantile,
+                q01: vec![-1.0, 0.0, 10.0],
+                q99: vec![1.0, 2.0, 20.0],
+                ..Default::default()
+            }),
+            ..Default::default()
+        };
+        let m = Mapping::new(cfg, Some(spec()), Conditioning::default()).unwrap();
+        let img = NdArray::from_u8(vec![4, 4, 3], vec![9; 48]).unwrap();
+        let with_state = |x: [f32; 3]| {
+            let mut o = obs(img.clone());
+            o.insert(
+                "observation/state",
+                Value::Array(NdArray::from_f32(vec![3], &x).unwrap()),
+            );
+            o
+        };
+        assert!(m.apply(&with_state([0.5, 1.0, 15.0])).is_ok());
+        // Far outside the band but within 100 half-widths: still served.
+        assert!(m.apply(&with_state([90.0, 1.0, 15.0])).is_ok());
+        for (x, want) in [
+            ([f32::NAN, 1.0, 15.0], "element 0 is NaN"),
+            ([0.0, f32::INFINITY, 15.0], "element 1 is inf"),
+            ([0.0, 1.0, 1e38], "[2] = 1e38 is out of range"),
+            ([0.0, -150.0, 15.0], "[1] = -1.5e2 is out of range"),
+        ] {
+            match m.apply(&with_state(x)) {
+                Err(MapError::Rejected(e)) => {
+                    assert!(e.contains("\"observation/state\""), "{e}");
+                    assert!(e.contains(want), "{want:?} not in {e}");
+                }
+                other => panic!("{x:?}: {other:?}"),
+            }
+        }
+        // A float image: NaN, or outside [0, 1], is rejected; in range passes.
+        let float_img = |v: f32| {
+            let mut o = with_state([0.0, 1.0, 15.0]);
+            o.insert(
+                "observation/wrist_image",
+                Value::Array(NdArray::from_f32(vec![4, 4, 3], &[v; 48]).unwrap()),
+            );
+            o
+        };
+        assert!(m.apply(&float_img(0.5)).is_ok());
+        for v in [f32::NAN, 255.0, -0.5] {
+            match m.apply(&float_img(v)) {
+                Err(MapError::Rejected(e)) => {
+                    assert!(e.contains("\"observation/wrist_image\""), "{e}")
+                }
+                other => panic!("{v}: {other:?}"),
+            }
+        }
+        // The policy's own band is checked on the state it gets (after
+        // state_norm: here [0.5, 1.0, 15.0] → about [0.5, 0.0, 0.0]).
+        let m = m.with_policy_state_range(Some(StateRange {
+            source: "test".into(),
+            lo: vec![0.0, 0.0, 0.0],
+            hi: vec![0.001, 0.001, 0.001],
+        }));
+        match m.apply(&with_state([0.5, 1.0, 15.0])) {
+            Err(MapError::Rejected(e)) => assert!(e.contains("[0] = 5"), "{e}"),
+            other => panic!("{other:?}"),
+        }
+        // A structural error stays Malformed (the connection is closed).
+        let mut o = with_state([0.5, 1.0, 15.0]);
+        o.remove("prompt");
+        assert!(matches!(m.apply(&o), Err(MapError::Malformed(_))));
+    }
+
+    #[test]
+    fn non_finite_actions_are_rejected() {
+        let m = Mapping::new(MappingConfig::default(), None, Conditioning::default()).unwrap();
+        assert!(m.actions(2, 2, vec![0.0, 1.0, 2.0, 3.0]).is_ok());
+        match m.actions(2, 2, vec![0.0, 1.0, f32::NAN, 3.0]) {
+            Err(MapError::Rejected(e)) => {
+                assert!(e.contains("NaN at step 1, dimension 0"), "{e}")
+            }
+            other => panic!("{other:?}"),
+        }
     }
 
     #[test]
@@ -633,7 +885,7 @@ mod tests {
         assert_eq!(c.cfg_weight, 1.5);
         assert_eq!(c.label, None);
         o.insert("distal/cfg_weight", Value::Str("x".into()));
-        assert!(m.apply(&o).unwrap_err().contains("must be a number"));
+        assert!(m.apply(&o).unwrap_err().to_string().contains("must be a number"));
     }
 
     #[test]
@@ -662,6 +914,7 @@ mod tests {
         assert!(
             m.actions(2, 2, vec![0.0; 3])
                 .unwrap_err()
+                .to_string()
                 .contains("3 values")
         );
     }

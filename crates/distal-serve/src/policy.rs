@@ -15,7 +15,7 @@ use distal_nn::traits::FlowPolicy;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::mapping::{InputSpec, PolicyInput};
+use crate::mapping::{InputSpec, PolicyInput, StateRange};
 
 /// One action chunk `(horizon, dim)`, row-major.
 #[derive(Debug, Clone, PartialEq)]
@@ -37,6 +37,13 @@ pub trait ServePolicy: Send + 'static {
     fn action_shape(&self) -> (usize, usize);
     /// One chunk per input, in order.
     fn infer(&mut self, batch: &[PolicyInput]) -> Result<Vec<Chunk>, String>;
+    /// The band of states the policy's own normalisation statistics
+    /// describe, if it has any: the server rejects a request whose state is
+    /// far outside it (see [`crate::mapping::STATE_LIMIT`]) before it
+    /// reaches the policy.
+    fn state_range(&self) -> Option<StateRange> {
+        None
+    }
 }
 
 /// Zeros of shape `(H, D)`, optionally costing a fixed time per call plus a
@@ -369,6 +376,29 @@ impl ServePolicy for Pi05ServePolicy {
         let shape = self.action_shape();
         let spec = self.spec;
         infer_by_conditioning(batch, &spec, shape, |items| self.sample_group(items))
+    }
+
+    /// The checkpoint's `observation.state` statistics: q01..q99 (or the
+    /// mode's pair), or mean ± std.
+    fn state_range(&self) -> Option<StateRange> {
+        use distal_nn::pi05::normalize::NormMode;
+        let n = self.norm.state.as_ref()?;
+        let (lo, hi, what) = match n.mode {
+            NormMode::Identity => return None,
+            NormMode::MeanStd => (
+                n.a.iter().zip(&n.b).map(|(m, s)| m - s).collect(),
+                n.a.iter().zip(&n.b).map(|(m, s)| m + s).collect(),
+                "mean ± std",
+            ),
+            NormMode::MinMax => (n.a.clone(), n.b.clone(), "min..max"),
+            NormMode::Quantiles => (n.a.clone(), n.b.clone(), "q01..q99"),
+            NormMode::Quantile10 => (n.a.clone(), n.b.clone(), "q10..q90"),
+        };
+        Some(StateRange {
+            source: format!("{what} of {}", self.norm.source.display()),
+            lo,
+            hi,
+        })
     }
 }
 

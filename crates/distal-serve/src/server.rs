@@ -9,6 +9,11 @@
 //!   oversized frame, a policy failure) is sent as one **text** frame with
 //!   the message, then the connection is closed with code 1011, exactly as
 //!   openpi's server does. Other connections are not affected.
+//! * A well-formed observation whose values no policy should act on (a NaN
+//!   or infinite float, a float image outside its range, a state far
+//!   outside its statistics' band) and a policy output that is not finite
+//!   are answered with the same kind of text frame naming the key, but the
+//!   connection stays open for the next request.
 //! * `GET /healthz` answers `200 OK\n`; with an API key, the websocket
 //!   upgrade needs `Authorization: Api-Key <key>` (else 401).
 //! * Inference runs on one dedicated thread that owns the policy. Requests
@@ -40,7 +45,7 @@ use tokio_tungstenite::tungstenite::{Error as WsError, Message};
 use tracing::{debug, info, warn};
 
 use crate::codec::{self, Bytes, Limits, Map, Value};
-use crate::mapping::{Conditioning, Mapping, MappingConfig, PolicyInput, parse_label};
+use crate::mapping::{Conditioning, MapError, Mapping, MappingConfig, PolicyInput, parse_label};
 use crate::policy::{Chunk, ServePolicy};
 
 /// The close reason openpi's server sends after an error frame.
@@ -280,7 +285,8 @@ impl Server {
             policy.input_spec(),
             cfg.conditioning()?,
         )
-        .map_err(ServeError::Config)?;
+        .map_err(ServeError::Config)?
+        .with_policy_state_range(policy.state_range());
         let mut meta = Map::new();
         for (k, v) in &cfg.metadata {
             meta.insert(k.clone(), toml_to_value(v));
@@ -622,14 +628,25 @@ async fn fail(ws: &mut Ws, msg: &str) -> Result<(), String> {
     Err(msg.to_string())
 }
 
-fn start_request(shared: &Shared, data: &Bytes, start: Instant) -> Result<InFlight, String> {
+/// Sends a rejection (a well-formed request whose values no policy should
+/// act on) as one text frame, the protocol's error form, and keeps the
+/// connection open for the next request.
+async fn reject(ws: &mut Ws, msg: &str) -> Result<(), String> {
+    warn!("request rejected: {msg}");
+    ws.send(Message::text(format!("distal serve: {msg}\n")))
+        .await
+        .map_err(|e| e.to_string())
+}
+
+fn start_request(shared: &Shared, data: &Bytes, start: Instant) -> Result<InFlight, MapError> {
     let obs = match codec::decode_bytes(data, &shared.limits).map_err(|e| e.to_string())? {
         Value::Map(m) => m,
         other => {
             return Err(format!(
                 "an observation must be a map, got {}",
                 other.kind()
-            ));
+            )
+            .into());
         }
     };
     let input = shared.mapping.apply(&obs)?;
@@ -647,7 +664,11 @@ fn start_request(shared: &Shared, data: &Bytes, start: Instant) -> Result<InFlig
     Ok(InFlight { rx, start })
 }
 
-fn reply_bytes(shared: &Shared, r: Reply, prev_total_ms: Option<f64>) -> Result<Vec<u8>, String> {
+fn reply_bytes(
+    shared: &Shared,
+    r: Reply,
+    prev_total_ms: Option<f64>,
+) -> Result<Vec<u8>, MapError> {
     let actions = shared
         .mapping
         .actions(r.chunk.horizon, r.chunk.dim, r.chunk.values)?;
@@ -696,7 +717,8 @@ async fn serve_ws(
             if let Some((data, t)) = backlog.pop_front() {
                 match start_request(shared, &data, t) {
                     Ok(f) => inflight = Some(f),
-                    Err(e) => return fail(&mut ws, &e).await,
+                    Err(MapError::Rejected(e)) => reject(&mut ws, &e).await?,
+                    Err(MapError::Malformed(e)) => return fail(&mut ws, &e).await,
                 }
                 continue;
             }
@@ -709,12 +731,14 @@ async fn serve_ws(
                     Ok(Err(e)) => return fail(&mut ws, &e).await,
                     Err(_) => return fail(&mut ws, "the inference thread has stopped").await,
                 };
-                let bytes = match reply_bytes(shared, reply, prev_total_ms) {
-                    Ok(b) => b,
-                    Err(e) => return fail(&mut ws, &e).await,
-                };
-                ws.send(Message::binary(bytes)).await.map_err(|e| e.to_string())?;
-                prev_total_ms = Some(f.start.elapsed().as_secs_f64() * 1e3);
+                match reply_bytes(shared, reply, prev_total_ms) {
+                    Ok(bytes) => {
+                        ws.send(Message::binary(bytes)).await.map_err(|e| e.to_string())?;
+                        prev_total_ms = Some(f.start.elapsed().as_secs_f64() * 1e3);
+                    }
+                    Err(MapError::Rejected(e)) => reject(&mut ws, &e).await?,
+                    Err(MapError::Malformed(e)) => return fail(&mut ws, &e).await,
+                }
             }
             msg = ws.next() => match msg {
                 None | Some(Ok(Message::Close(_))) => return Ok(()),
@@ -728,7 +752,8 @@ async fn serve_ws(
                     } else {
                         match start_request(shared, &data, t) {
                             Ok(f) => inflight = Some(f),
-                            Err(e) => return fail(&mut ws, &e).await,
+                            Err(MapError::Rejected(e)) => reject(&mut ws, &e).await?,
+                            Err(MapError::Malformed(e)) => return fail(&mut ws, &e).await,
                         }
                     }
                 }
