@@ -156,6 +156,12 @@ impl Default for BootstrapConfig {
     }
 }
 
+impl BootstrapConfig {
+    /// The most resamples accepted: a 95% CI is stable to ~1e-3 at a few
+    /// thousand; beyond this a run takes hours and gains nothing.
+    pub const MAX_RESAMPLES: usize = 100_000;
+}
+
 /// What [`balanced_sample`] does when a group holds fewer than `per_class`
 /// episodes of a class.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -675,8 +681,12 @@ pub fn bootstrap_ci(
 ) -> Result<[f64; 2]> {
     check_scores(scores, failure)?;
     check_classes("items", failure)?;
-    if config.n_resamples == 0 {
-        return Err(invalid("bootstrap.n_resamples must be at least 1"));
+    if !(1..=BootstrapConfig::MAX_RESAMPLES).contains(&config.n_resamples) {
+        return Err(invalid(format!(
+            "bootstrap.n_resamples must be in 1..={}, got {}",
+            BootstrapConfig::MAX_RESAMPLES,
+            config.n_resamples
+        )));
     }
     let unit_of: Vec<usize> = match units {
         Some(layout) => {

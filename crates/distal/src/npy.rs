@@ -1,7 +1,7 @@
 //! `.npy` input and output for the low-level commands, with errors that
 //! name the file and what is wrong, and atomic writes.
 
-use std::io::BufReader;
+use std::io::{BufReader, Seek};
 use std::path::Path;
 
 use distal_core::atomic::PendingFile;
@@ -18,15 +18,57 @@ pub struct Array<T> {
 fn open(path: &Path) -> Result<npyz::NpyFile<BufReader<std::fs::File>>> {
     let f =
         std::fs::File::open(path).with_context(|| format!("{}: cannot open", path.display()))?;
-    let npy = npyz::NpyFile::new(BufReader::new(f))
+    let file_len = f
+        .metadata()
+        .with_context(|| format!("{}: cannot open", path.display()))?
+        .len();
+    let mut reader = BufReader::new(f);
+    let header = npyz::NpyHeader::from_reader(&mut reader)
         .with_context(|| format!("{}: not a valid .npy file", path.display()))?;
-    if npy.order() == Order::Fortran {
+    let data_start = reader
+        .stream_position()
+        .with_context(|| format!("{}: cannot read", path.display()))?;
+    if header.order() == Order::Fortran {
         bail!(
             "{}: the array is in Fortran order; save it with np.save(path, np.ascontiguousarray(a))",
             path.display()
         );
     }
-    Ok(npy)
+    check_data_size(path, &header, file_len.saturating_sub(data_start))?;
+    Ok(npyz::NpyFile::with_header(header, reader))
+}
+
+/// The header's shape, multiplied out with checked arithmetic, must give
+/// exactly the bytes that follow the header: a shape whose element count
+/// overflows, a truncated file and trailing bytes are all errors (npyz
+/// itself multiplies the shape out with wrapping arithmetic in release).
+fn check_data_size(path: &Path, header: &npyz::NpyHeader, data_len: u64) -> Result<()> {
+    let Some(item) = header.dtype().num_bytes() else {
+        // Variable-size items (pickled objects) are refused with their own
+        // error later.
+        return Ok(());
+    };
+    let shape = header.shape();
+    let bytes = shape
+        .iter()
+        .try_fold(1u64, |acc, &s| acc.checked_mul(s))
+        .and_then(|n| n.checked_mul(item as u64));
+    match bytes {
+        None => bail!(
+            "{}: the header's shape {shape:?} has more elements than any file can hold",
+            path.display()
+        ),
+        Some(b) if b > data_len => bail!(
+            "{}: truncated: shape {shape:?} needs {b} data bytes, the file has {data_len}",
+            path.display()
+        ),
+        Some(b) if b < data_len => bail!(
+            "{}: {} trailing bytes after the {b} data bytes of shape {shape:?}",
+            path.display(),
+            data_len - b
+        ),
+        Some(_) => Ok(()),
+    }
 }
 
 fn type_of(
@@ -257,13 +299,25 @@ pub fn read_binary_labels(path: &Path, what: &str) -> Result<Vec<bool>> {
         .collect()
 }
 
-/// Writes an array to a temporary file beside `dest`; call
-/// [`PendingFile::commit`] once every output of the command is written.
+/// distal's one rule for outputs: a missing parent directory of an output
+/// is created (as `mkdir -p` would), once every input has been checked.
+pub fn create_parent(dest: &Path) -> Result<()> {
+    if let Some(dir) = dest.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("{}: cannot create the directory", dir.display()))?;
+    }
+    Ok(())
+}
+
+/// Writes an array to a temporary file beside `dest` (creating `dest`'s
+/// directory if needed); call [`PendingFile::commit`] once every output of
+/// the command is written.
 pub fn write_pending<T: npyz::AutoSerialize>(
     dest: &Path,
     data: &[T],
     shape: &[usize],
 ) -> Result<PendingFile> {
+    create_parent(dest)?;
     let pending = PendingFile::new(dest)?;
     let file = std::fs::File::create(pending.path())
         .with_context(|| format!("{}: cannot create", pending.path().display()))?;

@@ -165,6 +165,11 @@ pub struct IndexMeta {
     pub pca_explained: Option<f64>,
     /// distal version that wrote it.
     pub distal_version: String,
+    /// SHA-256 of the stored tensors (names, shapes and bytes), written by
+    /// [`KnnIndex::save`] and verified by [`KnnIndex::load`]; `None` for an
+    /// index that was built in memory and not saved.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tensors_sha256: Option<String>,
 }
 
 /// Rows of f32 features, owned or memory-mapped.
@@ -281,11 +286,10 @@ impl KnnIndex {
                 "index features are empty ({n} rows of dimension {d})"
             )));
         }
-        if features.len() != n * d {
+        if n.checked_mul(d) != Some(features.len()) {
             return Err(invalid(format!(
-                "index features hold {} values, not {n} rows × {d} = {}",
-                features.len(),
-                n * d
+                "index features hold {} values, not {n} rows × {d}",
+                features.len()
             )));
         }
         check_finite("index features", features)?;
@@ -344,6 +348,7 @@ impl KnnIndex {
             pca_dim,
             pca_explained: None,
             distal_version: env!("CARGO_PKG_VERSION").to_string(),
+            tensors_sha256: None,
         };
         let groups = groups.map(|g| keep.iter().map(|&i| g[i]).collect());
         let source_rows = keep.iter().map(|&i| i as i64).collect();
@@ -485,11 +490,10 @@ impl KnnIndex {
         if m == 0 {
             return Err(invalid("no queries"));
         }
-        if queries.len() != m * d {
+        if m.checked_mul(d) != Some(queries.len()) {
             return Err(invalid(format!(
-                "queries hold {} values, not {m} rows × dimension {d} of the index = {}",
-                queries.len(),
-                m * d
+                "queries hold {} values, not {m} rows × dimension {d} of the index",
+                queries.len()
             )));
         }
         if k == 0 {
@@ -692,9 +696,18 @@ impl KnnIndex {
     }
 
     /// Opens an index file written by [`save`](Self::save); the feature rows
-    /// are memory-mapped, not read into memory.
+    /// are memory-mapped, not read into memory. The stored tensors must match
+    /// the checksum in the metadata (one pass over the data): an edited or
+    /// damaged file is an error, not silently different distances.
     pub fn load(path: &std::path::Path) -> Result<Self> {
-        store::load(path)
+        store::load(path, true)
+    }
+
+    /// [`load`](Self::load) without the checksum pass (for a trusted file
+    /// too large to read twice); the shape, finiteness and basis checks still
+    /// run.
+    pub fn load_unverified(path: &std::path::Path) -> Result<Self> {
+        store::load(path, false)
     }
 }
 

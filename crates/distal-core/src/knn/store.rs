@@ -17,6 +17,7 @@ use std::path::Path;
 
 use memmap2::Mmap;
 use safetensors::{Dtype, SafeTensors, tensor::TensorView};
+use sha2::{Digest, Sha256};
 
 use super::{IndexMeta, KnnIndex, Rows};
 use crate::error::{Error, Result};
@@ -84,8 +85,10 @@ pub(super) fn save(index: &KnnIndex, path: &Path) -> Result<()> {
             view(Dtype::F64, vec![p.r, d], bytemuck::cast_slice(&p.basis))?,
         ));
     }
+    let mut meta = index.meta.clone();
+    meta.tensors_sha256 = Some(tensors_sha256(tensors.iter().map(|(k, v)| (k.as_str(), v))));
     let meta_json =
-        serde_json::to_string(&index.meta).map_err(|e| fmt_err(path, META_KEY, e.to_string()))?;
+        serde_json::to_string(&meta).map_err(|e| fmt_err(path, META_KEY, e.to_string()))?;
     let info = HashMap::from([(META_KEY.to_string(), meta_json)]);
 
     let pending = crate::atomic::PendingFile::new(path)?;
@@ -94,7 +97,29 @@ pub(super) fn save(index: &KnnIndex, path: &Path) -> Result<()> {
     pending.commit()
 }
 
-pub(super) fn load(path: &Path) -> Result<KnnIndex> {
+/// SHA-256 over the stored tensors in file order of the table above: for
+/// each, its name, dtype, shape and raw little-endian bytes.
+fn tensors_sha256<'a>(tensors: impl Iterator<Item = (&'a str, &'a TensorView<'a>)>) -> String {
+    let mut h = Sha256::new();
+    h.update(b"distal-knn-tensors-v1");
+    for (name, t) in tensors {
+        h.update((name.len() as u64).to_le_bytes());
+        h.update(name.as_bytes());
+        h.update(format!("{:?}", t.dtype()).as_bytes());
+        h.update((t.shape().len() as u64).to_le_bytes());
+        for &s in t.shape() {
+            h.update((s as u64).to_le_bytes());
+        }
+        h.update((t.data().len() as u64).to_le_bytes());
+        h.update(t.data());
+    }
+    h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// The tensor names of an index, in the order the checksum covers them.
+const TENSOR_ORDER: [&str; 4] = ["features", "source_rows", "groups", "pca_basis"];
+
+pub(super) fn load(path: &Path, verify: bool) -> Result<KnnIndex> {
     let file = std::fs::File::open(path).map_err(|e| io_err(path, e))?;
     // SAFETY: `Mmap::map` is unsafe because the mapped bytes could change if
     // another process modified the file while it is mapped. distal never
@@ -127,6 +152,33 @@ pub(super) fn load(path: &Path) -> Result<KnnIndex> {
             "count",
             format!("empty index ({n} rows of dimension {d})"),
         ));
+    }
+    if verify {
+        let Some(want) = &meta.tensors_sha256 else {
+            return Err(fmt_err(
+                path,
+                "tensors_sha256",
+                "missing: the index was written before distal checksummed its tensors; \
+                 rebuild it, or load it unchecked (`distal knn --no-verify`)",
+            ));
+        };
+        let mut present = Vec::new();
+        for name in TENSOR_ORDER {
+            if let Ok(t) = st.tensor(name) {
+                present.push((name, t));
+            }
+        }
+        let got = tensors_sha256(present.iter().map(|(k, v)| (*k, v)));
+        if &got != want {
+            return Err(fmt_err(
+                path,
+                "tensors_sha256",
+                format!(
+                    "the stored tensors do not match their checksum (file edited or damaged): \
+                     metadata says {want}, the data hashes to {got}; rebuild the index"
+                ),
+            ));
+        }
     }
 
     let tensor = |name: &str, dtype: Dtype, shape: &[usize]| -> Result<TensorView<'_>> {

@@ -45,7 +45,7 @@ pub struct AurocArgs {
     /// (n,) integer .npy: stratum per frame (e.g. task) for --balance.
     #[arg(long, value_name = "T.npy", requires = "balance")]
     pub strata: Option<PathBuf>,
-    /// Bootstrap resamples for the CI.
+    /// Bootstrap resamples for the CI (1 to 100000).
     #[arg(long, default_value_t = 1000)]
     pub bootstrap: usize,
     /// Seed of the sampling and the bootstrap.
@@ -80,8 +80,12 @@ pub fn run(args: &AurocArgs) -> Result<()> {
     };
     let episodes = read_ids(&args.groups, "episode ids")?;
     let strata = read_ids(&args.strata, "strata")?;
-    if args.bootstrap == 0 {
-        bail!("--bootstrap must be at least 1");
+    if !(1..=BootstrapConfig::MAX_RESAMPLES).contains(&args.bootstrap) {
+        bail!(
+            "--bootstrap {} is out of range: it must be in 1..={}",
+            args.bootstrap,
+            BootstrapConfig::MAX_RESAMPLES
+        );
     }
     let config = AurocConfig {
         level: args.level.parse()?,

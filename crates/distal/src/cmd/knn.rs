@@ -33,8 +33,13 @@ pub struct KnnArgs {
     )]
     pub index_features: Option<PathBuf>,
     /// A saved index (from --save-index) to use instead of --index-features.
+    /// Its stored tensors are checked against the checksum in its metadata.
     #[arg(long, value_name = "FILE")]
     pub index: Option<PathBuf>,
+    /// Skip the checksum pass over a saved --index (one read of the data; for
+    /// a trusted, large index). Shape and finiteness checks still run.
+    #[arg(long, requires = "index")]
+    pub no_verify: bool,
     /// (M, d) float32 .npy, or the .safetensors of `distal embed`, of the
     /// query (deployment) embeddings.
     #[arg(long, value_name = "Q.npy")]
@@ -104,7 +109,11 @@ pub fn run(args: &KnnArgs) -> Result<()> {
 
     let index = match (&args.index, &args.index_features) {
         (Some(path), _) => {
-            let index = KnnIndex::load(path)?;
+            let index = if args.no_verify {
+                KnnIndex::load_unverified(path)?
+            } else {
+                KnnIndex::load(path)?
+            };
             if index.meta().metric != metric || (args.normalize && !index.meta().normalized) {
                 bail!(
                     "{}: the index was built with metric {:?}{}; rebuild it to use --metric {}{}",
@@ -196,6 +205,7 @@ pub fn run(args: &KnnArgs) -> Result<()> {
         pending.push(npy::write_pending(p, &nn.rows, &[m, args.k])?);
     }
     if let Some(p) = &args.save_index {
+        npy::create_parent(p)?;
         index.save(p)?;
     }
     for p in pending {
