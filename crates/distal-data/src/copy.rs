@@ -94,6 +94,13 @@ fn check_columns(ds: &Dataset, columns: &[(&str, TableColumn)]) -> Result<()> {
 
 /// Prepare `dst` (absent or an empty directory) and a temp dir beside it.
 fn start(ds: &Dataset, dst: &Path) -> Result<PathBuf> {
+    check_destination(ds, dst)?;
+    crate::writer::make_temp_dir(dst)
+}
+
+/// `dst` may receive a copy of `ds`: it is absent or an empty directory, and
+/// neither the input dataset nor inside it.
+fn check_destination(ds: &Dataset, dst: &Path) -> Result<()> {
     let same = |a: &Path, b: &Path| match (a.canonicalize(), b.canonicalize()) {
         (Ok(x), Ok(y)) => x == y,
         _ => false,
@@ -119,7 +126,7 @@ fn start(ds: &Dataset, dst: &Path) -> Result<PathBuf> {
             });
         }
     }
-    crate::writer::make_temp_dir(dst)
+    Ok(())
 }
 
 fn finish(tmp: &Path, dst: &Path) -> Result<PathBuf> {
@@ -195,23 +202,7 @@ pub fn write_copy_with_columns(
     columns: &[(&str, TableColumn)],
     naming: &ColumnNaming,
 ) -> Result<PathBuf> {
-    if let ColumnNaming::EvoRl { tag } = naming {
-        check_tag(tag)?;
-    }
-    check_columns(ds, columns)?;
-    let names: Vec<String> = columns.iter().map(|(n, _)| naming.name(n)).collect();
-    for (i, n) in names.iter().enumerate() {
-        if ds.feature(n).is_some() || names[..i].contains(n) {
-            return Err(Error::Usage(format!(
-                "column `{n}` already exists in the dataset (or is given twice)"
-            )));
-        }
-        if n.is_empty() || n.contains('/') {
-            return Err(Error::Usage(format!(
-                "column name {n:?}: non-empty, no '/'"
-            )));
-        }
-    }
+    let names = check_columns_copy(ds, columns, naming)?;
     let specs: Vec<FeatureSpec> = columns
         .iter()
         .zip(&names)
@@ -295,6 +286,46 @@ pub fn write_copy_with_columns(
         }
         finish(&tmp, dst)
     })
+}
+
+/// Every check [`write_copy_with_columns`] makes before it writes anything
+/// (the tag, the column lengths and names, and the destination: absent or
+/// an empty directory, not the input nor inside it), so that a command with
+/// several outputs can validate them all before writing any.
+pub fn check_copy_with_columns(
+    ds: &Dataset,
+    dst: &Path,
+    columns: &[(&str, TableColumn)],
+    naming: &ColumnNaming,
+) -> Result<()> {
+    check_columns_copy(ds, columns, naming)?;
+    check_destination(ds, dst)
+}
+
+/// The added features' names, checked.
+fn check_columns_copy(
+    ds: &Dataset,
+    columns: &[(&str, TableColumn)],
+    naming: &ColumnNaming,
+) -> Result<Vec<String>> {
+    if let ColumnNaming::EvoRl { tag } = naming {
+        check_tag(tag)?;
+    }
+    check_columns(ds, columns)?;
+    let names: Vec<String> = columns.iter().map(|(n, _)| naming.name(n)).collect();
+    for (i, n) in names.iter().enumerate() {
+        if ds.feature(n).is_some() || names[..i].contains(n) {
+            return Err(Error::Usage(format!(
+                "column `{n}` already exists in the dataset (or is given twice)"
+            )));
+        }
+        if n.is_empty() || n.contains('/') {
+            return Err(Error::Usage(format!(
+                "column name {n:?}: non-empty, no '/'"
+            )));
+        }
+    }
+    Ok(names)
 }
 
 fn add_columns_to_file(

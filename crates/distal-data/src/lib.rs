@@ -48,7 +48,9 @@ mod video;
 mod videoenc;
 mod writer;
 
-pub use copy::{ColumnNaming, write_copy_with_columns, write_copy_with_sidecar};
+pub use copy::{
+    ColumnNaming, check_copy_with_columns, write_copy_with_columns, write_copy_with_sidecar,
+};
 pub use error::{Error, Result};
 pub use feature::{DEFAULT_FEATURES, Dtype, FeatureSpec};
 pub use frametable::{FrameTable, TableColumn, read_frame_table, write_frame_table};

@@ -223,6 +223,13 @@ impl Dataset {
     /// Open and validate the dataset at `root`.
     pub fn open(root: impl AsRef<Path>) -> Result<Dataset> {
         let root = root.as_ref().to_path_buf();
+        if root.exists() && !root.is_dir() {
+            return Err(Error::Usage(format!(
+                "{}: is a file, not a dataset directory (a LeRobot dataset is a \
+                 directory holding meta/info.json)",
+                root.display()
+            )));
+        }
         if !root.is_dir() {
             return Err(Error::Missing {
                 path: root,

@@ -16,11 +16,14 @@ use clap::{Parser, Subcommand};
 #[derive(Parser, Debug)]
 #[command(name = "distal", version, propagate_version = true)]
 struct Cli {
-    /// Log level (error, warn, info, debug, trace), also via RUST_LOG.
-    #[arg(long, global = true, default_value = "warn")]
+    /// Log level (off, error, warn, info, debug, trace); RUST_LOG, when set,
+    /// takes precedence and also takes per-module filters.
+    #[arg(long, global = true, default_value = "warn",
+          value_parser = ["off", "error", "warn", "info", "debug", "trace"])]
     log: String,
     /// Worker threads of distal's own parallel work (kNN, rendering; default:
-    /// all cores). candle's tensor ops follow RAYON_NUM_THREADS (default 1).
+    /// all cores; at most 4 × the cores, minimum cap 16). candle's tensor ops
+    /// follow RAYON_NUM_THREADS (default 1).
     #[arg(long, global = true)]
     threads: Option<usize>,
     #[command(subcommand)]
@@ -128,9 +131,18 @@ fn main() -> std::process::ExitCode {
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
         .init();
-    let threads = cli
-        .threads
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let max_threads = (4 * cores).max(16);
+    let threads = cli.threads.unwrap_or(cores);
+    if !(1..=max_threads).contains(&threads) {
+        // More threads than this only adds scheduling overhead (5000 threads
+        // made a 100-row kNN take 27 s).
+        eprintln!(
+            "error: --threads {threads} is out of range: it must be in 1..={max_threads} \
+             (4 × the {cores} cores available, at least 16)"
+        );
+        return std::process::ExitCode::FAILURE;
+    }
     if let Err(e) = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build_global()
@@ -155,8 +167,28 @@ fn main() -> std::process::ExitCode {
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", error_text(&e));
             std::process::ExitCode::FAILURE
         }
     }
+}
+
+/// The error and its causes, joined by ": " as anyhow's `{:#}` joins them,
+/// but without a cause whose text an outer message already contains (many
+/// error types print their source in their own message, which `{:#}` then
+/// repeats: "X: the directory D does not exist: the directory D does not
+/// exist").
+fn error_text(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let msg = cause.to_string();
+        if msg.is_empty() || out.contains(&msg) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&msg);
+    }
+    out
 }

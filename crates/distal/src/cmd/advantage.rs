@@ -3,15 +3,15 @@
 //! (`distal reward`) and a value net's predictions (`distal value
 //! predict`).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use distal_core::advantage::{AdvantageKind, DEFAULT_PERCENTILE};
 use distal_core::returns::Returns;
 use distal_data::{
-    ColumnNaming, Dataset, TableColumn, read_frame_table, write_copy_with_columns,
-    write_frame_table,
+    ColumnNaming, Dataset, TableColumn, check_copy_with_columns, read_frame_table,
+    write_copy_with_columns, write_frame_table,
 };
 use serde_json::json;
 
@@ -71,6 +71,37 @@ pub struct AdvantageArgs {
     pub tag: String,
 }
 
+/// Whether `path` is `dir` or lies under it (compared after resolving the
+/// parts that exist, so `./d/x` and `d/x` agree).
+fn inside(path: &Path, dir: &Path) -> bool {
+    let resolve = |p: &Path| -> PathBuf {
+        // The longest existing ancestor, canonicalised, with the rest appended.
+        let mut rest = Vec::new();
+        let mut cur = p;
+        loop {
+            if let Ok(c) = cur.canonicalize() {
+                let mut out = c;
+                for part in rest.iter().rev() {
+                    out.push(part);
+                }
+                return out;
+            }
+            match (cur.file_name(), cur.parent()) {
+                (Some(name), Some(parent)) => {
+                    rest.push(name.to_os_string());
+                    cur = if parent.as_os_str().is_empty() {
+                        Path::new(".")
+                    } else {
+                        parent
+                    };
+                }
+                _ => return p.to_path_buf(),
+            }
+        }
+    };
+    resolve(path).starts_with(resolve(dir))
+}
+
 pub fn run(args: &AdvantageArgs) -> Result<()> {
     if args.n_step == Some(0) {
         bail!("--n-step must be at least 1");
@@ -120,17 +151,44 @@ pub fn run(args: &AdvantageArgs) -> Result<()> {
         ),
         ("label", TableColumn::Bool(labels.labels.clone())),
     ];
-    write_frame_table(&args.out, &lengths, eps.first_index, &columns)?;
-    if let Some(dst) = &args.write_dataset {
-        let naming = if args.naming == "plain" {
-            ColumnNaming::Plain
-        } else {
-            ColumnNaming::EvoRl {
-                tag: args.tag.clone(),
+    // Every output is validated before any is written; the copy (renamed
+    // into place whole) goes first, and is removed again if the table then
+    // cannot be written, so a failure leaves neither output behind.
+    let copy = match &args.write_dataset {
+        Some(dst) => {
+            let naming = if args.naming == "plain" {
+                ColumnNaming::Plain
+            } else {
+                ColumnNaming::EvoRl {
+                    tag: args.tag.clone(),
+                }
+            };
+            check_copy_with_columns(&ds, dst, &columns, &naming)
+                .with_context(|| format!("--write-dataset {}", dst.display()))?;
+            if inside(&args.out, dst) {
+                bail!(
+                    "--out {} is inside --write-dataset {}: write the table elsewhere",
+                    args.out.display(),
+                    dst.display()
+                );
             }
-        };
-        write_copy_with_columns(&ds, dst, &columns, &naming)
+            Some((dst, naming))
+        }
+        None => None,
+    };
+    if let Some((dst, naming)) = &copy {
+        let existed = dst.is_dir();
+        write_copy_with_columns(&ds, dst, &columns, naming)
             .with_context(|| format!("writing the labelled copy {}", dst.display()))?;
+        if let Err(e) = write_frame_table(&args.out, &lengths, eps.first_index, &columns) {
+            let _ = std::fs::remove_dir_all(dst);
+            if existed {
+                let _ = std::fs::create_dir(dst);
+            }
+            return Err(e.into());
+        }
+    } else {
+        write_frame_table(&args.out, &lengths, eps.first_index, &columns)?;
     }
     let tasks: Vec<_> = labels
         .summary

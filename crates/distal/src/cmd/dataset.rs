@@ -247,26 +247,52 @@ fn frames(a: &FramesArgs) -> Result<()> {
     };
     let ep = ds.episode(a.episode)?.clone();
     let pb = progress::bar((ep.length * cams.len()) as u64, "frames");
-    let mut written = 0usize;
-    for cam in &cams {
-        let dir = a.out.join(cam);
-        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-        for batch in ds.stream_episode(a.episode, Some(&[cam.as_str()]), 32)? {
-            let b = batch?;
-            let imgs = b
-                .column(cam)
-                .and_then(|c| c.as_images())
-                .context("camera column")?;
-            for (k, img) in imgs.iter().enumerate() {
-                let path = dir.join(format!("frame_{:06}.png", b.frame_index[k]));
-                let png = distal_data::encode_png(img)?;
-                distal_core::atomic::write(&path, &png)
-                    .with_context(|| format!("writing {}", path.display()))?;
-                written += 1;
-                pb.inc(1);
+    // On failure, what this run created is removed again (the PNGs it wrote,
+    // then the directories it made, deepest first), so a failed run leaves
+    // no partial output and no empty camera folders.
+    let mut created_dirs: Vec<std::path::PathBuf> = Vec::new();
+    let mut written_files: Vec<std::path::PathBuf> = Vec::new();
+    let result = (|| -> Result<()> {
+        for cam in &cams {
+            let dir = a.out.join(cam);
+            let mut missing: Vec<std::path::PathBuf> = dir
+                .ancestors()
+                .take_while(|d| !d.as_os_str().is_empty() && !d.exists())
+                .map(|d| d.to_path_buf())
+                .collect();
+            missing.reverse();
+            std::fs::create_dir_all(&dir)
+                .with_context(|| format!("creating {}", dir.display()))?;
+            created_dirs.extend(missing);
+            for batch in ds.stream_episode(a.episode, Some(&[cam.as_str()]), 32)? {
+                let b = batch?;
+                let imgs = b
+                    .column(cam)
+                    .and_then(|c| c.as_images())
+                    .context("camera column")?;
+                for (k, img) in imgs.iter().enumerate() {
+                    let path = dir.join(format!("frame_{:06}.png", b.frame_index[k]));
+                    let png = distal_data::encode_png(img)?;
+                    distal_core::atomic::write(&path, &png)
+                        .with_context(|| format!("writing {}", path.display()))?;
+                    written_files.push(path);
+                    pb.inc(1);
+                }
             }
         }
+        Ok(())
+    })();
+    if let Err(e) = result {
+        pb.finish_and_clear();
+        for f in written_files.iter().rev() {
+            let _ = std::fs::remove_file(f);
+        }
+        for d in created_dirs.iter().rev() {
+            let _ = std::fs::remove_dir(d);
+        }
+        return Err(e);
     }
+    let written = written_files.len();
     pb.finish_and_clear();
     println!(
         "wrote {written} PNGs of episode {} ({} frames x {} camera(s)) under {}",
