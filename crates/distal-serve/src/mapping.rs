@@ -457,9 +457,7 @@ impl Mapping {
                     )
                 }
                 Some(o) => {
-                    return Err(
-                        format!("{key:?} must be an image array, got {}", o.kind()).into(),
-                    );
+                    return Err(format!("{key:?} must be an image array, got {}", o.kind()).into());
                 }
                 None if self.cfg.missing_image == MissingImage::Zeros => {
                     // Black in [-1, 1].
@@ -509,12 +507,9 @@ impl Mapping {
             (Some(Value::Bin(b)), _) => String::from_utf8(b.clone())
                 .map_err(|_| format!("{:?} is not UTF-8", self.cfg.prompt))?,
             (Some(o), _) => {
-                return Err(format!(
-                    "{:?} must be a str, got {}",
-                    self.cfg.prompt,
-                    o.kind()
-                )
-                .into());
+                return Err(
+                    format!("{:?} must be a str, got {}", self.cfg.prompt, o.kind()).into(),
+                );
             }
             (None, Some(d)) => d.clone(),
             (None, None) => return Err(missing(obs, &self.cfg.prompt).into()),
@@ -770,7 +765,12 @@ mod tests {
             "observation/state",
             Value::Array(NdArray::from_f32(vec![2], &[1.0, 2.0]).unwrap()),
         );
-        assert!(m.apply(&o).unwrap_err().to_string().contains("has 2 values"));
+        assert!(
+            m.apply(&o)
+                .unwrap_err()
+                .to_string()
+                .contains("has 2 values")
+        );
         let mut o = obs(img);
         o.insert(
             "observation/image",
@@ -885,7 +885,12 @@ mod tests {
         assert_eq!(c.cfg_weight, 1.5);
         assert_eq!(c.label, None);
         o.insert("distal/cfg_weight", Value::Str("x".into()));
-        assert!(m.apply(&o).unwrap_err().to_string().contains("must be a number"));
+        assert!(
+            m.apply(&o)
+                .unwrap_err()
+                .to_string()
+                .contains("must be a number")
+        );
     }
 
     #[test]

@@ -642,11 +642,7 @@ fn start_request(shared: &Shared, data: &Bytes, start: Instant) -> Result<InFlig
     let obs = match codec::decode_bytes(data, &shared.limits).map_err(|e| e.to_string())? {
         Value::Map(m) => m,
         other => {
-            return Err(format!(
-                "an observation must be a map, got {}",
-                other.kind()
-            )
-            .into());
+            return Err(format!("an observation must be a map, got {}", other.kind()).into());
         }
     };
     let input = shared.mapping.apply(&obs)?;
@@ -664,11 +660,7 @@ fn start_request(shared: &Shared, data: &Bytes, start: Instant) -> Result<InFlig
     Ok(InFlight { rx, start })
 }
 
-fn reply_bytes(
-    shared: &Shared,
-    r: Reply,
-    prev_total_ms: Option<f64>,
-) -> Result<Vec<u8>, MapError> {
+fn reply_bytes(shared: &Shared, r: Reply, prev_total_ms: Option<f64>) -> Result<Vec<u8>, MapError> {
     let actions = shared
         .mapping
         .actions(r.chunk.horizon, r.chunk.dim, r.chunk.values)?;

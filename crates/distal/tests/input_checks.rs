@@ -116,7 +116,10 @@ fn npy_shapes_that_overflow_and_trailing_bytes_are_errors_not_panics() {
             "--out",
             p(&out),
         ]));
-        assert!(e.contains(p(&t)) && e.contains("more elements"), "{name}: {e}");
+        assert!(
+            e.contains(p(&t)) && e.contains("more elements"),
+            "{name}: {e}"
+        );
         // Every command reading .npy goes through the one reader.
         let e = err(&distal(&["auroc", "--scores", p(&t), "--labels", p(&t)]));
         assert!(e.contains("more elements"), "{name}: {e}");
@@ -455,7 +458,10 @@ fn dataset_frames_failing_midway_leaves_nothing_behind() {
         "--out",
         p(&out),
     ]));
-    assert!(e.contains("observation.images.wrist") || e.contains("mp4"), "{e}");
+    assert!(
+        e.contains("observation.images.wrist") || e.contains("mp4"),
+        "{e}"
+    );
     assert!(
         !tmp.path().join("frames").exists(),
         "left behind: {:?}",

@@ -87,6 +87,9 @@ fn non_finite_actions_are_never_sent() {
         "2",
     ]);
     let out = run_nonfinite(&py, "actions", &s.url);
-    assert!(out.contains("ok non-finite action chunk 1 rejected"), "{out}");
+    assert!(
+        out.contains("ok non-finite action chunk 1 rejected"),
+        "{out}"
+    );
     s.stop();
 }

@@ -261,8 +261,7 @@ fn frames(a: &FramesArgs) -> Result<()> {
                 .map(|d| d.to_path_buf())
                 .collect();
             missing.reverse();
-            std::fs::create_dir_all(&dir)
-                .with_context(|| format!("creating {}", dir.display()))?;
+            std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
             created_dirs.extend(missing);
             for batch in ds.stream_episode(a.episode, Some(&[cam.as_str()]), 32)? {
                 let b = batch?;
