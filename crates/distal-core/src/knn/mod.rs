@@ -165,11 +165,6 @@ pub struct IndexMeta {
     pub pca_explained: Option<f64>,
     /// distal version that wrote it.
     pub distal_version: String,
-    /// SHA-256 of the stored tensors (names, shapes and bytes), written by
-    /// [`KnnIndex::save`] and verified by [`KnnIndex::load`]; `None` for an
-    /// index that was built in memory and not saved.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub tensors_sha256: Option<String>,
 }
 
 /// Rows of f32 features, owned or memory-mapped.
@@ -348,7 +343,6 @@ impl KnnIndex {
             pca_dim,
             pca_explained: None,
             distal_version: env!("CARGO_PKG_VERSION").to_string(),
-            tensors_sha256: None,
         };
         let groups = groups.map(|g| keep.iter().map(|&i| g[i]).collect());
         let source_rows = keep.iter().map(|&i| i as i64).collect();

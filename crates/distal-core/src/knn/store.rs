@@ -7,10 +7,12 @@
 //! | `groups` | I64 | (N,) | optional: episode id per row, for exclusion |
 //! | `pca_basis` | F64 | (r, d) | optional: orthonormal pruning basis |
 //!
-//! The safetensors metadata holds one key, `distal_index`, whose value is
-//! the JSON of [`IndexMeta`](super::IndexMeta) (format tag, dim, count,
-//! metric, source hash, …). On load, `features` is memory-mapped; the
-//! centred copy and the projections are recomputed.
+//! The safetensors metadata holds `distal_index`, whose value is the JSON
+//! of [`IndexMeta`](super::IndexMeta) (format tag, dim, count, metric,
+//! source hash, …), and `distal_tensors_sha256`, the SHA-256 of the stored
+//! tensors, verified on load (one pass) unless the caller opts out. On
+//! load, `features` is memory-mapped; the centred copy and the projections
+//! are recomputed.
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -26,6 +28,9 @@ use crate::error::{Error, Result};
 pub const INDEX_FORMAT: &str = "distal-knn-index/1";
 
 const META_KEY: &str = "distal_index";
+
+/// The metadata key of the stored tensors' checksum (see `tensors_sha256`).
+const SUM_KEY: &str = "distal_tensors_sha256";
 
 /// A read-only f32 matrix inside a memory-mapped file.
 pub(crate) struct MappedF32 {
@@ -85,11 +90,13 @@ pub(super) fn save(index: &KnnIndex, path: &Path) -> Result<()> {
             view(Dtype::F64, vec![p.r, d], bytemuck::cast_slice(&p.basis))?,
         ));
     }
-    let mut meta = index.meta.clone();
-    meta.tensors_sha256 = Some(tensors_sha256(tensors.iter().map(|(k, v)| (k.as_str(), v))));
     let meta_json =
-        serde_json::to_string(&meta).map_err(|e| fmt_err(path, META_KEY, e.to_string()))?;
-    let info = HashMap::from([(META_KEY.to_string(), meta_json)]);
+        serde_json::to_string(&index.meta).map_err(|e| fmt_err(path, META_KEY, e.to_string()))?;
+    let sum = tensors_sha256(tensors.iter().map(|(k, v)| (k.as_str(), v)));
+    let info = HashMap::from([
+        (META_KEY.to_string(), meta_json),
+        (SUM_KEY.to_string(), sum),
+    ]);
 
     let pending = crate::atomic::PendingFile::new(path)?;
     safetensors::serialize_to_file(tensors, Some(info), pending.path())
@@ -154,10 +161,10 @@ pub(super) fn load(path: &Path, verify: bool) -> Result<KnnIndex> {
         ));
     }
     if verify {
-        let Some(want) = &meta.tensors_sha256 else {
+        let Some(want) = header.metadata().as_ref().and_then(|m| m.get(SUM_KEY)) else {
             return Err(fmt_err(
                 path,
-                "tensors_sha256",
+                SUM_KEY,
                 "missing: the index was written before distal checksummed its tensors; \
                  rebuild it, or load it unchecked (`distal knn --no-verify`)",
             ));
@@ -172,7 +179,7 @@ pub(super) fn load(path: &Path, verify: bool) -> Result<KnnIndex> {
         if &got != want {
             return Err(fmt_err(
                 path,
-                "tensors_sha256",
+                SUM_KEY,
                 format!(
                     "the stored tensors do not match their checksum (file edited or damaged): \
                      metadata says {want}, the data hashes to {got}; rebuild the index"
