@@ -294,9 +294,9 @@ impl StateRange {
             if !(min..=max).contains(&f64::from(v)) {
                 return Err(MapError::Rejected(format!(
                     "{key:?}[{i}] = {v:e} is out of range: it must lie in [{min:.6e}, {max:.6e}], \
-                     within {STATE_LIMIT} half-widths of the centre of the band [{lo}, {hi}] \
+                     within {STATE_LIMIT} half-widths of the centre of the band [{}, {}] \
                      ({})",
-                    self.source
+                    self.lo[i], self.hi[i], self.source
                 )));
             }
         }
@@ -843,7 +843,9 @@ mod tests {
             hi: vec![0.001, 0.001, 0.001],
         }));
         match m.apply(&with_state([0.5, 1.0, 15.0])) {
-            Err(MapError::Rejected(e)) => assert!(e.contains("[0] = 5"), "{e}"),
+            Err(MapError::Rejected(e)) => {
+                assert!(e.contains("[0] = 4.99") && e.contains("[0, 0.001]"), "{e}")
+            }
             other => panic!("{other:?}"),
         }
         // A structural error stays Malformed (the connection is closed).
