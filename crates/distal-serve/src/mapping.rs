@@ -835,6 +835,10 @@ mod tests {
                 other => panic!("{v}: {other:?}"),
             }
         }
+        // A structural error stays Malformed (the connection is closed).
+        let mut o = with_state([0.5, 1.0, 15.0]);
+        o.remove("prompt");
+        assert!(matches!(m.apply(&o), Err(MapError::Malformed(_))));
         // The policy's own band is checked on the state it gets (after
         // state_norm: here [0.5, 1.0, 15.0] → about [0.5, 0.0, 0.0]).
         let m = m.with_policy_state_range(Some(StateRange {
@@ -848,10 +852,6 @@ mod tests {
             }
             other => panic!("{other:?}"),
         }
-        // A structural error stays Malformed (the connection is closed).
-        let mut o = with_state([0.5, 1.0, 15.0]);
-        o.remove("prompt");
-        assert!(matches!(m.apply(&o), Err(MapError::Malformed(_))));
     }
 
     #[test]
