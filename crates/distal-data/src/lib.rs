@@ -51,7 +51,9 @@ mod video;
 mod videoenc;
 mod writer;
 
-pub use copy::{ColumnNaming, write_copy_with_columns, write_copy_with_sidecar};
+pub use copy::{
+    ColumnNaming, check_copy_with_columns, write_copy_with_columns, write_copy_with_sidecar,
+};
 pub use episode::{Episode, VideoSpan};
 pub use error::{Error, Result};
 pub use feature::{DEFAULT_FEATURES, Dtype, FeatureSpec};
