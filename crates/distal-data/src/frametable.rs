@@ -95,6 +95,11 @@ pub fn write_frame_table(
     }
     let batch = RecordBatch::try_new(Arc::new(Schema::new(fields)), arrays)
         .map_err(|e| Error::Usage(format!("internal: building {}: {e}", path.display())))?;
+    // distal's one rule for outputs: missing parent directories are created
+    // (after every input check has passed).
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    }
     // Atomic: a temporary file beside `path` (removed on error), renamed
     // into place.
     let pending = crate::fsutil::pending_file(path)?;

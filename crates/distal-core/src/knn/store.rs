@@ -7,16 +7,19 @@
 //! | `groups` | I64 | (N,) | optional: episode id per row, for exclusion |
 //! | `pca_basis` | F64 | (r, d) | optional: orthonormal pruning basis |
 //!
-//! The safetensors metadata holds one key, `distal_index`, whose value is
-//! the JSON of [`IndexMeta`](super::IndexMeta) (format tag, dim, count,
-//! metric, source hash, …). On load, `features` is memory-mapped; the
-//! centred copy and the projections are recomputed.
+//! The safetensors metadata holds `distal_index`, whose value is the JSON
+//! of [`IndexMeta`](super::IndexMeta) (format tag, dim, count, metric,
+//! source hash, …), and `distal_tensors_sha256`, the SHA-256 of the stored
+//! tensors, verified on load (one pass) unless the caller opts out. On
+//! load, `features` is memory-mapped; the centred copy and the projections
+//! are recomputed.
 
 use std::collections::HashMap;
 use std::path::Path;
 
 use memmap2::Mmap;
 use safetensors::{Dtype, SafeTensors, tensor::TensorView};
+use sha2::{Digest, Sha256};
 
 use super::{IndexMeta, KnnIndex, Rows};
 use crate::error::{Error, Result};
@@ -25,6 +28,9 @@ use crate::error::{Error, Result};
 pub const INDEX_FORMAT: &str = "distal-knn-index/1";
 
 const META_KEY: &str = "distal_index";
+
+/// The metadata key of the stored tensors' checksum (see `tensors_sha256`).
+const SUM_KEY: &str = "distal_tensors_sha256";
 
 /// A read-only f32 matrix inside a memory-mapped file.
 pub(crate) struct MappedF32 {
@@ -86,7 +92,11 @@ pub(super) fn save(index: &KnnIndex, path: &Path) -> Result<()> {
     }
     let meta_json =
         serde_json::to_string(&index.meta).map_err(|e| fmt_err(path, META_KEY, e.to_string()))?;
-    let info = HashMap::from([(META_KEY.to_string(), meta_json)]);
+    let sum = tensors_sha256(tensors.iter().map(|(k, v)| (k.as_str(), v)));
+    let info = HashMap::from([
+        (META_KEY.to_string(), meta_json),
+        (SUM_KEY.to_string(), sum),
+    ]);
 
     let pending = crate::atomic::PendingFile::new(path)?;
     safetensors::serialize_to_file(tensors, Some(info), pending.path())
@@ -94,7 +104,29 @@ pub(super) fn save(index: &KnnIndex, path: &Path) -> Result<()> {
     pending.commit()
 }
 
-pub(super) fn load(path: &Path) -> Result<KnnIndex> {
+/// SHA-256 over the stored tensors in file order of the table above: for
+/// each, its name, dtype, shape and raw little-endian bytes.
+fn tensors_sha256<'a>(tensors: impl Iterator<Item = (&'a str, &'a TensorView<'a>)>) -> String {
+    let mut h = Sha256::new();
+    h.update(b"distal-knn-tensors-v1");
+    for (name, t) in tensors {
+        h.update((name.len() as u64).to_le_bytes());
+        h.update(name.as_bytes());
+        h.update(format!("{:?}", t.dtype()).as_bytes());
+        h.update((t.shape().len() as u64).to_le_bytes());
+        for &s in t.shape() {
+            h.update((s as u64).to_le_bytes());
+        }
+        h.update((t.data().len() as u64).to_le_bytes());
+        h.update(t.data());
+    }
+    h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// The tensor names of an index, in the order the checksum covers them.
+const TENSOR_ORDER: [&str; 4] = ["features", "source_rows", "groups", "pca_basis"];
+
+pub(super) fn load(path: &Path, verify: bool) -> Result<KnnIndex> {
     let file = std::fs::File::open(path).map_err(|e| io_err(path, e))?;
     // SAFETY: `Mmap::map` is unsafe because the mapped bytes could change if
     // another process modified the file while it is mapped. distal never
@@ -127,6 +159,33 @@ pub(super) fn load(path: &Path) -> Result<KnnIndex> {
             "count",
             format!("empty index ({n} rows of dimension {d})"),
         ));
+    }
+    if verify {
+        let Some(want) = header.metadata().as_ref().and_then(|m| m.get(SUM_KEY)) else {
+            return Err(fmt_err(
+                path,
+                SUM_KEY,
+                "missing: the index was written before distal checksummed its tensors; \
+                 rebuild it, or load it unchecked (`distal knn --no-verify`)",
+            ));
+        };
+        let mut present = Vec::new();
+        for name in TENSOR_ORDER {
+            if let Ok(t) = st.tensor(name) {
+                present.push((name, t));
+            }
+        }
+        let got = tensors_sha256(present.iter().map(|(k, v)| (*k, v)));
+        if &got != want {
+            return Err(fmt_err(
+                path,
+                SUM_KEY,
+                format!(
+                    "the stored tensors do not match their checksum (file edited or damaged): \
+                     metadata says {want}, the data hashes to {got}; rebuild the index"
+                ),
+            ));
+        }
     }
 
     let tensor = |name: &str, dtype: Dtype, shape: &[usize]| -> Result<TensorView<'_>> {
