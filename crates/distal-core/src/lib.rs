@@ -13,12 +13,14 @@
 //! | [`bins`] | step 3: 201 return bins, one-hot / two-hot / HL-Gauss targets, expected value |
 //! | [`advantage`] | step 4: Monte-Carlo and N-step advantages, per-task 70th-percentile threshold, labels |
 //! | [`auroc`] | failure prediction: sklearn-exact AUROC, per trajectory and per timestep, bootstrap CI |
+//! | [`compare`] | the experiment's statistics: two-way (seeds × episodes) bootstrap of success, paired differences, minimum detectable differences, normal and Student-t quantiles |
 //! | [`mahalanobis`] | the Mahalanobis detector: per-task means, tied Ledoit-Wolf covariance |
 
 pub mod advantage;
 pub mod atomic;
 pub mod auroc;
 pub mod bins;
+pub mod compare;
 pub mod episodes;
 pub mod error;
 pub mod knn;
