@@ -227,14 +227,20 @@ impl<K: Clone + Eq + Hash + Debug> Outcomes<K> {
     /// [`from_bools`](Self::from_bools), and every value must be finite.
     pub fn from_values<R: AsRef<[f64]>>(episodes: Vec<K>, per_seed: &[R]) -> Result<Self> {
         if per_seed.is_empty() {
-            return Err(invalid("outcomes: no training seeds (need at least one row)"));
+            return Err(invalid(
+                "outcomes: no training seeds (need at least one row)",
+            ));
         }
         if episodes.is_empty() {
-            return Err(invalid("outcomes: no episodes (the episode key list is empty)"));
+            return Err(invalid(
+                "outcomes: no episodes (the episode key list is empty)",
+            ));
         }
         let mut seen = HashSet::with_capacity(episodes.len());
         if let Some(dup) = episodes.iter().find(|k| !seen.insert(*k)) {
-            return Err(invalid(format!("outcomes: episode key {dup:?} appears twice")));
+            return Err(invalid(format!(
+                "outcomes: episode key {dup:?} appears twice"
+            )));
         }
         let n = episodes.len();
         let mut values = Vec::with_capacity(n * per_seed.len());
@@ -274,7 +280,12 @@ impl<K: Clone + Eq + Hash + Debug> Outcomes<K> {
         if order == self.episodes.as_slice() {
             return Ok(self.clone());
         }
-        let index: HashMap<&K, usize> = self.episodes.iter().enumerate().map(|(i, k)| (k, i)).collect();
+        let index: HashMap<&K, usize> = self
+            .episodes
+            .iter()
+            .enumerate()
+            .map(|(i, k)| (k, i))
+            .collect();
         let wanted: HashSet<&K> = order.iter().collect();
         let only_mine = self
             .episodes
@@ -409,9 +420,9 @@ fn counts_of(what: &str, indices: &[usize], n: usize) -> Result<Vec<u32>> {
     }
     let mut counts = vec![0u32; n];
     for &i in indices {
-        let slot = counts.get_mut(i).ok_or_else(|| {
-            invalid(format!("{what}: index {i} is out of range (there are {n})"))
-        })?;
+        let slot = counts
+            .get_mut(i)
+            .ok_or_else(|| invalid(format!("{what}: index {i} is out of range (there are {n})")))?;
         *slot += 1;
     }
     Ok(counts)
@@ -445,9 +456,21 @@ pub fn replicate_difference<K>(
             b.n_episodes()
         )));
     }
-    let d = counts_of("replicate_difference: episode indices", episodes, a.n_episodes())?;
-    let ca = counts_of("replicate_difference: seed indices of A", seeds_a, a.n_seeds())?;
-    let cb = counts_of("replicate_difference: seed indices of B", seeds_b, b.n_seeds())?;
+    let d = counts_of(
+        "replicate_difference: episode indices",
+        episodes,
+        a.n_episodes(),
+    )?;
+    let ca = counts_of(
+        "replicate_difference: seed indices of A",
+        seeds_a,
+        a.n_seeds(),
+    )?;
+    let cb = counts_of(
+        "replicate_difference: seed indices of B",
+        seeds_b,
+        b.n_seeds(),
+    )?;
     Ok(a.grid().weighted_mean(&ca, &d) - b.grid().weighted_mean(&cb, &d))
 }
 

@@ -6,10 +6,11 @@
 //!   Statistics 37(3), 1988): three rational approximations, relative error
 //!   about 1e-16 over the whole open interval (0, 1).
 //! * [`student_t_quantile`] solves `P(T ≤ t) = p` for any real `df > 0`:
-//!   closed forms for `df = 1` (Cauchy) and `df = 2`; for `df ≥ 1e5` the
-//!   Cornish-Fisher expansion around the normal quantile (Abramowitz & Stegun
-//!   26.7.5, terms to `df⁻⁴`; its truncation error is below 1e-13 relative
-//!   there, even at `p = 1e-300`); otherwise a safeguarded Newton iteration
+//!   closed forms for `df = 1` (Cauchy) and `df = 2`; for
+//!   `df ≥ 1000·max(1, z)²` (`z` the normal quantile) the Cornish-Fisher
+//!   expansion around `z` (Abramowitz & Stegun 26.7.5, terms to `df⁻⁴`,
+//!   truncation error below 1e-17 relative there); otherwise a safeguarded
+//!   Newton iteration
 //!   on the t distribution's tail `P(T > t) = ½·I_{df/(df+t²)}(df/2, ½)`
 //!   (the regularized incomplete beta function by its continued fraction,
 //!   with `ln B` from Stirling's series so that large `df` loses nothing).
@@ -65,7 +66,9 @@ fn check_open_unit(what: &str, p: f64) -> Result<()> {
     if p > 0.0 && p < 1.0 {
         Ok(())
     } else {
-        Err(invalid(format!("{what} = {p} is outside the open interval (0, 1)")))
+        Err(invalid(format!(
+            "{what} = {p} is outside the open interval (0, 1)"
+        )))
     }
 }
 
@@ -171,8 +174,6 @@ fn as241(p: f64) -> f64 {
 // The Student-t quantile.
 // ---------------------------------------------------------------------------
 
-/// From this `df` on, the Cornish-Fisher expansion replaces the iteration.
-const LARGE_DF: f64 = 1e5;
 /// Newton iterations before giving up (convergence takes < 10 in practice).
 const MAX_NEWTON: usize = 400;
 /// Continued-fraction terms before giving up (O(√df) are needed).
@@ -197,8 +198,9 @@ fn upper_t(tail: f64, df: f64) -> Result<f64> {
     if df == 2.0 {
         return Ok((1.0 - 2.0 * tail) / (2.0 * tail * (1.0 - tail)).sqrt());
     }
-    if df >= LARGE_DF {
-        return Ok(cornish_fisher(-as241(tail), df, 4));
+    let z = -as241(tail);
+    if cornish_fisher_is_exact(z, df) {
+        return Ok(cornish_fisher(z, df, 4));
     }
     let t = if tail < 0.25 {
         solve_tail(tail, df)?
@@ -212,6 +214,17 @@ fn upper_t(tail: f64, df: f64) -> Result<f64> {
             "student_t_quantile: the quantile for tail probability {tail:e} at df = {df} exceeds f64::MAX"
         )))
     }
+}
+
+/// Whether the four-term Cornish-Fisher expansion is exact to f64 at the
+/// normal quantile `z`: its truncation error, relative, is below
+/// `1e-2 · max(1, |z|)^10 / df^5` (fitted with margin against the
+/// iteration at df = 50…400 and |z| = 1.3…3.7, where it is
+/// `0.05 / df^5` and `70 / df^5`), and this asks for it to be ≤ 1e-17,
+/// i.e. `df ≥ 1000 · max(1, |z|)²` (df ≥ 10⁴ at z = 3, ≥ 1.4·10⁶ at
+/// p = 1e-300).
+fn cornish_fisher_is_exact(z: f64, df: f64) -> bool {
+    df >= 1000.0 * z.abs().max(1.0).powi(2)
 }
 
 /// Cornish-Fisher expansion of the t quantile around the normal quantile `z`
@@ -278,10 +291,7 @@ fn solve_tail(tail: f64, df: f64) -> Result<f64> {
     // g(s) = ln Q(e^s) − ln tail is decreasing; g'(s) = −t·f(t)/Q(t).
     let eval = |s: f64| -> Result<(f64, f64)> {
         let pt = t_point(s.exp(), df)?;
-        Ok((
-            pt.ln_q - ln_tail,
-            -(s + pt.ln_density - pt.ln_q).exp(),
-        ))
+        Ok((pt.ln_q - ln_tail, -(s + pt.ln_density - pt.ln_q).exp()))
     };
     // Starting points: the normal-based expansion and the power-law tail
     // Q(t) ≈ df^(df/2 − 1) t^(−df) / B(df/2, ½); the better one starts.
@@ -291,7 +301,11 @@ fn solve_tail(tail: f64, df: f64) -> Result<f64> {
     let s_pow = s_pow.min(S_MAX);
     let (g_cf, _) = eval(s_cf)?;
     let (g_pow, _) = eval(s_pow)?;
-    let s0 = if g_cf.abs() <= g_pow.abs() { s_cf } else { s_pow };
+    let s0 = if g_cf.abs() <= g_pow.abs() {
+        s_cf
+    } else {
+        s_pow
+    };
     let s = newton_decreasing(eval, s0, 1.0, S_MAX)?;
     Ok(s.exp())
 }
@@ -534,7 +548,10 @@ mod tests {
         ];
         for (x, want) in refs {
             let got = ln_gamma(x);
-            assert!((got - want).abs() <= 4e-15 * want.abs().max(1.0), "lgamma({x}) = {got}, want {want}");
+            assert!(
+                (got - want).abs() <= 4e-15 * want.abs().max(1.0),
+                "lgamma({x}) = {got}, want {want}"
+            );
         }
     }
 
@@ -548,7 +565,10 @@ mod tests {
             (1e9, -9.789_267_975_423_506),
         ] {
             let got = ln_beta(a, 0.5);
-            assert!((got - want).abs() < 4e-15 * want.abs(), "ln B({a}, 0.5) = {got}, want {want}");
+            assert!(
+                (got - want).abs() < 4e-15 * want.abs(),
+                "ln B({a}, 0.5) = {got}, want {want}"
+            );
         }
         // Symmetric, and the small branch agrees with the large ones at 10.
         assert_eq!(ln_beta(3.0, 40.0), ln_beta(40.0, 3.0));
@@ -581,7 +601,10 @@ mod tests {
                 } else {
                     solve_centre(1.0 - 2.0 * tail, df).unwrap()
                 };
-                assert!((closed - solved).abs() <= 1e-13 * closed, "tail {tail} df {df}: {closed} vs {solved}");
+                assert!(
+                    (closed - solved).abs() <= 1e-13 * closed,
+                    "tail {tail} df {df}: {closed} vs {solved}"
+                );
             }
         }
     }
