@@ -59,7 +59,23 @@ pub fn student_t_quantile(p: f64, df: f64) -> Result<f64> {
 pub fn student_t_two_sided(level: f64, df: f64) -> Result<f64> {
     check_open_unit("student_t_two_sided: level", level)?;
     check_df("student_t_two_sided", df)?;
-    upper_t((1.0 - level) / 2.0, df)
+    // For a small level, (1 − level)/2 rounds (to ½ below level ≈ 1e-16), so
+    // the central mass is passed as given, and the normal quantile is taken
+    // from its half (AS 241's central branch reads q = p − ½ = level/2).
+    let tail = (1.0 - level) / 2.0;
+    let z = if level <= 0.85 {
+        as241_central(0.5 * level)
+    } else {
+        -as241(tail)
+    };
+    upper_t_at(
+        Target {
+            tail,
+            central: level,
+            z,
+        },
+        df,
+    )
 }
 
 fn check_open_unit(what: &str, p: f64) -> Result<()> {
@@ -91,28 +107,39 @@ fn poly(c: &[f64; 8], x: f64) -> f64 {
     c.iter().rev().fold(0.0, |acc, &ci| acc * x + ci)
 }
 
+/// AS 241, central region `|p − ½| ≤ 0.425`: numerator coefficients.
+const A: [f64; 8] = [
+    3.387_132_872_796_366_608_0,
+    1.331_416_678_917_843_774_5e2,
+    1.971_590_950_306_551_442_7e3,
+    1.373_169_376_550_946_112_5e4,
+    4.592_195_393_154_987_145_7e4,
+    6.726_577_092_700_870_085_3e4,
+    3.343_057_558_358_812_810_5e4,
+    2.509_080_928_730_122_672_7e3,
+];
+/// AS 241, central region: denominator coefficients.
+const B: [f64; 8] = [
+    1.0,
+    4.231_333_070_160_091_125_2e1,
+    6.871_870_074_920_579_083_0e2,
+    5.394_196_021_424_751_107_7e3,
+    2.121_379_430_158_659_586_7e4,
+    3.930_789_580_009_271_061_0e4,
+    2.872_908_573_572_194_267_4e4,
+    5.226_495_278_852_854_561_0e3,
+];
+
+/// AS 241 in its central region, from `q = p − ½` (`|q| ≤ 0.425`) given
+/// exactly rather than through `p`.
+fn as241_central(q: f64) -> f64 {
+    debug_assert!(q.abs() <= 0.425);
+    let r = 0.180625 - q * q;
+    q * poly(&A, r) / poly(&B, r)
+}
+
 /// Wichura's PPND16 (AS 241) for `0 < p < 1`.
 fn as241(p: f64) -> f64 {
-    const A: [f64; 8] = [
-        3.387_132_872_796_366_608_0,
-        1.331_416_678_917_843_774_5e2,
-        1.971_590_950_306_551_442_7e3,
-        1.373_169_376_550_946_112_5e4,
-        4.592_195_393_154_987_145_7e4,
-        6.726_577_092_700_870_085_3e4,
-        3.343_057_558_358_812_810_5e4,
-        2.509_080_928_730_122_672_7e3,
-    ];
-    const B: [f64; 8] = [
-        1.0,
-        4.231_333_070_160_091_125_2e1,
-        6.871_870_074_920_579_083_0e2,
-        5.394_196_021_424_751_107_7e3,
-        2.121_379_430_158_659_586_7e4,
-        3.930_789_580_009_271_061_0e4,
-        2.872_908_573_572_194_267_4e4,
-        5.226_495_278_852_854_561_0e3,
-    ];
     const C: [f64; 8] = [
         1.423_437_110_749_683_577_34,
         4.630_337_846_156_545_295_90,
@@ -155,8 +182,7 @@ fn as241(p: f64) -> f64 {
     ];
     let q = p - 0.5;
     if q.abs() <= 0.425 {
-        let r = 0.180625 - q * q;
-        return q * poly(&A, r) / poly(&B, r);
+        return as241_central(q);
     }
     let tail = if q < 0.0 { p } else { 1.0 - p };
     let r = (-tail.ln()).sqrt();
@@ -182,30 +208,57 @@ const MAX_CF_TERMS: usize = 200_000;
 /// The `t > 0` with `P(T > t) = tail`, for `0 < tail < ½`.
 fn upper_t(tail: f64, df: f64) -> Result<f64> {
     debug_assert!(tail > 0.0 && tail < 0.5);
+    upper_t_at(
+        Target {
+            tail,
+            // Exact for tail ≥ ¼ (Sterbenz), where the centre solver reads it.
+            central: 1.0 - 2.0 * tail,
+            z: -as241(tail),
+        },
+        df,
+    )
+}
+
+/// A quantile `t > 0` to find, described three ways: its upper tail
+/// `P(T > t)`, its central mass `P(|T| < t) = 1 − 2·tail` and the normal
+/// quantile `z` with the same tail. Each is read only where the caller has
+/// it to full relative precision: `tail` below ¼, `central` from ¼ on (where
+/// the tail may have been rounded, e.g. to ½), `z` everywhere.
+#[derive(Clone, Copy)]
+struct Target {
+    tail: f64,
+    central: f64,
+    z: f64,
+}
+
+fn upper_t_at(target: Target, df: f64) -> Result<f64> {
+    let Target { tail, central, z } = target;
+    debug_assert!(tail > 0.0 && tail <= 0.5 && central >= 0.0 && central < 1.0);
     if df == f64::INFINITY {
-        return Ok(-as241(tail));
+        return Ok(z);
     }
     if df == 1.0 {
-        // Cauchy: t = cot(π·tail); near the centre tan(π(½ − tail)) keeps
-        // the relative precision (½ − tail is exact there).
+        // Cauchy: t = cot(π·tail); near the centre tan(π·central/2) keeps
+        // the relative precision.
         let pi = std::f64::consts::PI;
         return Ok(if tail < 0.25 {
             1.0 / (pi * tail).tan()
         } else {
-            (pi * (0.5 - tail)).tan()
+            (0.5 * pi * central).tan()
         });
     }
     if df == 2.0 {
-        return Ok((1.0 - 2.0 * tail) / (2.0 * tail * (1.0 - tail)).sqrt());
+        // t = (1 − 2·tail)/√(2·tail·(1 − tail)); the root is well conditioned
+        // at tail ≈ ½, the numerator is the central mass.
+        return Ok(central / (2.0 * tail * (1.0 - tail)).sqrt());
     }
-    let z = -as241(tail);
     if cornish_fisher_is_exact(z, df) {
         return Ok(cornish_fisher(z, df, 4));
     }
     let t = if tail < 0.25 {
-        solve_tail(tail, df)?
+        solve_tail(tail, z, df)?
     } else {
-        solve_centre(1.0 - 2.0 * tail, df)?
+        solve_centre(central, z, df)?
     };
     if t.is_finite() {
         Ok(t)
@@ -285,8 +338,9 @@ fn t_point(t: f64, df: f64) -> Result<TPoint> {
     })
 }
 
-/// Deep tail (`tail < ¼`): solve `ln Q(eˢ) = ln tail` for `s = ln t`.
-fn solve_tail(tail: f64, df: f64) -> Result<f64> {
+/// Deep tail (`tail < ¼`): solve `ln Q(eˢ) = ln tail` for `s = ln t`
+/// (`z`, the normal quantile of the same tail, seeds the start).
+fn solve_tail(tail: f64, z: f64, df: f64) -> Result<f64> {
     let ln_tail = tail.ln();
     // g(s) = ln Q(e^s) − ln tail is decreasing; g'(s) = −t·f(t)/Q(t).
     let eval = |s: f64| -> Result<(f64, f64)> {
@@ -295,7 +349,6 @@ fn solve_tail(tail: f64, df: f64) -> Result<f64> {
     };
     // Starting points: the normal-based expansion and the power-law tail
     // Q(t) ≈ df^(df/2 − 1) t^(−df) / B(df/2, ½); the better one starts.
-    let z = -as241(tail);
     let s_cf = cornish_fisher(z, df, 2).max(1e-3).ln();
     let s_pow = 0.5 * df.ln() - (df.ln() + ln_beta(0.5 * df, 0.5) + ln_tail) / df;
     let s_pow = s_pow.min(S_MAX);
@@ -313,14 +366,14 @@ fn solve_tail(tail: f64, df: f64) -> Result<f64> {
 /// `ln(f64::MAX)`: no quantile beyond `e^S_MAX` is representable.
 const S_MAX: f64 = 709.78;
 
-/// Centre (`tail ≥ ¼`): solve `C(t) = P(|T| < t) = central` for `t`.
-fn solve_centre(central: f64, df: f64) -> Result<f64> {
+/// Centre (`tail ≥ ¼`): solve `C(t) = P(|T| < t) = central` for `t`
+/// (`z`, the normal quantile of the same tail, seeds the start).
+fn solve_centre(central: f64, z: f64, df: f64) -> Result<f64> {
     // h(t) = central − C(t) is decreasing; h'(t) = −2 f(t).
     let eval = |t: f64| -> Result<(f64, f64)> {
         let pt = t_point(t, df)?;
         Ok((central - pt.central, -2.0 * pt.ln_density.exp()))
     };
-    let z = -as241(0.5 * (1.0 - central));
     let t0 = cornish_fisher(z, df, 2).clamp(f64::MIN_POSITIVE, 1e300);
     newton_decreasing(eval, t0, t0, f64::MAX)
 }
@@ -582,7 +635,7 @@ mod tests {
         // ~32 (a wrong coefficient would leave a df⁻⁴ or df⁻³ error).
         let z = -as241(1e-4);
         let err = |df: f64| {
-            let exact = solve_tail(1e-4, df).unwrap();
+            let exact = solve_tail(1e-4, z, df).unwrap();
             (cornish_fisher(z, df, 4) - exact).abs() / exact
         };
         let (e1, e2) = (err(100.0), err(200.0));
@@ -597,15 +650,55 @@ mod tests {
             for df in [1.0, 2.0] {
                 let closed = upper_t(tail, df).unwrap();
                 let solved = if tail < 0.25 {
-                    solve_tail(tail, df).unwrap()
+                    solve_tail(tail, -as241(tail), df).unwrap()
                 } else {
-                    solve_centre(1.0 - 2.0 * tail, df).unwrap()
+                    solve_centre(1.0 - 2.0 * tail, -as241(tail), df).unwrap()
                 };
                 assert!(
                     (closed - solved).abs() <= 1e-13 * closed,
                     "tail {tail} df {df}: {closed} vs {solved}"
                 );
             }
+        }
+    }
+
+    #[test]
+    fn two_sided_keeps_precision_at_small_levels() {
+        // P(|T| < t) = level ≈ 2 f(0) t for t → 0, f(0) = 1/(√df B(df/2, ½)),
+        // with relative corrections O(t²) (≤ 1e-19 here). (1 − level)/2
+        // rounds to ½ below level ≈ 1e-16, so the tail alone cannot give t.
+        for level in [1e-300, 1e-17, 1e-10] {
+            for df in [0.5, 1.0, 2.0, 3.0, 7.5, 30.0, 1e4, 1e7, f64::INFINITY] {
+                let want = if df == f64::INFINITY {
+                    level * (0.5 * std::f64::consts::PI).sqrt()
+                } else {
+                    0.5 * level * df.sqrt() * ln_beta(0.5 * df, 0.5).exp()
+                };
+                let got = student_t_two_sided(level, df).unwrap();
+                assert!(
+                    (got - want).abs() <= 1e-13 * want,
+                    "level {level:e} df {df}: {got:e}, want {want:e}"
+                );
+            }
+        }
+        // It meets the one-sided quantile at levels k/2ⁿ, where (1 + level)/2
+        // and (1 − level)/2 are exact, through either path (central or tail).
+        for (level, df) in [
+            (0.25, 3.0),
+            (0.25, 1.0),
+            (0.5, 7.5),
+            (0.5, f64::INFINITY),
+            (0.75, 2.0),
+            (0.875, 40.0),
+            (0.998_046_875, 1.0),
+            (0.998_046_875, 5.5),
+        ] {
+            let one = student_t_quantile(0.5 + 0.5 * level, df).unwrap();
+            let two = student_t_two_sided(level, df).unwrap();
+            assert!(
+                (one - two).abs() <= 1e-14 * one,
+                "{level} {df}: {one} vs {two}"
+            );
         }
     }
 
