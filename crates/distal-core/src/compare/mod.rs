@@ -1,6 +1,7 @@
 //! Statistics that can tell policies apart: success rates and paired
 //! differences over a crossed design of training seeds × evaluation
 //! episodes, with two-way bootstrap CIs and minimum detectable differences.
+//! `docs/METHOD.md` ("Comparing policies") states the same for users.
 //!
 //! # The design
 //!
