@@ -499,7 +499,7 @@ fn a_constant_shift_is_recovered_exactly_by_the_pairing() {
     let mut rng = ChaCha8Rng::seed_from_u64(4);
     let y: Vec<f64> = (0..80).map(|_| rng.random::<f64>()).collect();
     let shifted: Vec<f64> = y.iter().map(|v| v - 0.25).collect();
-    let a = Outcomes::from_values(keys(80), &[y.clone()]).unwrap();
+    let a = Outcomes::from_values(keys(80), std::slice::from_ref(&y)).unwrap();
     let b = Outcomes::from_values(keys(80), &[shifted]).unwrap();
     let d = paired_difference(&a, &b, &BootstrapSpec::default()).unwrap();
     assert!((d.difference - 0.25).abs() < 1e-12);

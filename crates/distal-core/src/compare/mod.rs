@@ -533,10 +533,18 @@ fn draw_counts(rng: &mut ChaCha8Rng, n: usize) -> Vec<u32> {
     counts
 }
 
-fn replicate_rng(seed: u64, b: usize) -> ChaCha8Rng {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    rng.set_stream(b as u64);
-    rng
+/// The `spec.n_resamples` replicates `statistic(rng_b)`, replicate `b` on
+/// stream `b` of `ChaCha8Rng::seed_from_u64(spec.seed)` (so the result does
+/// not depend on the thread count).
+fn bootstrap(spec: &BootstrapSpec, statistic: impl Fn(&mut ChaCha8Rng) -> f64 + Sync) -> Vec<f64> {
+    (0..spec.n_resamples)
+        .into_par_iter()
+        .map(|b| {
+            let mut rng = ChaCha8Rng::seed_from_u64(spec.seed);
+            rng.set_stream(b as u64);
+            statistic(&mut rng)
+        })
+        .collect()
 }
 
 /// One policy's success rate with its two-way bootstrap CI.
@@ -566,15 +574,11 @@ pub fn success<K>(outcomes: &Outcomes<K>, spec: &BootstrapSpec) -> Result<Succes
     spec.check()?;
     let (n_s, n_e) = (outcomes.n_seeds(), outcomes.n_episodes());
     let grid = outcomes.grid();
-    let replicates: Vec<f64> = (0..spec.n_resamples)
-        .into_par_iter()
-        .map(|b| {
-            let mut rng = replicate_rng(spec.seed, b);
-            let c = draw_counts(&mut rng, n_s);
-            let d = draw_counts(&mut rng, n_e);
-            grid.weighted_mean(&c, &d)
-        })
-        .collect();
+    let replicates = bootstrap(spec, |rng| {
+        let c = draw_counts(rng, n_s);
+        let d = draw_counts(rng, n_e);
+        grid.weighted_mean(&c, &d)
+    });
     let summary = summarize_replicates(&replicates, spec.level)?;
     Ok(SuccessEstimate {
         mean: outcomes.mean(),
@@ -649,16 +653,12 @@ pub fn paired_difference<K: Clone + Eq + Hash + Debug>(
     let b = b.aligned_to(a.episodes())?;
     let (n_e, s_a, s_b) = (a.n_episodes(), a.n_seeds(), b.n_seeds());
     let (grid_a, grid_b) = (a.grid(), b.grid());
-    let replicates: Vec<f64> = (0..spec.n_resamples)
-        .into_par_iter()
-        .map(|r| {
-            let mut rng = replicate_rng(spec.seed, r);
-            let d = draw_counts(&mut rng, n_e);
-            let ca = draw_counts(&mut rng, s_a);
-            let cb = draw_counts(&mut rng, s_b);
-            grid_a.weighted_mean(&ca, &d) - grid_b.weighted_mean(&cb, &d)
-        })
-        .collect();
+    let replicates = bootstrap(spec, |rng| {
+        let d = draw_counts(rng, n_e);
+        let ca = draw_counts(rng, s_a);
+        let cb = draw_counts(rng, s_b);
+        grid_a.weighted_mean(&ca, &d) - grid_b.weighted_mean(&cb, &d)
+    });
     let summary = summarize_replicates(&replicates, spec.level)?;
     let (mean_a, mean_b) = (a.mean(), b.mean());
     Ok(PairedDifference {

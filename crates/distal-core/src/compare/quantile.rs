@@ -107,7 +107,11 @@ fn poly(c: &[f64; 8], x: f64) -> f64 {
     c.iter().rev().fold(0.0, |acc, &ci| acc * x + ci)
 }
 
+// The AS 241 coefficients are Wichura's published 20-digit values, kept
+// verbatim so that they can be checked against the paper; each literal rounds
+// to the nearest f64, which is what truncating them by hand would give.
 /// AS 241, central region `|p − ½| ≤ 0.425`: numerator coefficients.
+#[allow(clippy::excessive_precision)]
 const A: [f64; 8] = [
     3.387_132_872_796_366_608_0,
     1.331_416_678_917_843_774_5e2,
@@ -119,6 +123,7 @@ const A: [f64; 8] = [
     2.509_080_928_730_122_672_7e3,
 ];
 /// AS 241, central region: denominator coefficients.
+#[allow(clippy::excessive_precision)]
 const B: [f64; 8] = [
     1.0,
     4.231_333_070_160_091_125_2e1,
@@ -139,6 +144,7 @@ fn as241_central(q: f64) -> f64 {
 }
 
 /// Wichura's PPND16 (AS 241) for `0 < p < 1`.
+#[allow(clippy::excessive_precision)]
 fn as241(p: f64) -> f64 {
     const C: [f64; 8] = [
         1.423_437_110_749_683_577_34,
@@ -233,7 +239,7 @@ struct Target {
 
 fn upper_t_at(target: Target, df: f64) -> Result<f64> {
     let Target { tail, central, z } = target;
-    debug_assert!(tail > 0.0 && tail <= 0.5 && central >= 0.0 && central < 1.0);
+    debug_assert!(tail > 0.0 && tail <= 0.5 && (0.0..1.0).contains(&central));
     if df == f64::INFINITY {
         return Ok(z);
     }
