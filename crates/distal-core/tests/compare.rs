@@ -526,6 +526,47 @@ fn a_constant_shift_is_recovered_exactly_by_the_pairing() {
 }
 
 #[test]
+fn results_for_a_seed_are_pinned() {
+    // The draw order and streams are part of the contract (the report's
+    // numbers must not move): these values were recorded from this code.
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let a = Outcomes::from_bools(keys(20), &random_grid(&mut rng, 3, 20, 0.6)).unwrap();
+    let b = Outcomes::from_bools(keys(20), &random_grid(&mut rng, 2, 20, 0.4)).unwrap();
+    let spec = BootstrapSpec {
+        n_resamples: 500,
+        seed: 42,
+        ..BootstrapSpec::default()
+    };
+    let s = success(&a, &spec).unwrap();
+    let d = paired_difference(&a, &b, &spec).unwrap();
+    let got = [
+        s.mean,
+        s.ci[0],
+        s.ci[1],
+        s.se,
+        d.difference,
+        d.ci[0],
+        d.ci[1],
+        d.se,
+        d.p_value,
+    ];
+    let want = [
+        0.616_666_666_666_666_7,
+        0.3,
+        0.85,
+        0.141_150_799_528_469_5,
+        0.216_666_666_666_666_67,
+        -0.125,
+        0.529_374_999_999_999_8,
+        0.165_408_823_128_176_73,
+        0.244,
+    ];
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        assert!((g - w).abs() <= 1e-12, "value {i}: {g} vs pinned {w}");
+    }
+}
+
+#[test]
 fn one_seed_flags_a_degenerate_seed_level() {
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     let base = Outcomes::from_bools(keys(30), &random_grid(&mut rng, 1, 30, 0.5)).unwrap();
