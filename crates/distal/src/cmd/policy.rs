@@ -6,12 +6,12 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use candle_core::{DType, Device, Tensor};
 use clap::{Args, Subcommand, ValueEnum};
 use distal::pipeline::pi05_finetune::{self, FinetuneConfig};
-use distal::pipeline::pi05_inputs::{Pi05Checkpoint, frame_images};
-use distal_data::{Column, Dataset};
+use distal::pipeline::pi05_inputs::{FrameObservation, Pi05Checkpoint, frame_observation};
+use distal_data::Dataset;
 use distal_nn::flow::SampleOpts;
 use distal_nn::pi05::normalize::Normalizer;
 use distal_nn::pi05::prompt::PromptFormat;
@@ -167,55 +167,20 @@ fn sample(a: &SampleArgs) -> Result<()> {
     let ckpt = a.model.checkpoint();
     let model = ckpt.load(&device)?;
     let cfg = model.config().clone();
-    let prompts = ckpt.prompts(&cfg)?;
     let norm = Normalizer::from_lerobot_dir(&a.model.model)?;
     let ds = Dataset::open(&a.dataset)?;
-    if a.frame >= ds.num_frames() {
-        bail!(
-            "{}: frame {} out of range (the dataset has {})",
-            a.dataset.display(),
-            a.frame,
-            ds.num_frames()
-        );
-    }
-    let slots = ckpt.slot_cameras(&ds, &cfg)?;
-    let mut cols: Vec<&str> = slots.iter().flatten().map(String::as_str).collect();
-    let has_state = ds.feature("observation.state").is_some();
-    if has_state {
-        cols.push("observation.state");
-    }
-    let frames = ds.read_frames(a.frame..a.frame + 1, Some(&cols))?;
-    let (images, image_masks) = frame_images(&frames, &slots, cfg.vision.image_size, &device)?;
-    let task = match &a.task {
-        Some(t) => t.clone(),
-        None => ds
-            .task(frames.task_index[0])
-            .with_context(|| format!("frame {} has no task; pass --task", a.frame))?
-            .to_string(),
-    };
-    let state = if has_state {
-        let raw = frames
-            .column("observation.state")
-            .and_then(Column::as_f32)
-            .context("observation.state is not float32")?;
-        Some(norm.normalize_state(raw))
-    } else {
-        None
-    };
-    let build = |adv: Option<bool>| -> Result<Pi05Obs> {
-        let p = prompts.build(&task, state.as_deref(), adv)?;
-        let (tokens, token_mask) = distal_nn::hf_tokenizer::to_tensors(&[p], &device)?;
-        Ok(Pi05Obs {
-            images: images.clone(),
-            image_masks: image_masks.clone(),
-            tokens,
-            token_mask,
-        })
-    };
-    let cond = build(a.advantage.label())?;
-    let uncond = (a.cfg_weight != 1.0 && a.advantage != AdvantageArg::None)
-        .then(|| build(None))
-        .transpose()?;
+    let guided = a.cfg_weight != 1.0 && a.advantage != AdvantageArg::None;
+    let FrameObservation { task, cond, uncond } = frame_observation(
+        &ckpt,
+        &cfg,
+        &norm,
+        &ds,
+        a.frame,
+        a.task.as_deref(),
+        a.advantage.label(),
+        guided,
+        &device,
+    )?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(a.seed);
     let noise =
         distal_nn::flow::sample_noise(&mut rng, 1, cfg.chunk_size, cfg.max_action_dim, &device)?;

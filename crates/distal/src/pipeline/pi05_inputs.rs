@@ -138,6 +138,85 @@ pub fn frame_images(
     ))
 }
 
+/// One dataset frame as pi0.5's observation: the conditional input (the
+/// prompt with `advantage`'s label when given) and, when `with_uncond`,
+/// the unconditional one (no label) that classifier-free guidance needs.
+#[derive(Debug, Clone)]
+pub struct FrameObservation {
+    /// The task instruction the prompt was built from.
+    pub task: String,
+    /// The conditional observation.
+    pub cond: Pi05Obs,
+    /// The unconditional observation, when asked for.
+    pub uncond: Option<Pi05Obs>,
+}
+
+/// Frame `frame` of `ds` as the model's observation: the checkpoint's
+/// cameras (see [`Pi05Checkpoint::slot_cameras`]) resized to the model's
+/// resolution, `observation.state` normalised with `norm` (when the dataset
+/// has it), and the prompt of `task` (default: the frame's own task) with
+/// the advantage label `advantage`. `distal policy sample` uses this.
+#[allow(clippy::too_many_arguments)]
+pub fn frame_observation(
+    ckpt: &Pi05Checkpoint,
+    cfg: &Pi05Config,
+    norm: &Normalizer,
+    ds: &Dataset,
+    frame: usize,
+    task: Option<&str>,
+    advantage: Option<bool>,
+    with_uncond: bool,
+    device: &Device,
+) -> Result<FrameObservation> {
+    if frame >= ds.num_frames() {
+        bail!(
+            "{}: frame {frame} out of range (the dataset has {})",
+            ds.root().display(),
+            ds.num_frames()
+        );
+    }
+    let prompts = ckpt.prompts(cfg)?;
+    let slots = ckpt.slot_cameras(ds, cfg)?;
+    let mut cols: Vec<&str> = slots.iter().flatten().map(String::as_str).collect();
+    let has_state = ds.feature("observation.state").is_some();
+    if has_state {
+        cols.push("observation.state");
+    }
+    let frames = ds.read_frames(frame..frame + 1, Some(&cols))?;
+    let (images, image_masks) = frame_images(&frames, &slots, cfg.vision.image_size, device)?;
+    let task = match task {
+        Some(t) => t.to_string(),
+        None => ds
+            .task(frames.task_index[0])
+            .with_context(|| {
+                format!("frame {frame} has no task; pass one (`distal policy sample --task`)")
+            })?
+            .to_string(),
+    };
+    let state = if has_state {
+        let raw = frames
+            .column("observation.state")
+            .and_then(Column::as_f32)
+            .context("observation.state is not float32")?;
+        Some(norm.normalize_state(raw))
+    } else {
+        None
+    };
+    let build = |adv: Option<bool>| -> Result<Pi05Obs> {
+        let p = prompts.build(&task, state.as_deref(), adv)?;
+        let (tokens, token_mask) = distal_nn::hf_tokenizer::to_tensors(&[p], device)?;
+        Ok(Pi05Obs {
+            images: images.clone(),
+            image_masks: image_masks.clone(),
+            tokens,
+            token_mask,
+        })
+    };
+    let cond = build(advantage)?;
+    let uncond = with_uncond.then(|| build(None)).transpose()?;
+    Ok(FrameObservation { task, cond, uncond })
+}
+
 /// Which pi0.5 features [`embed_frames`] computes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Pi05Features {
