@@ -52,9 +52,26 @@ impl PendingFile {
         })
     }
 
-    /// Where to write the content.
+    /// Where to write the content. Report a failure to write it with
+    /// [`error`](Self::error), which names the destination: the temporary
+    /// name means nothing to a user.
     pub fn path(&self) -> &Path {
         &self.tmp
+    }
+
+    /// Creates (or truncates) the temporary file for writing; an error
+    /// names the destination.
+    pub fn create(&self) -> Result<std::fs::File> {
+        std::fs::File::create(&self.tmp).map_err(|e| self.error(e))
+    }
+
+    /// `source`, an I/O error on the temporary file, as an error about the
+    /// destination (the file being written).
+    pub fn error(&self, source: std::io::Error) -> Error {
+        Error::Io {
+            path: self.dest.clone(),
+            source,
+        }
     }
 
     /// The final destination.
@@ -81,13 +98,14 @@ impl Drop for PendingFile {
     }
 }
 
-/// Writes `bytes` to `dest` atomically.
+/// Writes `bytes` to `dest` atomically; an error names `dest`.
 pub fn write(dest: &Path, bytes: &[u8]) -> Result<()> {
+    use std::io::Write;
     let pending = PendingFile::new(dest)?;
-    std::fs::write(pending.path(), bytes).map_err(|source| Error::Io {
-        path: pending.path().to_path_buf(),
-        source,
-    })?;
+    pending
+        .create()?
+        .write_all(bytes)
+        .map_err(|e| pending.error(e))?;
     pending.commit()
 }
 
@@ -151,6 +169,31 @@ mod tests {
         assert_eq!(std::fs::read(&dest).unwrap(), b"done");
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
         assert!(PendingFile::new(&dir.path().join("missing/out.bin")).is_err());
+    }
+
+    /// The temporary of `dest` made unusable (a directory in its place, which
+    /// fails for root too, as a read-only directory would for a user).
+    fn block_temporary(dest: &Path) -> PathBuf {
+        let tmp = PendingFile::new(dest).unwrap().path().to_path_buf();
+        std::fs::create_dir(&tmp).unwrap();
+        tmp
+    }
+
+    #[test]
+    fn write_errors_name_the_destination_not_the_temporary() {
+        let dir = tempfile::tempdir().unwrap();
+        let dest = dir.path().join("out.bin");
+        let tmp = block_temporary(&dest);
+        let hidden = tmp.file_name().unwrap().to_string_lossy().into_owned();
+        let e = write(&dest, b"x").unwrap_err().to_string();
+        assert!(e.starts_with(&format!("{}: ", dest.display())), "{e}");
+        assert!(!e.contains(&hidden), "{e}");
+        assert!(!dest.exists());
+        let p = PendingFile::new(&dest).unwrap();
+        assert_eq!(p.path(), tmp);
+        let e = p.create().unwrap_err().to_string();
+        assert!(e.starts_with(&format!("{}: ", dest.display())), "{e}");
+        assert!(!e.contains(&hidden), "{e}");
     }
 
     #[test]

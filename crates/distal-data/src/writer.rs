@@ -975,7 +975,8 @@ pub(crate) fn make_temp_dir(root: &Path) -> Result<PathBuf> {
         match std::fs::create_dir(&p) {
             Ok(()) => return Ok(p),
             Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
-            Err(e) => return Err(Error::io(&p, e)),
+            // Named by the output, not by its hidden temporary.
+            Err(e) => return Err(Error::io(root, e)),
         }
     }
     Err(Error::Usage(format!(

@@ -319,8 +319,7 @@ pub fn write_pending<T: npyz::AutoSerialize>(
 ) -> Result<PendingFile> {
     create_parent(dest)?;
     let pending = PendingFile::new(dest)?;
-    let file = std::fs::File::create(pending.path())
-        .with_context(|| format!("{}: cannot create", pending.path().display()))?;
+    let file = pending.create()?;
     let shape: Vec<u64> = shape.iter().map(|&s| s as u64).collect();
     let mut w = npyz::WriteOptions::new()
         .default_dtype()

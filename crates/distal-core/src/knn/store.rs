@@ -100,7 +100,7 @@ pub(super) fn save(index: &KnnIndex, path: &Path) -> Result<()> {
 
     let pending = crate::atomic::PendingFile::new(path)?;
     safetensors::serialize_to_file(tensors, Some(info), pending.path())
-        .map_err(|e| fmt_err(pending.path(), "file", e.to_string()))?;
+        .map_err(|e| fmt_err(path, "file", e.to_string()))?;
     pending.commit()
 }
 

@@ -141,10 +141,11 @@ pub(crate) fn write_checkpoint(
     std::fs::create_dir_all(&parent).map_err(io_err(&parent))?;
     let pid = std::process::id();
     let tmp = parent.join(format!(".{name}.tmp-{pid}"));
+    // Errors here name the checkpoint, not its hidden temporary.
     if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(io_err(&tmp))?;
+        std::fs::remove_dir_all(&tmp).map_err(io_err(dir))?;
     }
-    std::fs::create_dir(&tmp).map_err(io_err(&tmp))?;
+    std::fs::create_dir(&tmp).map_err(io_err(dir))?;
     let result = (|| {
         for (fname, bytes) in files {
             write_synced(&tmp.join(fname), bytes)?;

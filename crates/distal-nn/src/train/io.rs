@@ -153,8 +153,17 @@ pub fn save_varmap(varmap: &VarMap, path: &Path) -> Result<()> {
         .map(|(n, v)| (n, v.as_tensor().clone()))
         .collect();
     let bytes = to_safetensors_bytes(&tensors, path)?;
+    write_file_atomic(path, &bytes)
+}
+
+/// Writes `bytes` to `path` atomically and synced (a temporary file beside
+/// it, renamed into place); an error names `path`.
+pub(crate) fn write_file_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let pending = PendingFile::new(path)?;
-    write_synced(pending.path(), &bytes)?;
+    let mut f = pending.create()?;
+    f.write_all(bytes).map_err(io_err(path))?;
+    f.sync_all().map_err(io_err(path))?;
+    drop(f);
     pending.commit()?;
     Ok(())
 }
