@@ -224,7 +224,9 @@ fn tiny_preset_runs_end_to_end_and_resumes_without_work() {
         assert!(out.join(f).is_file(), "{f} missing");
     }
 
-    // A second run with --resume reuses every stage and reproduces the report.
+    // A second run with --resume reuses every stage and reproduces the report
+    // (once the first run's outputs, which hold the run's lock, are dropped).
+    drop(o);
     let again = experiment::run(&cfg, &out, true, &|_| {}).unwrap();
     assert!(
         again.timings.iter().all(|t| t.reused),
@@ -236,6 +238,7 @@ fn tiny_preset_runs_end_to_end_and_resumes_without_work() {
     assert_eq!(r2.failure_prediction, r.failure_prediction);
 
     // A changed downstream knob redoes only the stages below it.
+    drop(again);
     let mut changed = cfg.clone();
     changed.eval.guidance = vec![1.0, 3.0];
     let third = experiment::run(&changed, &out, true, &|_| {}).unwrap();
@@ -248,7 +251,9 @@ fn tiny_preset_runs_end_to_end_and_resumes_without_work() {
     assert_eq!(ran, ["eval_recap", "eval_distal"]);
 
     // Without --resume an earlier run is never overwritten.
-    assert!(experiment::run(&cfg, &out, false, &|_| {}).is_err());
+    drop(third);
+    let e = experiment::run(&cfg, &out, false, &|_| {}).err().unwrap();
+    assert!(e.to_string().contains("holds an earlier run"), "{e}");
 
     // The same configuration in a fresh directory gives the same numbers:
     // every stage is deterministic given the seeds.
@@ -358,6 +363,7 @@ fn studies_add_only_their_stages_and_resume_without_work() {
     }
 
     // Once more with --resume: nothing runs, the sweep's run included.
+    drop(o);
     log.lock().unwrap().clear();
     let again = experiment::run(&cfg, &out, true, &|m| {
         log.lock().unwrap().push(m.to_string())

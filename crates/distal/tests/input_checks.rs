@@ -7,7 +7,11 @@
 //! * item 8: a saved kNN index is verified against its checksum (`--no-verify`);
 //! * item 10: errors say things once; `dataset info` on a file; `--log bogus`;
 //!   `dataset frames` leaves nothing on failure; missing output parents are
-//!   created (the one rule).
+//!   created (the one rule);
+//! * item 6: `preset` in an experiment's `--config` file is its base;
+//! * item 7: the experiment's sizes have ranges, checked before anything is
+//!   written;
+//! * item 9: one experiment at a time per run directory (an OS lock).
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -533,4 +537,168 @@ fn missing_output_parents_are_created_by_every_command() {
         p(&r),
     ]));
     assert!(r.is_file());
+}
+
+// ---------------------------------------------------------------- item 6
+
+#[test]
+fn the_config_files_preset_is_honoured_and_conflicts_are_errors() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("c.toml");
+    std::fs::write(&cfg, "preset = \"tiny\"\n").unwrap();
+    // The printed configuration is the tiny preset's (image_size 32, where
+    // the default quick preset has 64), and prints back to itself.
+    let o = distal(&["experiment", "--config", p(&cfg), "--print-config"]);
+    ok(&o);
+    let printed = String::from_utf8(o.stdout).unwrap();
+    assert!(printed.starts_with("preset = \"tiny\"\n"), "{printed}");
+    assert!(printed.contains("\nimage_size = 32\n"), "{printed}");
+    let again_path = tmp.path().join("printed.toml");
+    std::fs::write(&again_path, &printed).unwrap();
+    let o = distal(&["experiment", "--config", p(&again_path), "--print-config"]);
+    ok(&o);
+    assert_eq!(String::from_utf8(o.stdout).unwrap(), printed);
+    // A --preset naming another preset is an error naming both.
+    let e = err(&distal(&[
+        "experiment",
+        "--preset",
+        "paper",
+        "--config",
+        p(&cfg),
+        "--print-config",
+    ]));
+    assert!(
+        e.contains("--preset paper conflicts") && e.contains("preset = \"tiny\""),
+        "{e}"
+    );
+    // An unknown preset name, in the file or on the command line.
+    std::fs::write(&cfg, "preset = \"tinny\"\n").unwrap();
+    let e = err(&distal(&[
+        "experiment",
+        "--config",
+        p(&cfg),
+        "--print-config",
+    ]));
+    assert!(
+        e.contains("c.toml") && e.contains("unknown preset `tinny`"),
+        "{e}"
+    );
+    let e = err(&distal(&[
+        "experiment",
+        "--preset",
+        "tinny",
+        "--print-config",
+    ]));
+    assert!(e.contains("unknown preset `tinny`"), "{e}");
+}
+
+// ---------------------------------------------------------------- item 7
+
+#[test]
+fn experiment_sizes_out_of_range_fail_before_anything_is_written() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("run");
+    for (text, want) in [
+        (
+            "image_size = 100000\n",
+            "config `image_size`: 100000 is not in 16..=256",
+        ),
+        (
+            "[policy]\naction_horizon = 100000\n",
+            "config `policy.action_horizon`: 100000 is not in 1..=1024",
+        ),
+        (
+            "[deploy.rollout]\nparallel = 1000000\n",
+            "config `deploy.rollout.parallel`: 1000000 is not in 1..=4096",
+        ),
+    ] {
+        let cfg = tmp.path().join("big.toml");
+        std::fs::write(&cfg, format!("preset = \"tiny\"\n{text}")).unwrap();
+        let t0 = Instant::now();
+        let e = err(&distal(&[
+            "experiment",
+            "--config",
+            p(&cfg),
+            "--out",
+            p(&out),
+        ]));
+        assert!(e.contains(want), "{text}: {e}");
+        assert!(t0.elapsed() < Duration::from_secs(30));
+        // Nothing written: no run directory, no `demos.partial`.
+        assert!(!out.exists(), "{text}: {:?}", walk(&out));
+    }
+}
+
+// ---------------------------------------------------------------- item 9
+
+#[test]
+fn one_experiment_at_a_time_per_run_directory() {
+    use distal::experiment::manifest::{LOCK_FILE, RunLock};
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("run");
+    let lock_file = out.join(LOCK_FILE);
+    // While another process (this test) holds the lock, a second run fails
+    // at once, naming the lock and the holder's pid, and reads or writes
+    // nothing in the directory.
+    let held = RunLock::acquire(&out).unwrap();
+    let t0 = Instant::now();
+    let e = err(&distal(&[
+        "experiment",
+        "--preset",
+        "tiny",
+        "--out",
+        p(&out),
+        "--resume",
+    ]));
+    assert!(t0.elapsed() < Duration::from_secs(30));
+    assert!(e.contains(&lock_file.display().to_string()), "{e}");
+    assert!(e.contains(&format!("pid {}", std::process::id())), "{e}");
+    assert_eq!(walk(&out), vec![lock_file.clone()]);
+    drop(held);
+
+    // A run killed with SIGKILL while it holds the lock leaves the file but
+    // not the lock: `--resume` runs.
+    let mut child = Command::new(env!("CARGO_BIN_EXE_distal"))
+        .args([
+            "experiment",
+            "--preset",
+            "tiny",
+            "--out",
+            p(&out),
+            "--resume",
+        ])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let pid = child.id().to_string();
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let holder = || {
+        std::fs::read_to_string(&lock_file)
+            .ok()
+            .map(|s| s.trim().to_string())
+    };
+    while holder().as_deref() != Some(pid.as_str()) {
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the run ended before it was killed"
+        );
+        assert!(Instant::now() < deadline, "the run never took the lock");
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    // The lock is really held by the child.
+    let e = RunLock::acquire(&out).unwrap_err().to_string();
+    assert!(e.contains(&format!("pid {pid}")), "{e}");
+    child.kill().unwrap(); // SIGKILL on Unix
+    child.wait().unwrap();
+    assert!(lock_file.is_file());
+    ok(&distal(&[
+        "experiment",
+        "--preset",
+        "tiny",
+        "--out",
+        p(&out),
+        "--resume",
+    ]));
+    assert!(out.join("report.json").is_file());
 }

@@ -19,10 +19,12 @@ use distal::experiment::{self, ExperimentConfig, report};
     distal experiment --sweep-demos 10,20,40            # base success vs the gain")]
 pub struct ExperimentArgs {
     /// Preset to start from: quick (minutes), paper (the paper's counts),
-    /// tiny (a seconds-long smoke test whose numbers mean nothing).
-    #[arg(long, default_value = "quick")]
-    pub preset: String,
-    /// TOML file overriding any knob of the preset.
+    /// tiny (a seconds-long smoke test whose numbers mean nothing)
+    /// [default: the `preset` of the --config file, else quick].
+    #[arg(long)]
+    pub preset: Option<String>,
+    /// TOML file overriding any knob of the preset. Its own `preset` key,
+    /// if any, is the base (a different --preset is an error).
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Run directory (default: runs/<preset>).
@@ -50,7 +52,7 @@ pub struct ExperimentArgs {
 }
 
 pub fn run(args: &ExperimentArgs) -> Result<()> {
-    let mut cfg = ExperimentConfig::load(&args.preset, args.config.as_deref())?;
+    let mut cfg = ExperimentConfig::load(args.preset.as_deref(), args.config.as_deref())?;
     if let Some(a) = &args.ablations {
         cfg.studies.ablations = a.clone();
     }

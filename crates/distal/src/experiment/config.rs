@@ -1,10 +1,11 @@
-//! The experiment's configuration: two presets and TOML overrides.
+//! The experiment's configuration: presets and TOML overrides.
 //!
 //! Every knob of every stage lives in [`ExperimentConfig`]. A run starts
-//! from a preset (`quick` or `paper`) and a `--config FILE.toml` overrides
-//! any subset of it, e.g.
+//! from a preset (`quick`, `paper` or `tiny`) and a `--config FILE.toml`
+//! overrides any subset of it, e.g.
 //!
 //! ```toml
+//! preset = "paper"   # the base (else --preset, else quick)
 //! tasks = ["push_block", "pick_place"]
 //! [demos]
 //! per_task = 40
@@ -12,8 +13,13 @@
 //! steps = 2000
 //! ```
 //!
-//! A key that is not a knob is an error naming the key, so a typo never
-//! silently runs the default.
+//! The file's `preset` is the base its other keys override; a `--preset`
+//! that names another one is an error, as is an unknown preset name in
+//! either place. So `--print-config` output, which starts with its preset,
+//! loads back to the same configuration. A key that is not a knob is an
+//! error naming the key, so a typo never silently runs the default; so is
+//! a size outside its range ([`ExperimentConfig::validate`]), before
+//! anything is written.
 
 use std::path::Path;
 
@@ -137,7 +143,9 @@ impl Default for StudiesConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct ExperimentConfig {
-    /// The preset this configuration started from (informational).
+    /// The preset this configuration starts from. In a `--config` file it
+    /// is the base that the file's other keys override (it must agree with
+    /// `--preset`, if that is given).
     pub preset: String,
     /// Master seed (episode seeds, initialisations, data order).
     pub seed: u64,
@@ -184,6 +192,36 @@ pub struct ExperimentConfig {
     pub studies: StudiesConfig,
 }
 
+/// One size of the configuration and its range ([`ExperimentConfig::sizes`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SizeRange {
+    /// The TOML key; `key[]` is the number of entries of the list `key`.
+    pub key: String,
+    /// Its value.
+    pub value: usize,
+    /// The values allowed.
+    pub range: std::ops::RangeInclusive<usize>,
+}
+
+impl std::fmt::Display for SizeRange {
+    /// The error when the value is out of range.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let (lo, hi) = (self.range.start(), self.range.end());
+        match self.key.strip_suffix("[]") {
+            Some(list) => write!(
+                f,
+                "config `{list}`: {} entries, not in {lo}..={hi}",
+                self.value
+            ),
+            None => write!(
+                f,
+                "config `{}`: {} is not in {lo}..={hi}",
+                self.key, self.value
+            ),
+        }
+    }
+}
+
 impl Default for ExperimentConfig {
     fn default() -> Self {
         Self::paper()
@@ -200,6 +238,9 @@ fn all_perturbations() -> Vec<String> {
 impl ExperimentConfig {
     /// The names of the presets.
     pub const PRESETS: [&str; 3] = ["quick", "paper", "tiny"];
+
+    /// The preset of a run that names none.
+    pub const DEFAULT_PRESET: &str = "quick";
 
     /// A preset by name.
     pub fn preset(name: &str) -> Result<Self> {
@@ -349,19 +390,33 @@ impl ExperimentConfig {
     }
 
     /// `base` with the keys of the TOML document `text` (from `path`, for
-    /// errors) replacing its values.
+    /// errors) replacing its values. A `preset` key in `text` must name
+    /// `base`'s preset ([`Self::load`] picks the base from it).
     pub fn with_overrides(base: &Self, text: &str, path: &Path) -> Result<Self> {
-        let file: toml::Table = toml::from_str(text)
-            .with_context(|| format!("{}: not a valid TOML document", path.display()))?;
+        let file = parse_file(text, path)?;
+        if let Some(name) = file_preset(&file, path)?
+            && name != base.preset
+        {
+            bail!(
+                "{}: `preset = \"{name}\"`, but these overrides apply to the preset `{}`",
+                path.display(),
+                base.preset
+            );
+        }
+        Self::apply(base, &file, path)
+    }
+
+    /// `base` with the keys of `file` replacing its values.
+    fn apply(base: &Self, file: &toml::Table, path: &Path) -> Result<Self> {
         let mut merged = toml::Table::try_from(base).context("serialising the preset")?;
-        merge(&mut merged, &file);
+        merge(&mut merged, file);
         let cfg: Self = toml::Value::Table(merged)
             .try_into()
             .with_context(|| format!("{}: invalid setting", path.display()))?;
         // Keys serde ignored are typos: every key of the file must survive
         // a round trip.
         let back = toml::Table::try_from(&cfg).context("serialising the configuration")?;
-        if let Some(key) = unknown_key(&file, &back, "") {
+        if let Some(key) = unknown_key(file, &back, "") {
             bail!(
                 "{}: `{key}` is not a setting of `distal experiment` (see `distal experiment --print-config`)",
                 path.display()
@@ -371,16 +426,32 @@ impl ExperimentConfig {
         Ok(cfg)
     }
 
-    /// Loads `path` over the preset `preset`.
-    pub fn load(preset: &str, path: Option<&Path>) -> Result<Self> {
-        let base = Self::preset(preset)?;
+    /// The configuration of `--preset` (`preset`, None when not given) and
+    /// `--config` (`path`): the file's keys over its own `preset`, else
+    /// over `preset`, else over [`Self::DEFAULT_PRESET`]. A `preset` and a
+    /// file that name different presets are an error, as is an unknown
+    /// name in either.
+    pub fn load(preset: Option<&str>, path: Option<&Path>) -> Result<Self> {
+        if let Some(p) = preset {
+            Self::preset(p).context("--preset")?;
+        }
         let Some(path) = path else {
+            let base = Self::preset(preset.unwrap_or(Self::DEFAULT_PRESET))?;
             base.validate()?;
             return Ok(base);
         };
         let text = std::fs::read_to_string(path)
             .with_context(|| format!("cannot read {}", path.display()))?;
-        Self::with_overrides(&base, &text, path)
+        let file = parse_file(&text, path)?;
+        let name = match (preset, file_preset(&file, path)?) {
+            (Some(flag), Some(own)) if flag != own => bail!(
+                "--preset {flag} conflicts with `preset = \"{own}\"` in {}: the file's preset is the base its settings override; drop --preset or change the file",
+                path.display()
+            ),
+            (flag, own) => own.or(flag.map(str::to_string)),
+        };
+        let base = Self::preset(name.as_deref().unwrap_or(Self::DEFAULT_PRESET))?;
+        Self::apply(&base, &file, path)
     }
 
     /// The configuration as TOML.
@@ -429,8 +500,212 @@ impl ExperimentConfig {
         Ok(out)
     }
 
-    /// Checks the settings that would otherwise fail deep inside a stage.
+    /// Every size of the configuration that drives an allocation or a loop,
+    /// with its range: `(key, value, lo, hi)`. The ranges are sane bounds,
+    /// generous beside the presets, so that a typo (`image_size = 100000`)
+    /// is an error that states the range instead of a 40 GB allocation
+    /// half way through a run. Sizes the run sets from the data
+    /// (`policy.vocab_size`, `policy.vision.image_size`,
+    /// `policy.cnn.image_size`, `detect.vae.input_dim`, the value net's
+    /// input sizes) are not listed.
+    pub fn sizes(&self) -> Vec<SizeRange> {
+        const WIDTH: usize = 8192;
+        const MLP: usize = 65_536;
+        const DEPTH: usize = 128;
+        const HEADS: usize = 128;
+        const STEPS: usize = 10_000_000;
+        const BATCH: usize = 65_536;
+        let mut s: Vec<SizeRange> = Vec::new();
+        let mut add = |key: &str, value: usize, lo: usize, hi: usize| {
+            s.push(SizeRange {
+                key: key.to_string(),
+                value,
+                range: lo..=hi,
+            })
+        };
+        add("image_size", self.image_size as usize, 16, 256);
+        add("demos.per_task", self.demos.per_task, 1, 20_000);
+        let p = &self.policy;
+        add("policy.width", p.width, 1, WIDTH);
+        add("policy.expert_width", p.expert_width, 1, WIDTH);
+        add("policy.layers", p.layers, 1, DEPTH);
+        add("policy.heads", p.heads, 1, HEADS);
+        add("policy.head_dim", p.head_dim, 1, 1024);
+        add("policy.mlp", p.mlp, 1, MLP);
+        add("policy.expert_mlp", p.expert_mlp, 1, MLP);
+        add("policy.max_prompt_len", p.max_prompt_len, 1, 4096);
+        add("policy.state_dim", p.state_dim, 1, 4096);
+        add("policy.action_dim", p.action_dim, 1, 4096);
+        add("policy.action_horizon", p.action_horizon, 1, 1024);
+        add("policy.perception_dim", p.perception_dim, 0, WIDTH);
+        let v = &p.vision;
+        add(
+            "policy.vision.patch_size",
+            v.patch_size,
+            1,
+            self.image_size as usize,
+        );
+        add("policy.vision.num_channels", v.num_channels, 3, 3);
+        add("policy.vision.hidden_size", v.hidden_size, 1, WIDTH);
+        add(
+            "policy.vision.num_hidden_layers",
+            v.num_hidden_layers,
+            1,
+            DEPTH,
+        );
+        add(
+            "policy.vision.num_attention_heads",
+            v.num_attention_heads,
+            1,
+            HEADS,
+        );
+        add(
+            "policy.vision.intermediate_size",
+            v.intermediate_size,
+            1,
+            MLP,
+        );
+        let c = &p.cnn;
+        for (i, &ch) in c.channels.iter().enumerate() {
+            add(&format!("policy.cnn.channels[{i}]"), ch, 1, 4096);
+        }
+        add("policy.cnn.keypoints", c.keypoints, 1, 4096);
+        add("policy.cnn.token_width", c.token_width, 1, WIDTH);
+        add("perception.stride", self.perception.stride, 1, 100_000);
+        for (name, t) in [
+            ("bc.train", &self.bc.train),
+            ("finetune.train", &self.finetune.train),
+            ("value.train", &self.value.train),
+            ("detect.vae_train", &self.detect.vae_train),
+            ("perception.train", &self.perception.train),
+        ] {
+            add(&format!("{name}.steps"), t.steps, 1, STEPS);
+            add(&format!("{name}.batch_size"), t.batch_size, 1, BATCH);
+            add(&format!("{name}.grad_accum"), t.grad_accum, 1, 1024);
+            add(&format!("{name}.shards"), t.shards, 1, 1024);
+        }
+        add("bc.flow_samples", self.bc.flow_samples, 1, 64);
+        add("finetune.flow_samples", self.finetune.flow_samples, 1, 64);
+        for (name, r) in [
+            ("deploy.rollout", &self.deploy.rollout),
+            ("eval.rollout", &self.eval.rollout),
+        ] {
+            add(&format!("{name}.parallel"), r.parallel, 1, 4096);
+            add(&format!("{name}.replan"), r.replan, 1, 1024);
+            add(&format!("{name}.euler_steps"), r.euler_steps, 1, 1000);
+        }
+        let d = &self.detect;
+        add("detect.k", d.k, 1, 10_000);
+        for (i, &k) in d.extra_k.iter().enumerate() {
+            add(&format!("detect.extra_k[{i}]"), k, 1, 10_000);
+        }
+        add("detect.extra_k[]", d.extra_k.len(), 0, 16);
+        add("detect.variance_stride", d.variance_stride, 1, 100_000);
+        add("detect.bootstrap", d.bootstrap, 0, 100_000);
+        add("detect.per_class", d.per_class, 1, 100_000);
+        add("detect.vae.hidden[]", d.vae.hidden.len(), 0, 8);
+        for (i, &h) in d.vae.hidden.iter().enumerate() {
+            add(&format!("detect.vae.hidden[{i}]"), h, 1, MLP);
+        }
+        add("detect.vae.latent_dim", d.vae.latent_dim, 1, WIDTH);
+        add("detect.vae.score_samples", d.vae.score_samples, 1, 10_000);
+        add("detect.variance.samples", d.variance.samples, 2, 1024);
+        add("detect.variance.steps", d.variance.steps, 1, 1000);
+        add("detect.variance.max_batch", d.variance.max_batch, 1, BATCH);
+        let n = &self.value.net;
+        add("value.net.width", n.width, 1, WIDTH);
+        add("value.net.layers", n.layers, 1, DEPTH);
+        add("value.net.heads", n.heads, 1, HEADS);
+        add("value.net.mlp", n.mlp, 1, MLP);
+        add("value.net.head_hidden", n.head_hidden, 1, MLP);
+        add("value.net.num_bins", n.num_bins, 2, 100_001);
+        if let Some(m) = &self.value.vlm {
+            let t = &m.text;
+            add("value.vlm.text.vocab_size", t.vocab_size, 1, 1 << 20);
+            add("value.vlm.text.hidden_size", t.hidden_size, 1, 16_384);
+            add(
+                "value.vlm.text.intermediate_size",
+                t.intermediate_size,
+                1,
+                131_072,
+            );
+            add(
+                "value.vlm.text.num_hidden_layers",
+                t.num_hidden_layers,
+                1,
+                256,
+            );
+            add(
+                "value.vlm.text.num_attention_heads",
+                t.num_attention_heads,
+                1,
+                256,
+            );
+            add(
+                "value.vlm.text.num_key_value_heads",
+                t.num_key_value_heads,
+                1,
+                256,
+            );
+            add("value.vlm.text.head_dim", t.head_dim, 1, 1024);
+            add(
+                "value.vlm.text.sliding_window",
+                t.sliding_window,
+                1,
+                1 << 20,
+            );
+            let v = &m.vision;
+            add(
+                "value.vlm.vision.patch_size",
+                v.patch_size,
+                1,
+                self.image_size as usize,
+            );
+            add("value.vlm.vision.num_channels", v.num_channels, 3, 3);
+            add("value.vlm.vision.hidden_size", v.hidden_size, 1, 16_384);
+            add(
+                "value.vlm.vision.num_hidden_layers",
+                v.num_hidden_layers,
+                1,
+                256,
+            );
+            add(
+                "value.vlm.vision.num_attention_heads",
+                v.num_attention_heads,
+                1,
+                256,
+            );
+            add(
+                "value.vlm.vision.intermediate_size",
+                v.intermediate_size,
+                1,
+                131_072,
+            );
+            add("value.vlm.cameras", m.cameras, 1, 3);
+            add("value.vlm.head_hidden", m.head_hidden, 1, MLP);
+        }
+        add("eval.guidance[]", self.eval.guidance.len(), 1, 16);
+        add("studies.ablations[]", self.studies.ablations.len(), 0, 64);
+        add(
+            "studies.sweep_demos[]",
+            self.studies.sweep_demos.len(),
+            0,
+            16,
+        );
+        for (i, &n) in self.studies.sweep_demos.iter().enumerate() {
+            add(&format!("studies.sweep_demos[{i}]"), n, 1, 20_000);
+        }
+        s
+    }
+
+    /// Checks the settings that would otherwise fail deep inside a stage,
+    /// the sizes ([`Self::sizes`]) against their ranges first.
     pub fn validate(&self) -> Result<()> {
+        for s in self.sizes() {
+            if !s.range.contains(&s.value) {
+                bail!("{s}");
+            }
+        }
         if self.tasks.is_empty() {
             bail!("config `tasks`: at least one task is needed");
         }
@@ -459,7 +734,6 @@ impl ExperimentConfig {
             ),
             ("detect.k", self.detect.k),
             ("detect.variance_stride", self.detect.variance_stride),
-            ("image_size", self.image_size as usize),
         ];
         if let Some((name, _)) = positive.iter().find(|(_, v)| *v == 0) {
             bail!("config `{name}` must be positive");
@@ -588,6 +862,29 @@ impl ExperimentConfig {
     }
 }
 
+/// The TOML document `text` of the file `path`.
+fn parse_file(text: &str, path: &Path) -> Result<toml::Table> {
+    toml::from_str(text).with_context(|| format!("{}: not a valid TOML document", path.display()))
+}
+
+/// The `preset` a configuration file names, checked to be a preset.
+fn file_preset(file: &toml::Table, path: &Path) -> Result<Option<String>> {
+    match file.get("preset") {
+        None => Ok(None),
+        Some(toml::Value::String(name)) => {
+            ExperimentConfig::preset(name)
+                .with_context(|| format!("{}: `preset`", path.display()))?;
+            Ok(Some(name.clone()))
+        }
+        Some(other) => bail!(
+            "{}: `preset` must be a string naming a preset ({}), not {}",
+            path.display(),
+            ExperimentConfig::PRESETS.join(", "),
+            other.type_str()
+        ),
+    }
+}
+
 fn merge(dst: &mut toml::Table, src: &toml::Table) {
     for (k, v) in src {
         match (dst.get_mut(k), v) {
@@ -631,6 +928,161 @@ mod tests {
             let back =
                 ExperimentConfig::with_overrides(&c, &c.to_toml(), Path::new("x.toml")).unwrap();
             assert_eq!(back, c, "{name}");
+        }
+    }
+
+    /// Writes `text` to a file in `dir` and loads it with `--preset`.
+    fn load_text(dir: &Path, text: &str, preset: Option<&str>) -> Result<ExperimentConfig> {
+        let path = dir.join("c.toml");
+        std::fs::write(&path, text).unwrap();
+        ExperimentConfig::load(preset, Some(&path))
+    }
+
+    #[test]
+    fn the_files_preset_is_the_base_and_print_config_round_trips() {
+        let dir = tempfile::tempdir().unwrap();
+        // The file's preset decides the settings (issue #21, item 6: it
+        // used to be ignored, the settings coming from --preset's default).
+        let c = load_text(dir.path(), "preset = \"tiny\"\nseed = 3\n", None).unwrap();
+        let want = ExperimentConfig {
+            seed: 3,
+            ..ExperimentConfig::tiny()
+        };
+        assert_eq!(c, want);
+        // The same preset on the command line agrees; another conflicts.
+        assert_eq!(
+            load_text(dir.path(), "preset = \"tiny\"\nseed = 3\n", Some("tiny")).unwrap(),
+            want
+        );
+        let e = format!(
+            "{:#}",
+            load_text(dir.path(), "preset = \"tiny\"\n", Some("paper")).unwrap_err()
+        );
+        assert!(
+            e.contains("--preset paper conflicts") && e.contains("c.toml"),
+            "{e}"
+        );
+        // Without a preset in the file, --preset (else quick) is the base.
+        assert_eq!(
+            load_text(dir.path(), "seed = 3\n", Some("paper"))
+                .unwrap()
+                .image_size,
+            ExperimentConfig::paper().image_size
+        );
+        assert_eq!(
+            load_text(dir.path(), "seed = 3\n", None).unwrap().preset,
+            "quick"
+        );
+        // Unknown names are errors in both places.
+        let e = format!(
+            "{:#}",
+            load_text(dir.path(), "preset = \"tinny\"\n", None).unwrap_err()
+        );
+        assert!(
+            e.contains("c.toml") && e.contains("unknown preset `tinny`"),
+            "{e}"
+        );
+        let e = format!(
+            "{:#}",
+            ExperimentConfig::load(Some("tinny"), None).unwrap_err()
+        );
+        assert!(
+            e.contains("--preset") && e.contains("unknown preset `tinny`"),
+            "{e}"
+        );
+        let e = format!(
+            "{:#}",
+            load_text(dir.path(), "seed = 1\n", Some("tinny")).unwrap_err()
+        );
+        assert!(e.contains("unknown preset `tinny`"), "{e}");
+        let e = format!(
+            "{:#}",
+            load_text(dir.path(), "preset = 3\n", None).unwrap_err()
+        );
+        assert!(e.contains("`preset` must be a string"), "{e}");
+        // `--print-config` output loads back to the same configuration,
+        // with its own preset as the base, with or without --preset.
+        for name in ExperimentConfig::PRESETS {
+            let mut c = ExperimentConfig::preset(name).unwrap();
+            c.seed = 11;
+            c.studies.rounds = 2;
+            assert_eq!(
+                load_text(dir.path(), &c.to_toml(), None).unwrap(),
+                c,
+                "{name}"
+            );
+            assert_eq!(
+                load_text(dir.path(), &c.to_toml(), Some(name)).unwrap(),
+                c,
+                "{name}"
+            );
+        }
+        // Overrides for another preset than the base's are refused.
+        let e = ExperimentConfig::with_overrides(
+            &ExperimentConfig::quick(),
+            "preset = \"paper\"\n",
+            Path::new("o.toml"),
+        )
+        .unwrap_err();
+        assert!(format!("{e:#}").contains("o.toml"), "{e:#}");
+    }
+
+    #[test]
+    fn sizes_have_ranges_that_the_presets_meet_and_errors_state() {
+        // Every key names a setting of the file users edit.
+        let mut paper = ExperimentConfig::paper();
+        paper.value.vlm = Some(Default::default());
+        let table = toml::Table::try_from(&paper).unwrap();
+        for s in paper.sizes() {
+            let key = s.key.trim_end_matches("[]");
+            let key = key.split('[').next().unwrap();
+            let mut at = &table;
+            let parts: Vec<&str> = key.split('.').collect();
+            for (i, part) in parts.iter().enumerate() {
+                let v = at
+                    .get(*part)
+                    .unwrap_or_else(|| panic!("`{}` is not a key", s.key));
+                if i + 1 < parts.len() {
+                    at = v.as_table().unwrap_or_else(|| panic!("`{}`", s.key));
+                }
+            }
+        }
+        for name in ExperimentConfig::PRESETS {
+            let c = ExperimentConfig::preset(name).unwrap();
+            for s in c.sizes() {
+                assert!(s.range.contains(&s.value), "{name}: {s}");
+            }
+        }
+        // Out of range, the error states the key and the range.
+        let base = ExperimentConfig::tiny();
+        for (text, want) in [
+            (
+                "image_size = 100000",
+                "config `image_size`: 100000 is not in 16..=256",
+            ),
+            (
+                "image_size = 0",
+                "config `image_size`: 0 is not in 16..=256",
+            ),
+            (
+                "[policy]\nwidth = 1000000000",
+                "config `policy.width`: 1000000000 is not in 1..=8192",
+            ),
+            (
+                "[bc.train]\nbatch_size = 10000000",
+                "config `bc.train.batch_size`: 10000000 is not in 1..=65536",
+            ),
+            (
+                "[detect.variance]\nsamples = 1",
+                "config `detect.variance.samples`: 1 is not in 2..=1024",
+            ),
+            (
+                "[eval]\nguidance = []",
+                "config `eval.guidance`: 0 entries, not in 1..=16",
+            ),
+        ] {
+            let e = ExperimentConfig::with_overrides(&base, text, Path::new("o.toml")).unwrap_err();
+            assert_eq!(format!("{e}"), want, "{text}");
         }
     }
 

@@ -8,8 +8,18 @@
 //! either is complete or does not exist. The manifest's `key` hashes the stage's configuration and the
 //! keys of the stages it read, so a changed knob upstream changes every key
 //! downstream.
+//!
+//! One run at a time: [`RunDir::open`] first takes [`RunLock`], an
+//! exclusive OS lock on `<run>/.distal.lock`, and the run holds it until
+//! its outputs are dropped (the report is written under it). A second run
+//! on the same directory fails at once, naming the lock and the holder's
+//! pid; the lock dies with its process, so a killed run never blocks a
+//! `--resume`.
 
+use std::fs::{File, OpenOptions, TryLockError};
+use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
@@ -49,16 +59,87 @@ pub struct Manifest {
     pub version: String,
 }
 
-/// A run directory.
+/// The lock file of a run directory.
+pub const LOCK_FILE: &str = ".distal.lock";
+
+/// The exclusive lock on a run directory: `<run>/.distal.lock`, locked with
+/// the OS's advisory lock (`flock` on Unix, `LockFileEx` on Windows; std's
+/// `File::try_lock`) and holding the holder's pid. It is released when
+/// dropped, and by the OS when the process ends however it ends (a `kill
+/// -9` included); the file itself stays.
+#[derive(Debug)]
+pub struct RunLock {
+    path: PathBuf,
+    _file: File,
+}
+
+impl RunLock {
+    /// Takes the lock of the run directory `root` (created if missing), or
+    /// fails at once if another process (or another open run in this one)
+    /// holds it, naming the lock file and the holder's pid.
+    pub fn acquire(root: &Path) -> Result<Self> {
+        std::fs::create_dir_all(root)
+            .with_context(|| format!("cannot create {}", root.display()))?;
+        let path = root.join(LOCK_FILE);
+        let mut file = OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path)
+            .with_context(|| format!("{}: cannot open the run lock", path.display()))?;
+        match file.try_lock() {
+            Ok(()) => {}
+            Err(TryLockError::WouldBlock) => {
+                let mut text = String::new();
+                let holder = match file
+                    .read_to_string(&mut text)
+                    .ok()
+                    .and(text.trim().parse::<u32>().ok())
+                {
+                    Some(pid) => format!("pid {pid}"),
+                    None => "a process whose pid is not recorded yet".to_string(),
+                };
+                bail!(
+                    "{}: the run directory {} is locked by another distal experiment ({holder}); \
+                     wait for it to finish, or choose another --out",
+                    path.display(),
+                    root.display()
+                );
+            }
+            Err(TryLockError::Error(e)) => {
+                return Err(e).with_context(|| format!("{}: cannot lock", path.display()));
+            }
+        }
+        // The holder's pid, for the error of a second run.
+        let record = |f: &mut File| -> std::io::Result<()> {
+            f.set_len(0)?;
+            f.write_all(format!("{}\n", std::process::id()).as_bytes())?;
+            f.flush()
+        };
+        record(&mut file).with_context(|| format!("{}: cannot write", path.display()))?;
+        Ok(Self { path, _file: file })
+    }
+
+    /// The lock file.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+}
+
+/// A run directory, locked (see [`RunLock`]) while it is open.
 pub struct RunDir {
     root: PathBuf,
     resume: bool,
+    lock: Arc<RunLock>,
 }
 
 impl RunDir {
-    /// Opens `root`. Without `resume`, `root` must not hold an earlier run.
+    /// Locks `root` (creating it), before anything in it is read or
+    /// written. Without `resume`, `root` must not hold an earlier run.
     pub fn open(root: &Path, resume: bool) -> Result<Self> {
-        if root.exists() && !resume {
+        let lock = Arc::new(RunLock::acquire(root)?);
+        if !resume {
             let earlier = std::fs::read_dir(root)
                 .with_context(|| format!("cannot read {}", root.display()))?
                 .filter_map(|e| e.ok())
@@ -70,12 +151,17 @@ impl RunDir {
                 );
             }
         }
-        std::fs::create_dir_all(root)
-            .with_context(|| format!("cannot create {}", root.display()))?;
         Ok(Self {
             root: root.to_path_buf(),
             resume,
+            lock,
         })
+    }
+
+    /// The run's lock (shared with whatever must outlive this value and
+    /// still write into the run, such as its outputs and their report).
+    pub fn lock(&self) -> Arc<RunLock> {
+        self.lock.clone()
     }
 
     /// The run's root.
@@ -157,9 +243,15 @@ mod tests {
         run.finish("s", &key, 0.5).unwrap();
         assert!(run.dir("s").join("x").is_file());
         assert!(run.cached("s", &key).is_none(), "not resuming");
+        // While it is open, no second run opens the directory.
+        let e = RunDir::open(&root, true).err().unwrap().to_string();
+        assert!(e.contains(LOCK_FILE), "{e}");
+        assert!(e.contains(&format!("pid {}", std::process::id())), "{e}");
+        drop(run);
+        let e = RunDir::open(&root, false).err().unwrap().to_string();
         assert!(
-            RunDir::open(&root, false).is_err(),
-            "an earlier run is kept"
+            e.contains("holds an earlier run"),
+            "an earlier run is kept: {e}"
         );
         let run = RunDir::open(&root, true).unwrap();
         assert_eq!(run.cached("s", &key).unwrap().seconds, 0.5);

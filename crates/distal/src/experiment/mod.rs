@@ -189,6 +189,7 @@ pub fn run(cfg: &ExperimentConfig, out: &Path, resume: bool, log: Log<'_>) -> Re
     let mut outputs = RunOutputs {
         cfg: cfg.clone(),
         root: out.to_path_buf(),
+        lock: ctx.run.lock(),
         timings: ctx.timings,
         base_train,
         demo_frames: demos.len(),

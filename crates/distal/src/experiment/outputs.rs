@@ -271,12 +271,17 @@ pub struct SweepPoint {
     pub dir: String,
 }
 
-/// Everything a run produced, read back from its stage directories.
+/// Everything a run produced, read back from its stage directories. The
+/// run directory stays locked while this value lives (so that its report
+/// is written under the lock); drop it before running on the same
+/// directory again.
 pub struct RunOutputs {
     /// The configuration.
     pub cfg: ExperimentConfig,
     /// The run directory.
     pub root: PathBuf,
+    /// The run directory's lock.
+    pub lock: std::sync::Arc<super::manifest::RunLock>,
     /// Stage timings of this invocation.
     pub timings: Vec<StageTiming>,
     /// Base training.
