@@ -5,18 +5,25 @@
 //! [`to_tensor`]).
 //!
 //! Pixels are RGB, rows top to bottom, `HWC` bytes unless a name says
-//! otherwise; a byte `v` becomes `v / 127.5 − 1`.
+//! otherwise; a byte `v` becomes `v / 127.5 − 1`. A non-square image keeps
+//! its aspect ratio and is padded: with -1 as openpi pads it, or with -3 as
+//! LeRobot's pi0.5 pads it ([`Padding`]); the same image's pixels are the
+//! same in both, only the border differs.
 
 use candle_core::{Device, Tensor};
 
 /// What fills the border when an image is resized to a square with its
-/// aspect ratio kept ([`resize_with_pad`]).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+/// aspect ratio kept ([`resize_with_pad`]): each stack's own rule, which a
+/// checkpoint trained by that stack saw in training.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Padding {
-    /// openpi's `resize_with_pad`: black, padded after the scaling to
-    /// [-1, 1], so -1.
-    #[default]
+    /// openpi's `resize_with_pad`: black, padded on the image in bytes,
+    /// so -1 after the scaling to [-1, 1].
     Openpi,
+    /// LeRobot's pi0.5 (`PI05Policy._preprocess_images`, lerobot 0.4.4):
+    /// `resize_with_pad_torch` pads the image while it is still in [0, 1]
+    /// with -1, and the `* 2 − 1` that follows makes the border -3.
+    LeRobot,
 }
 
 impl Padding {
@@ -24,9 +31,22 @@ impl Padding {
     pub fn value(self) -> f32 {
         match self {
             Self::Openpi => -1.0,
+            Self::LeRobot => -3.0,
+        }
+    }
+
+    /// The rule's name (`openpi`, `lerobot`), as the CLI spells it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Openpi => "openpi",
+            Self::LeRobot => "lerobot",
         }
     }
 }
+
+/// A slot with no image at all (a camera the observation lacks): -1, black,
+/// in both stacks (it is masked out of the model's attention anyway).
+pub const ABSENT: f32 = -1.0;
 
 /// `cams` images of `size × size` (`cams × size × size × 3` bytes, HWC) →
 /// `cams × 3 × size × size` floats in [-1, 1], without resizing.
@@ -55,11 +75,13 @@ pub fn rgb8_to_chw_padded(rgb: &[u8], w: usize, h: usize, s: usize, pad: Padding
     resize_with_pad(|y, x, c| f32::from(rgb[(y * w + x) * 3 + c]), h, w, s, pad)
 }
 
-/// Resize with padding, as openpi's `resize_with_pad`, of the `h × w` image
-/// whose pixels `px(y, x, c)` are in [0, 255]: the longer side becomes `s`
-/// (the other `⌊side·s/longer⌋`, as openpi's `int(cur / ratio)`), bilinear
-/// with half-pixel centres, centred on the padding; CHW floats in [-1, 1].
-/// An `s × s` image is only rescaled.
+/// Resize with padding, as openpi's `resize_with_pad` and LeRobot's
+/// `resize_with_pad_torch`, of the `h × w` image whose pixels `px(y, x, c)`
+/// are in [0, 255]: the longer side becomes `s` (the other
+/// `⌊side·s/longer⌋`, as both stacks' `int(cur / ratio)`), bilinear with
+/// half-pixel centres (torch's `align_corners=False`), centred on the
+/// padding (the odd pixel after, as both); CHW floats in [-1, 1], the
+/// border `pad.value()`. An `s × s` image is only rescaled.
 pub fn resize_with_pad(
     px: impl Fn(usize, usize, usize) -> f32,
     h: usize,
@@ -182,6 +204,30 @@ mod tests {
         assert_eq!(
             rgb8_to_chw_padded(&[], 0, 0, 2, Padding::Openpi),
             vec![-1.0; 12]
+        );
+    }
+
+    #[test]
+    fn lerobot_pads_with_minus_three_and_keeps_the_pixels() {
+        // The same 8 × 4 image: identical pixels, a border of -3 instead
+        // of -1 (LeRobot pads in [0, 1] with -1, then maps x to 2x − 1).
+        let img: Vec<u8> = (0..8 * 4 * 3).map(|i| (i * 29 % 256) as u8).collect();
+        let o = rgb8_to_chw_padded(&img, 4, 8, 4, Padding::Openpi);
+        let l = rgb8_to_chw_padded(&img, 4, 8, 4, Padding::LeRobot);
+        let mut border = 0;
+        for (a, b) in o.iter().zip(&l) {
+            if *a == -1.0 && *b == -3.0 {
+                border += 1;
+            } else {
+                assert_eq!(a, b);
+            }
+        }
+        assert_eq!(border, 3 * 4 * 2, "two columns of four rows per channel");
+        // A square image has no border: both rules agree.
+        let sq: Vec<u8> = (0..4 * 4 * 3).map(|i| i as u8).collect();
+        assert_eq!(
+            rgb8_to_chw_padded(&sq, 4, 4, 4, Padding::Openpi),
+            rgb8_to_chw_padded(&sq, 4, 4, 4, Padding::LeRobot)
         );
     }
 

@@ -20,6 +20,9 @@ pub struct InputSpec {
     pub cameras: usize,
     /// Square image side the policy takes.
     pub image_size: usize,
+    /// How a non-square image is padded to that square (the rule of the
+    /// stack the policy was trained with).
+    pub padding: Padding,
     /// State dimension.
     pub state_dim: usize,
 }
@@ -453,7 +456,7 @@ impl Mapping {
                 Some(Value::Array(a)) => {
                     check_float_image(key, a, self.cfg.float_images)?;
                     images.extend(
-                        image_chw(a, s, self.cfg.float_images)
+                        image_chw(a, s, spec.padding, self.cfg.float_images)
                             .map_err(|e| format!("{key:?}: {e}"))?,
                     )
                 }
@@ -586,10 +589,14 @@ fn check_float_image(key: &str, a: &NdArray, range: FloatRange) -> Result<(), Ma
 }
 
 /// An image array → `3 × S × S` floats in [-1, 1]: HWC or CHW, uint8 or
-/// float, resized with padding to a square of side `s` (openpi's
-/// `resize_with_pad`: keep the aspect ratio, bilinear, pad with black; see
-/// [`distal_nn::image`]).
-pub fn image_chw(a: &NdArray, s: usize, range: FloatRange) -> Result<Vec<f32>, String> {
+/// float, resized with padding to a square of side `s` (keep the aspect
+/// ratio, bilinear, the border as `pad` says; see [`distal_nn::image`]).
+pub fn image_chw(
+    a: &NdArray,
+    s: usize,
+    pad: Padding,
+    range: FloatRange,
+) -> Result<Vec<f32>, String> {
     let shape = a.shape();
     let (h, w, hwc) = match shape {
         [h, w, 3] => (*h, *w, true),
@@ -622,7 +629,7 @@ pub fn image_chw(a: &NdArray, s: usize, range: FloatRange) -> Result<Vec<f32>, S
             vals[(c * h + y) * w + x]
         }
     };
-    Ok(resize_with_pad(px, h, w, s, Padding::Openpi))
+    Ok(resize_with_pad(px, h, w, s, pad))
 }
 
 #[cfg(test)]
@@ -633,6 +640,7 @@ mod tests {
         InputSpec {
             cameras: 2,
             image_size: 4,
+            padding: Padding::Openpi,
             state_dim: 3,
         }
     }
@@ -674,13 +682,23 @@ mod tests {
         let hwc: Vec<u8> = (0..h * w * 3).map(|i| (i * 37 % 256) as u8).collect();
         let want = distal_nn::image::rgb8_to_chw_padded(&hwc, w, h, 4, Padding::Openpi);
         let bytes = NdArray::from_u8(vec![h, w, 3], hwc.clone()).unwrap();
-        assert_eq!(image_chw(&bytes, 4, FloatRange::Unit).unwrap(), want);
+        assert_eq!(
+            image_chw(&bytes, 4, Padding::Openpi, FloatRange::Unit).unwrap(),
+            want
+        );
+        // LeRobot's rule: the same pixels, a border of -3.
+        let lerobot = distal_nn::image::rgb8_to_chw_padded(&hwc, w, h, 4, Padding::LeRobot);
+        assert_ne!(lerobot, want);
+        assert_eq!(
+            image_chw(&bytes, 4, Padding::LeRobot, FloatRange::Unit).unwrap(),
+            lerobot
+        );
         let chw: Vec<f32> = (0..3)
             .flat_map(|c| (0..h * w).map(move |p| (c, p)))
             .map(|(c, p)| f32::from(hwc[p * 3 + c]) / 255.0)
             .collect();
         let floats = NdArray::from_f32(vec![3, h, w], &chw).unwrap();
-        let got = image_chw(&floats, 4, FloatRange::Unit).unwrap();
+        let got = image_chw(&floats, 4, Padding::Openpi, FloatRange::Unit).unwrap();
         assert!(got.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-5));
     }
 

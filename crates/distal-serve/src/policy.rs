@@ -7,6 +7,7 @@ use std::time::Duration;
 
 use candle_core::{Device, Tensor};
 use distal_nn::flow::SampleOpts;
+use distal_nn::image::Padding;
 use distal_nn::obs::ObsBatch;
 use distal_nn::pi05::normalize::Normalizer;
 use distal_nn::pi05::prompt::PromptBuilder;
@@ -260,14 +261,17 @@ pub struct Pi05ServePolicy {
 }
 
 impl Pi05ServePolicy {
-    /// Serves `model` with `cameras` of its image slots fed, `steps` Euler
-    /// steps and noise seeded by `seed`. The state width is the
-    /// checkpoint's state statistics' (an error without them).
+    /// Serves `model` with `cameras` of its image slots fed (non-square
+    /// images padded as `padding` says: the rule of the checkpoint's stack,
+    /// [`distal_nn::pi05::Naming::image_padding`]), `steps` Euler steps and
+    /// noise seeded by `seed`. The state width is the checkpoint's state
+    /// statistics' (an error without them).
     pub fn new(
         model: Pi05,
         prompts: PromptBuilder,
         norm: Normalizer,
         cameras: usize,
+        padding: Padding,
         steps: usize,
         seed: u64,
     ) -> Result<Self, String> {
@@ -288,6 +292,7 @@ impl Pi05ServePolicy {
         let spec = InputSpec {
             cameras,
             image_size: cfg.vision.image_size,
+            padding,
             state_dim: state.a.len(),
         };
         Ok(Self {
@@ -305,7 +310,7 @@ impl Pi05ServePolicy {
         let slots = self.model.config().image_keys.len();
         let (b, s, c) = (items.len(), self.spec.image_size, self.spec.cameras);
         let per = 3 * s * s;
-        let mut images = vec![-1f32; b * slots * per];
+        let mut images = vec![distal_nn::image::ABSENT; b * slots * per];
         let mut masks = vec![0u8; b * slots];
         let mut rows = Vec::with_capacity(b);
         for (i, it) in items.iter().enumerate() {

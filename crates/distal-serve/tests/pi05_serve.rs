@@ -6,6 +6,7 @@
 use std::path::{Path, PathBuf};
 
 use distal_nn::hf_tokenizer::HfTokenizer;
+use distal_nn::image::Padding;
 use distal_nn::pi05::normalize::Normalizer;
 use distal_nn::pi05::prompt::{PromptBuilder, PromptFormat};
 use distal_serve::codec::{Dtype, Map, NdArray, Value};
@@ -41,7 +42,7 @@ fn policy(dir: &Path, seed: u64) -> Pi05ServePolicy {
         cfg.max_state_dim,
     );
     let norm = Normalizer::from_lerobot_dir(dir).unwrap();
-    Pi05ServePolicy::new(model, prompts, norm, 2, 4, seed).unwrap()
+    Pi05ServePolicy::new(model, prompts, norm, 2, Padding::LeRobot, 4, seed).unwrap()
 }
 
 fn mapping_cfg() -> MappingConfig {
@@ -127,7 +128,7 @@ fn pi05_rejects_more_cameras_than_slots() {
         cfg.max_state_dim,
     );
     let norm = Normalizer::from_lerobot_dir(&dir).unwrap();
-    let e = Pi05ServePolicy::new(model, prompts, norm, 4, 10, 0)
+    let e = Pi05ServePolicy::new(model, prompts, norm, 4, Padding::LeRobot, 10, 0)
         .err()
         .unwrap();
     assert!(

@@ -34,6 +34,7 @@ impl ServePolicy for Echo {
         Some(InputSpec {
             cameras: 2,
             image_size: 8,
+            padding: distal_nn::image::Padding::Openpi,
             state_dim: 3,
         })
     }
@@ -408,6 +409,7 @@ fn a_flow_policy_serves_libero_observations() {
     let spec = InputSpec {
         cameras: 2,
         image_size: 32,
+        padding: distal_nn::image::Padding::Openpi,
         state_dim: 8,
     };
     let mut c = cfg();

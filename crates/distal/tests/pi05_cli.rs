@@ -7,6 +7,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 use candle_core::Device;
+use distal::pipeline::pi05_inputs::{Pi05Checkpoint, frame_images};
+use distal_nn::image::Padding;
 
 fn distal(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_distal"))
@@ -258,10 +260,16 @@ fn policy_sample_gives_one_seeded_chunk_that_guidance_changes() {
 /// camera on the base slot, 6-d state and 6-d actions, 3 episodes of two
 /// tasks.
 fn pi05_dataset(root: &Path) -> PathBuf {
+    pi05_dataset_sized(root, "d", 32, 32)
+}
+
+/// [`pi05_dataset`] with an `h × w` camera, at `root/name`.
+fn pi05_dataset_sized(root: &Path, name: &str, height: u32, width: u32) -> PathBuf {
     use distal_data::{DatasetWriter, FeatureSpec, Frame, RgbImage};
-    let path = root.join("d");
+    let path = root.join(name);
+    let (hs, ws) = (height as usize, width as usize);
     let features = vec![
-        FeatureSpec::image("observation.images.base_0_rgb", 32, 32),
+        FeatureSpec::image("observation.images.base_0_rgb", hs, ws),
         FeatureSpec::float32("observation.state", 6),
         FeatureSpec::float32("action", 6),
     ];
@@ -275,7 +283,7 @@ fn pi05_dataset(root: &Path) -> PathBuf {
     .enumerate()
     {
         for t in 0..len {
-            let px: Vec<u8> = (0..32 * 32 * 3)
+            let px: Vec<u8> = (0..hs * ws * 3)
                 .map(|i| ((i + 17 * t + 31 * e) % 251) as u8)
                 .collect();
             let s: Vec<f32> = (0..6).map(|k| (k as f32 - t as f32) * 0.1).collect();
@@ -285,7 +293,7 @@ fn pi05_dataset(root: &Path) -> PathBuf {
                     .with_task(task)
                     .with(
                         "observation.images.base_0_rgb",
-                        RgbImage::new(32, 32, px).unwrap(),
+                        RgbImage::new(width, height, px).unwrap(),
                     )
                     .with("observation.state", s)
                     .with("action", a),
@@ -555,4 +563,248 @@ warmup_steps = 1
             .iter()
             .all(|x| (-1.0..=0.0).contains(x))
     );
+}
+
+/// The fixture checkpoint with the weights of `fixtures/pi05/{weights}`
+/// (`lerobot`, `openpi` naming, or LeRobot's `bf16`) at `dir/name`.
+fn checkpoint_with(dir: &Path, name: &str, weights: &str) -> PathBuf {
+    let ckpt = checkpoint(dir);
+    let dst = dir.join(name);
+    std::fs::rename(&ckpt, &dst).unwrap();
+    std::fs::copy(
+        repo("distal-nn/tests/fixtures/pi05")
+            .join(weights)
+            .join("model.safetensors"),
+        dst.join("model.safetensors"),
+    )
+    .unwrap();
+    dst
+}
+
+fn library_checkpoint(model: &Path, padding: Option<distal_nn::image::Padding>) -> Pi05Checkpoint {
+    Pi05Checkpoint {
+        model: model.to_path_buf(),
+        tokenizer: Some(tokenizer()),
+        prompt_format: distal_nn::pi05::prompt::PromptFormat::LeRobotState,
+        dtype: candle_core::DType::F32,
+        cameras: Vec::new(),
+        padding,
+    }
+}
+
+/// Issue #21, item 2: a non-square camera is padded as the checkpoint's own
+/// stack pads it (LeRobot's -3 for a LeRobot checkpoint, openpi's -1 for an
+/// openpi one), unless `--image-padding` says otherwise; `distal embed` and
+/// `distal policy sample` follow it.
+#[test]
+fn non_square_cameras_get_the_padding_of_the_checkpoints_stack() {
+    let tmp = tempfile::tempdir().unwrap();
+    let lerobot = checkpoint_with(tmp.path(), "lerobot", "lerobot");
+    let openpi = checkpoint_with(tmp.path(), "openpi", "openpi");
+    // 84 high × 126 wide: 21 image rows at 32 px, 5 padded rows above.
+    let ds = pi05_dataset_sized(tmp.path(), "wide", 84, 126);
+    let dataset = distal_data::Dataset::open(&ds).unwrap();
+    let cam = "observation.images.base_0_rgb";
+    let frames = dataset.read_frames(0..1, Some(&[cam])).unwrap();
+    for (dir, over, want) in [
+        (&lerobot, None, Padding::LeRobot),
+        (&openpi, None, Padding::Openpi),
+        (&lerobot, Some(Padding::Openpi), Padding::Openpi),
+        (&openpi, Some(Padding::LeRobot), Padding::LeRobot),
+    ] {
+        let ck = library_checkpoint(dir, over);
+        let loaded = ck.load(&Device::Cpu).unwrap();
+        assert_eq!(loaded.padding, want, "{} {over:?}", dir.display());
+        let cfg = loaded.model.config().clone();
+        let slots = ck.slot_cameras(&dataset, &cfg).unwrap();
+        let (images, masks) = frame_images(
+            &frames,
+            &slots,
+            cfg.vision.image_size,
+            loaded.padding,
+            &Device::Cpu,
+        )
+        .unwrap();
+        let slot = cfg.image_keys.iter().position(|k| k == cam).unwrap();
+        assert_eq!(masks.to_vec2::<u8>().unwrap()[0][slot], 1);
+        let img = images.get(0).unwrap().get(slot).unwrap();
+        let top_row = img.narrow(1, 0, 1).unwrap().flatten_all().unwrap();
+        let top_row = top_row.to_vec1::<f32>().unwrap();
+        assert!(
+            top_row.iter().all(|&v| v == want.value()),
+            "{want:?}: {top_row:?}"
+        );
+        let middle = img.narrow(1, 16, 1).unwrap().flatten_all().unwrap();
+        assert!(middle.to_vec1::<f32>().unwrap().iter().all(|&v| v >= -1.0));
+        // An empty slot is -1 (black) whatever the padding, and masked out.
+        let empty = (0..cfg.image_keys.len()).find(|&j| j != slot).unwrap();
+        assert_eq!(masks.to_vec2::<u8>().unwrap()[0][empty], 0);
+        let e = images
+            .get(0)
+            .unwrap()
+            .get(empty)
+            .unwrap()
+            .flatten_all()
+            .unwrap();
+        assert!(e.to_vec1::<f32>().unwrap().iter().all(|&v| v == -1.0));
+    }
+    // The CLI: `auto` on a LeRobot checkpoint is `lerobot`, not `openpi`.
+    let (tok, dsp) = (tokenizer(), ds.clone());
+    let embed_with = |pad: &str, out: &str| {
+        let out = tmp.path().join(out);
+        ok(&distal(&[
+            "embed",
+            "--model",
+            p(&lerobot),
+            "--tokenizer",
+            p(&tok),
+            "--dataset",
+            p(&dsp),
+            "--image-padding",
+            pad,
+            "--no-cache",
+            "--out",
+            p(&out),
+        ]));
+        candle_core::safetensors::load(&out, &Device::Cpu).unwrap()["features"]
+            .to_vec2::<f32>()
+            .unwrap()
+    };
+    let auto = embed_with("auto", "auto.safetensors");
+    assert_eq!(auto, embed_with("lerobot", "lerobot.safetensors"));
+    assert_ne!(auto, embed_with("openpi", "openpi.safetensors"));
+    let sample_with = |pad: &str| {
+        let out = tmp.path().join(format!("sample_{pad}.json"));
+        ok(&distal(&[
+            "policy",
+            "sample",
+            "--model",
+            p(&lerobot),
+            "--tokenizer",
+            p(&tok),
+            "--dataset",
+            p(&dsp),
+            "--frame",
+            "1",
+            "--image-padding",
+            pad,
+            "--out",
+            p(&out),
+        ]));
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+        v["actions"].clone()
+    };
+    assert_eq!(sample_with("auto"), sample_with("lerobot"));
+    assert_ne!(sample_with("auto"), sample_with("openpi"));
+}
+
+/// Issue #21, item 2b: `distal policy finetune` (the library's
+/// `pi05_finetune::finetune`) writes the checkpoint in the layout it read:
+/// for LeRobot-written checkpoints (f32, and bf16 with f32 norms), the same
+/// tensor names (`model.` prefix, both tied `lm_head`s), dtypes, shapes and
+/// file metadata; the expert's tensors change, the frozen ones do not.
+/// With `DISTAL_FINETUNE_OUT=DIR` set, the f32 output is also copied to
+/// DIR (`tools/fixtures/check_finetune_lerobot.py` loads it with LeRobot).
+#[test]
+fn finetune_writes_the_checkpoint_in_the_layout_it_read() {
+    use distal::pipeline::pi05_finetune::{FinetuneConfig, finetune};
+    use distal_nn::pi05::Weights;
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = pi05_dataset(tmp.path());
+    let cfg = FinetuneConfig {
+        label_dropout: 0.3,
+        steps: 2,
+        batch: 4,
+        lr: 1e-2,
+        warmup: 0,
+        ema: None,
+        full: false,
+        checkpoint_every: 100,
+        seed: 0,
+        resume: false,
+    };
+    for weights in ["lerobot", "bf16"] {
+        let ckpt = checkpoint_with(tmp.path(), &format!("in_{weights}"), weights);
+        let out = tmp.path().join(format!("out_{weights}"));
+        let done = finetune(
+            &library_checkpoint(&ckpt, None),
+            &ds,
+            None,
+            &cfg,
+            &out,
+            &|_| {},
+        )
+        .unwrap();
+        assert_eq!(done.steps, 2);
+        let before = Weights::read(&ckpt.join("model.safetensors"), &Device::Cpu).unwrap();
+        let after = Weights::read(&out.join("model.safetensors"), &Device::Cpu).unwrap();
+        // The same names, dtypes, shapes and metadata as the input file.
+        assert_eq!(after.layout, before.layout, "{weights}");
+        let names: Vec<&str> = after
+            .layout
+            .tensors
+            .iter()
+            .map(|t| t.name.as_str())
+            .collect();
+        assert!(names.iter().all(|n| n.starts_with("model.")), "{weights}");
+        for tied in [
+            "model.paligemma_with_expert.paligemma.lm_head.weight",
+            "model.paligemma_with_expert.gemma_expert.lm_head.weight",
+        ] {
+            assert!(names.contains(&tied), "{weights}: {tied} dropped");
+        }
+        if weights == "bf16" {
+            assert!(after.dtypes.contains_key("BF16") && after.dtypes.contains_key("F32"));
+        }
+        // Only the action expert's side trained; the backbone and the
+        // unused expert `lm_head` are as they were, bit for bit.
+        let raw = |p: &Path| candle_core::safetensors::load(p, &Device::Cpu).unwrap();
+        let (b, a) = (
+            raw(&ckpt.join("model.safetensors")),
+            raw(&out.join("model.safetensors")),
+        );
+        let mut changed = Vec::new();
+        for t in &after.layout.tensors {
+            let bits = |m: &std::collections::HashMap<String, candle_core::Tensor>| {
+                m[&t.name]
+                    .to_dtype(candle_core::DType::F32)
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap()
+            };
+            let frozen = t.key.starts_with("paligemma_with_expert.paligemma.")
+                || t.key == "paligemma_with_expert.gemma_expert.lm_head.weight";
+            if bits(&b) != bits(&a) {
+                assert!(!frozen, "{weights}: frozen {} changed", t.name);
+                changed.push(t.name.clone());
+            }
+        }
+        assert!(
+            changed
+                .iter()
+                .any(|n| n.contains("gemma_expert.model.layers")),
+            "{weights}: {changed:?}"
+        );
+        assert!(
+            changed.iter().any(|n| n.contains("action_out_proj")),
+            "{changed:?}"
+        );
+        // It loads as a checkpoint again.
+        distal_nn::pi05::load_dir(&out, candle_core::DType::F32, &Device::Cpu).unwrap();
+        if weights == "lerobot"
+            && let Some(keep) = std::env::var_os("DISTAL_FINETUNE_OUT")
+        {
+            let keep = PathBuf::from(keep);
+            std::fs::create_dir_all(&keep).unwrap();
+            for e in std::fs::read_dir(&out).unwrap() {
+                let e = e.unwrap();
+                if e.file_type().unwrap().is_file() {
+                    std::fs::copy(e.path(), keep.join(e.file_name())).unwrap();
+                }
+            }
+        }
+    }
 }

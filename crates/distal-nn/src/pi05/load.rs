@@ -1,13 +1,15 @@
 //! Loading pi0.5 weights: LeRobot naming (`model.paligemma_with_expert…`)
 //! or openpi-pytorch naming (the same without `model.`), f32 or bf16
 //! safetensors, with `lm_head.weight` standing in for the tied
-//! `embed_tokens`.
+//! `embed_tokens`; and saving them back in the layout they were read in
+//! ([`Layout`], [`save_in_layout`]).
 //!
 //! Every tensor the network asks for must be in the file with its shape,
 //! and every tensor in the file must be used (or be one of the known unused
 //! ones, see [`IGNORED`]); otherwise the error lists the names.
 
 use std::collections::{BTreeMap, HashMap, HashSet};
+use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
@@ -18,6 +20,7 @@ use candle_nn::{Init, VarBuilder, VarMap};
 use super::config::Pi05Config;
 use super::model::Pi05;
 use super::{Result, format_err};
+use crate::image::Padding;
 
 /// Tensors a checkpoint may hold that pi0.5 does not use: the expert's
 /// `lm_head` (the expert never predicts tokens).
@@ -26,13 +29,54 @@ pub const IGNORED: [&str; 1] = ["paligemma_with_expert.gemma_expert.lm_head.weig
 const LM_HEAD: &str = "paligemma_with_expert.paligemma.lm_head.weight";
 const EMBED: &str = "paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight";
 
-/// Which naming a checkpoint uses.
+/// Which naming a checkpoint uses, and with it which stack wrote it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Naming {
     /// LeRobot: every name starts with `model.`.
     LeRobot,
     /// openpi pytorch: no `model.` prefix.
     Openpi,
+}
+
+impl Naming {
+    /// The image padding of the stack that writes this naming, which its
+    /// checkpoints saw in training: LeRobot's (-3) for LeRobot's names,
+    /// openpi's (-1) for openpi's (see [`Padding`]).
+    pub fn image_padding(self) -> Padding {
+        match self {
+            Self::LeRobot => Padding::LeRobot,
+            Self::Openpi => Padding::Openpi,
+        }
+    }
+}
+
+/// One tensor of a checkpoint file, as the file stores it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct FileTensor {
+    /// Its name in the file.
+    pub name: String,
+    /// The (normalised) name it is read into, a key of
+    /// [`Weights::tensors`]: LeRobot's `model.` removed, the tied
+    /// `lm_head` read into `embed_tokens`.
+    pub key: String,
+    /// Its dtype in the file.
+    pub dtype: DType,
+    /// Its shape.
+    pub dims: Vec<usize>,
+}
+
+/// How a checkpoint file stores its tensors: each one's name, dtype and
+/// shape, and the file's metadata; [`save_in_layout`] writes a checkpoint
+/// the same way (so that LeRobot loads a fine-tuned LeRobot checkpoint as
+/// it loads its own).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Layout {
+    /// The naming.
+    pub naming: Naming,
+    /// The file's tensors, sorted by name.
+    pub tensors: Vec<FileTensor>,
+    /// The file's `__metadata__` (LeRobot's records the tied tensors).
+    pub metadata: Option<HashMap<String, String>>,
 }
 
 /// The tensors of a checkpoint under openpi-pytorch names.
@@ -46,6 +90,8 @@ pub struct Weights {
     pub tensors: HashMap<String, Tensor>,
     /// Dtypes found in the file, with counts.
     pub dtypes: BTreeMap<String, usize>,
+    /// How the file stores them.
+    pub layout: Layout,
 }
 
 impl Weights {
@@ -56,13 +102,21 @@ impl Weights {
         if !path.is_file() {
             return Err(format_err(path, "file", "not found"));
         }
-        let raw = candle_core::safetensors::load(path, device)
-            .map_err(|e| format_err(path, "safetensors", e.to_string()))?;
-        Self::from_tensors(raw, path)
+        let bytes = std::fs::read(path).map_err(super::io_err(path))?;
+        let bad = |e: String| format_err(path, "safetensors", e);
+        let (_, meta) =
+            safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
+        let metadata = meta.metadata().clone();
+        let raw = candle_core::safetensors::load_buffer(&bytes, device)
+            .map_err(|e| bad(e.to_string()))?;
+        drop(bytes);
+        let mut w = Self::from_tensors(raw, path)?;
+        w.layout.metadata = metadata;
+        Ok(w)
     }
 
     /// [`Self::read`] on tensors already in memory (`path` names them in
-    /// errors).
+    /// errors; the layout has no metadata).
     pub fn from_tensors(raw: HashMap<String, Tensor>, path: &Path) -> Result<Self> {
         if raw.is_empty() {
             return Err(format_err(path, "tensors", "the file holds no tensors"));
@@ -84,14 +138,26 @@ impl Weights {
         };
         let mut dtypes = BTreeMap::new();
         let mut tensors = HashMap::with_capacity(raw.len());
+        let mut files = Vec::with_capacity(raw.len());
         for (k, v) in raw {
             *dtypes.entry(format!("{:?}", v.dtype())).or_insert(0) += 1;
             let name = match naming {
                 Naming::LeRobot => k["model.".len()..].to_string(),
-                Naming::Openpi => k,
+                Naming::Openpi => k.clone(),
             };
+            files.push(FileTensor {
+                key: if name == LM_HEAD {
+                    EMBED.to_string()
+                } else {
+                    name.clone()
+                },
+                name: k,
+                dtype: v.dtype(),
+                dims: v.dims().to_vec(),
+            });
             tensors.insert(name, v);
         }
+        files.sort_by(|a, b| a.name.cmp(&b.name));
         // The LM's input embedding is tied to its output head; checkpoints
         // store one or the other (or both, equal).
         if let Some(head) = tensors.remove(LM_HEAD) {
@@ -102,8 +168,74 @@ impl Weights {
             naming,
             tensors,
             dtypes,
+            layout: Layout {
+                naming,
+                tensors: files,
+                metadata: None,
+            },
         })
     }
+}
+
+/// Writes `tensors` (by normalised name, as [`Weights::tensors`] and a
+/// [`build_trainable`] `VarMap` hold them) to the safetensors file `path`
+/// in `layout`: every tensor of the layout under its name in the file, in
+/// its dtype and shape (a tied `lm_head` from `embed_tokens`), with the
+/// layout's metadata, and nothing else. Written atomically (a temporary
+/// beside `path`, renamed into place).
+pub fn save_in_layout(
+    layout: &Layout,
+    tensors: &HashMap<String, Tensor>,
+    path: &Path,
+) -> Result<()> {
+    let mut out: Vec<(String, Tensor)> = Vec::with_capacity(layout.tensors.len());
+    let mut missing = Vec::new();
+    for f in &layout.tensors {
+        let Some(t) = tensors.get(&f.key) else {
+            missing.push(f.key.clone());
+            continue;
+        };
+        if t.dims() != f.dims.as_slice() {
+            return Err(format_err(
+                path,
+                &f.name,
+                format!("shape {:?}, the layout's is {:?}", t.dims(), f.dims),
+            ));
+        }
+        let t = t
+            .to_dtype(f.dtype)
+            .and_then(|t| t.to_device(&Device::Cpu))
+            .map_err(|e| format_err(path, &f.name, e.to_string()))?;
+        out.push((f.name.clone(), t));
+    }
+    if !missing.is_empty() {
+        return Err(format_err(
+            path,
+            "tensors",
+            format!(
+                "{} tensor(s) of the layout not given: {}",
+                missing.len(),
+                list(&missing)
+            ),
+        ));
+    }
+    let bytes = safetensors::tensor::serialize(
+        out.iter().map(|(n, t)| (n.as_str(), t)),
+        layout.metadata.clone(),
+    )
+    .map_err(|e| format_err(path, "safetensors", e.to_string()))?;
+    let core = |e: distal_core::Error| match e {
+        distal_core::Error::Io { path, source } => super::Error::Io { path, source },
+        other => format_err(path, "file", other.to_string()),
+    };
+    let io = super::io_err(path);
+    let pending = distal_core::atomic::PendingFile::new(path).map_err(core)?;
+    let mut f = pending.create().map_err(core)?;
+    f.write_all(&bytes)
+        .and_then(|()| f.sync_all())
+        .map_err(io)?;
+    drop(f);
+    pending.commit().map_err(core)
 }
 
 /// Serves a checkpoint's tensors to the network's constructor and records

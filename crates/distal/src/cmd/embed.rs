@@ -41,8 +41,9 @@ impl From<FeatureKind> for Pi05Features {
 /// Writes E.safetensors with `features` (N, d) float32, `index` and
 /// `episode_index` (N,) int64 (the frames embedded, in order). Results are
 /// cached by content hash (of the weights, config, tokenizer, the dataset's
-/// metadata and data files, the feature kind, prompt settings and frame
-/// selection) under --cache-dir; a hit copies the cached file.
+/// metadata and data files, the feature kind, prompt settings, image
+/// padding and frame selection) under --cache-dir; a hit copies the cached
+/// file.
 #[derive(Args, Debug)]
 #[command(after_help = "Examples:\n  \
     distal embed --model pi05_libero --dataset libero_train --features siglip --out train.safetensors\n  \
@@ -120,7 +121,9 @@ fn hash_tree(h: &mut Sha256, dir: &Path, exts: &[&str]) -> Result<()> {
 /// The cache key: every input that changes the features.
 fn cache_key(a: &EmbedArgs, frames: &[usize]) -> Result<String> {
     let mut h = Sha256::new();
-    h.update(b"distal-embed-v1\0");
+    // v2: non-square cameras are padded as the checkpoint's stack pads them
+    // (`--image-padding auto`), no longer always as openpi does.
+    h.update(b"distal-embed-v2\0");
     for f in ["config.json", "model.safetensors", "sizes.json"] {
         let p = a.model.model.join(f);
         if p.is_file() {
@@ -144,7 +147,13 @@ fn cache_key(a: &EmbedArgs, frames: &[usize]) -> Result<String> {
         &["json", "jsonl", "parquet"],
     )?;
     hash_tree(&mut h, &a.dataset.join("data"), &["parquet"])?;
-    h.update(format!("{:?}|{}|{:?}", a.features, a.model.dtype, a.model.cameras).as_bytes());
+    h.update(
+        format!(
+            "{:?}|{}|{:?}|{:?}",
+            a.features, a.model.dtype, a.model.cameras, a.model.image_padding
+        )
+        .as_bytes(),
+    );
     for f in frames {
         h.update(f.to_le_bytes());
     }
@@ -215,7 +224,7 @@ pub fn run(a: &EmbedArgs) -> Result<()> {
         pending.path(),
     )
     .with_context(|| a.out.display().to_string())?;
-    let bytes = std::fs::read(pending.path())?;
+    let bytes = std::fs::read(pending.path()).map_err(|e| pending.error(e))?;
     pending.commit()?;
     if !a.no_cache {
         std::fs::create_dir_all(&cache_dir).with_context(|| cache_dir.display().to_string())?;

@@ -10,9 +10,10 @@ use anyhow::{Context, Result, bail};
 use candle_core::{DType, Device, Tensor};
 use clap::{Args, Subcommand, ValueEnum};
 use distal::pipeline::pi05_finetune::{self, FinetuneConfig};
-use distal::pipeline::pi05_inputs::{Pi05Checkpoint, frame_images};
+use distal::pipeline::pi05_inputs::{LoadedPi05, Pi05Checkpoint, frame_images};
 use distal_data::{Column, Dataset};
 use distal_nn::flow::SampleOpts;
+use distal_nn::image::Padding;
 use distal_nn::pi05::normalize::Normalizer;
 use distal_nn::pi05::prompt::PromptFormat;
 use distal_nn::pi05::{self, Pi05, Pi05Config, Pi05Obs};
@@ -52,6 +53,30 @@ impl From<FormatArg> for PromptFormat {
         match f {
             FormatArg::Lerobot => PromptFormat::LeRobotState,
             FormatArg::Openpi => PromptFormat::OpenpiNoState,
+        }
+    }
+}
+
+/// How non-square camera images are padded to the model's square
+/// (`--image-padding`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum PaddingArg {
+    /// As the checkpoint's own stack pads them: LeRobot's for a checkpoint
+    /// in LeRobot's naming (`model.` prefix), openpi's for openpi's.
+    Auto,
+    /// LeRobot's pi0.5: padded in [0, 1] with -1, so -3 in the model input.
+    Lerobot,
+    /// openpi's: black, -1 in the model input.
+    Openpi,
+}
+
+impl PaddingArg {
+    /// The override (None: the checkpoint's own).
+    pub fn padding(self) -> Option<Padding> {
+        match self {
+            Self::Auto => None,
+            Self::Lerobot => Some(Padding::LeRobot),
+            Self::Openpi => Some(Padding::Openpi),
         }
     }
 }
@@ -98,6 +123,12 @@ pub struct ModelArgs {
     /// a camera are empty (masked out).
     #[arg(long = "camera", value_name = "KEY=SLOT")]
     pub cameras: Vec<String>,
+    /// How non-square camera images are padded to the model's square
+    /// resolution (the aspect ratio is kept): `auto` pads as the
+    /// checkpoint's own stack did in training (LeRobot's -3 for a
+    /// checkpoint in LeRobot's naming, openpi's -1 for openpi's naming).
+    #[arg(long, value_enum, default_value = "auto")]
+    pub image_padding: PaddingArg,
 }
 
 impl ModelArgs {
@@ -118,6 +149,7 @@ impl ModelArgs {
             prompt_format: self.prompt_format.into(),
             dtype: self.dtype(),
             cameras: self.cameras.clone(),
+            padding: self.image_padding.padding(),
         }
     }
 }
@@ -165,7 +197,7 @@ pub struct SampleArgs {
 fn sample(a: &SampleArgs) -> Result<()> {
     let device = Device::Cpu;
     let ckpt = a.model.checkpoint();
-    let model = ckpt.load(&device)?;
+    let LoadedPi05 { model, padding, .. } = ckpt.load(&device)?;
     let cfg = model.config().clone();
     let prompts = ckpt.prompts(&cfg)?;
     let norm = Normalizer::from_lerobot_dir(&a.model.model)?;
@@ -185,7 +217,8 @@ fn sample(a: &SampleArgs) -> Result<()> {
         cols.push("observation.state");
     }
     let frames = ds.read_frames(a.frame..a.frame + 1, Some(&cols))?;
-    let (images, image_masks) = frame_images(&frames, &slots, cfg.vision.image_size, &device)?;
+    let (images, image_masks) =
+        frame_images(&frames, &slots, cfg.vision.image_size, padding, &device)?;
     let task = match &a.task {
         Some(t) => t.clone(),
         None => ds
@@ -378,8 +411,10 @@ fn random_obs(cfg: &Pi05Config, views: usize, device: &Device) -> Result<Pi05Obs
 /// (the vision tower and the LM are frozen and run without gradient).
 ///
 /// `--out` becomes a pi0.5 checkpoint directory that `distal policy sample`,
-/// `distal embed` and `distal serve --policy pi05:DIR` load: the weights
-/// (openpi naming), the config, processor, sizes and tokenizer files.
+/// `distal embed` and `distal serve --policy pi05:DIR` load: the weights in
+/// the input's layout (its names, LeRobot's `model.` prefix and tied
+/// `lm_head` included, its dtypes and shapes), the config, processor, sizes
+/// and tokenizer files.
 /// Training checkpoints go to `--out/checkpoints`; `--resume` continues.
 /// Frames are held in memory (slots × 3 × S × S floats each).
 #[derive(Args, Debug)]

@@ -39,6 +39,12 @@ pub struct ServeArgs {
     /// pi0.5: the prompt the checkpoint was trained with.
     #[arg(long, value_enum, default_value = "lerobot")]
     pub prompt_format: super::policy::FormatArg,
+    /// pi0.5: how non-square camera images are padded to the model's
+    /// square resolution: `auto` pads as the checkpoint's own stack did in
+    /// training (LeRobot's -3 for a checkpoint in LeRobot's naming,
+    /// openpi's -1 for openpi's naming).
+    #[arg(long, value_enum, default_value = "auto")]
+    pub image_padding: super::policy::PaddingArg,
     /// Address to bind [default: 127.0.0.1; 0.0.0.0 exposes the server].
     #[arg(long)]
     pub host: Option<String>,
@@ -168,6 +174,9 @@ pub fn load_policy(a: &ServeArgs, c: &ServeConfig) -> Result<Box<dyn ServePolicy
     let spec = InputSpec {
         cameras: pc.cameras,
         image_size: pc.image_size(),
+        // The benchmark's policies see square images; a client's other
+        // shapes get openpi's padding.
+        padding: distal_nn::image::Padding::Openpi,
         state_dim: pc.state_dim,
     };
     tracing::info!(
@@ -194,19 +203,30 @@ fn load_pi05(a: &ServeArgs, c: &ServeConfig, dir: &Path) -> Result<Box<dyn Serve
         prompt_format: a.prompt_format.into(),
         dtype: candle_core::DType::F32,
         cameras: Vec::new(),
+        padding: a.image_padding.padding(),
     };
-    let model = m.load(&candle_core::Device::Cpu)?;
+    let loaded = m.load(&candle_core::Device::Cpu)?;
+    let (model, padding) = (loaded.model, loaded.padding);
     let cfg = model.config().clone();
     let prompts = m.prompts(&cfg)?;
     let norm = distal_nn::pi05::normalize::Normalizer::from_lerobot_dir(dir)?;
     let cameras = c.mapping.images.len().min(cfg.image_keys.len());
-    let p = Pi05ServePolicy::new(model, prompts, norm, cameras, c.euler_steps, c.seed)
-        .map_err(anyhow::Error::msg)
-        .with_context(|| format!("serving the pi0.5 checkpoint {}", dir.display()))?;
+    let p = Pi05ServePolicy::new(
+        model,
+        prompts,
+        norm,
+        cameras,
+        padding,
+        c.euler_steps,
+        c.seed,
+    )
+    .map_err(anyhow::Error::msg)
+    .with_context(|| format!("serving the pi0.5 checkpoint {}", dir.display()))?;
     tracing::info!(
         spec = ?p.input_spec(),
         shape = ?p.action_shape(),
         slots = ?cfg.image_keys,
+        padding = padding.name(),
         "pi0.5 loaded"
     );
     Ok(Box::new(p))

@@ -13,20 +13,26 @@
 //!
 //! The output directory becomes a pi0.5 checkpoint directory that `distal
 //! policy sample`, `distal embed` and `distal serve --policy pi05:DIR` load:
-//! the weights (openpi naming), the config, processor, sizes and tokenizer
-//! files, and `finetune.json`. Training checkpoints go to
-//! `out/checkpoints`; `resume` continues. Frames are held in memory (slots
-//! × 3 × S × S floats each).
+//! the weights in the input's layout (the same tensor names, LeRobot's
+//! `model.` prefix and tied `lm_head` included, dtypes, shapes and file
+//! metadata, so that LeRobot loads a fine-tuned LeRobot checkpoint as its
+//! own), the config, processor, sizes and tokenizer files, and
+//! `finetune.json`. Training checkpoints go to `out/checkpoints`; `resume`
+//! continues. Frames are held in memory (slots × 3 × S × S floats each),
+//! non-square cameras padded as the checkpoint's stack pads them
+//! ([`Pi05Checkpoint::padding_for`]).
 
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use candle_core::{Device, Tensor};
 use distal_data::{Column, Dataset};
+use distal_nn::image::Padding;
 use distal_nn::pi05::normalize::Normalizer;
 use distal_nn::pi05::train::{TrainSample, batch_loss, freeze_prefixes};
 use distal_nn::pi05::{self, Pi05Config};
-use distal_nn::train::{TrainConfig, Trainer, latest_checkpoint, save_varmap};
+use distal_nn::train::{TrainConfig, Trainer, latest_checkpoint};
 
 use super::pi05_inputs::{Pi05Checkpoint, frame_images};
 use crate::json::write_json;
@@ -69,13 +75,15 @@ pub struct FinetuneDone {
 
 /// Every frame of `ds` as a pi0.5 training sample, episode by episode
 /// (chunks do not cross episodes): the checkpoint's image slots filled
-/// from `slots`, the normalised state and action chunk, the task, and the
-/// frame's advantage label from `labels` (one per frame of `ds`, in order).
+/// from `slots` (padded as `pad` says), the normalised state and action
+/// chunk, the task, and the frame's advantage label from `labels` (one per
+/// frame of `ds`, in order).
 pub fn training_samples(
     ds: &Dataset,
     cfg: &Pi05Config,
     norm: &Normalizer,
     slots: &[Option<String>],
+    pad: Padding,
     labels: Option<&[bool]>,
     device: &Device,
 ) -> Result<Vec<TrainSample>> {
@@ -92,7 +100,7 @@ pub fn training_samples(
     let h = cfg.chunk_size;
     for e in ds.episodes() {
         let fr = ds.read_frames(e.frames(), Some(&cols))?;
-        let (images, masks) = frame_images(&fr, slots, cfg.vision.image_size, device)?;
+        let (images, masks) = frame_images(&fr, slots, cfg.vision.image_size, pad, device)?;
         let mut actions = fr
             .column("action")
             .and_then(Column::as_f32)
@@ -195,7 +203,9 @@ fn copy_side_files(dir: &Path, tokenizer: Option<&Path>, out: &Path) -> Result<(
 /// Copies `src` to `dst` through a temporary file beside it.
 fn copy_atomic(src: &Path, dst: &Path) -> Result<()> {
     let pending = distal_core::atomic::PendingFile::new(dst)?;
-    std::fs::copy(src, pending.path()).with_context(|| format!("copying {}", src.display()))?;
+    std::fs::copy(src, pending.path())
+        .map_err(|e| pending.error(e))
+        .with_context(|| format!("copying {}", src.display()))?;
     pending.commit()?;
     Ok(())
 }
@@ -228,13 +238,30 @@ pub fn finetune(
     action_dim(&ds, &pcfg)?;
     let label_values = labels.map(|p| read_labels(p, &ds)).transpose()?;
     let slots = ckpt.slot_cameras(&ds, &pcfg)?;
-    let samples = training_samples(&ds, &pcfg, &norm, &slots, label_values.as_deref(), &device)?;
+    // The weights first: their naming says how the images are padded.
+    let weights = pi05::Weights::read(&dir.join(pi05::MODEL_FILE), &device)?;
+    let pad = ckpt.padding_for(weights.naming);
+    let samples = training_samples(
+        &ds,
+        &pcfg,
+        &norm,
+        &slots,
+        pad,
+        label_values.as_deref(),
+        &device,
+    )?;
     let n = samples.len();
 
     std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create", out.display()))?;
-    let weights = pi05::Weights::read(&dir.join(pi05::MODEL_FILE), &device)?;
     let (model, varmap) = pi05::load::build_trainable(&weights, &pcfg, &device)?;
-    drop(weights);
+    // The output is written in the input's layout; the file's tensors the
+    // network does not use (the expert's `lm_head`) pass through as read.
+    let layout = weights.layout.clone();
+    let unused: HashMap<String, Tensor> = weights
+        .tensors
+        .into_iter()
+        .filter(|(k, _)| pi05::load::IGNORED.contains(&k.as_str()))
+        .collect();
     let ck_root = out.join("checkpoints");
     let tc = TrainConfig {
         steps: cfg.steps,
@@ -283,8 +310,17 @@ pub fn finetune(
         trainer.swap_ema()?;
     }
 
-    // A loadable checkpoint directory: the weights and the side files.
-    save_varmap(&varmap, &out.join(pi05::MODEL_FILE))?;
+    // A loadable checkpoint directory: the weights (as the input stored
+    // them) and the side files.
+    let mut tensors = unused;
+    {
+        let data = varmap
+            .data()
+            .lock()
+            .expect("the VarMap lock is never poisoned");
+        tensors.extend(data.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())));
+    }
+    pi05::load::save_in_layout(&layout, &tensors, &out.join(pi05::MODEL_FILE))?;
     copy_side_files(dir, ckpt.tokenizer.as_deref(), out)?;
     let losses = trainer.losses();
     let tail = &losses[losses.len().saturating_sub(100)..];
@@ -295,6 +331,7 @@ pub fn finetune(
         "frames": n,
         "steps": trainer.step_count(),
         "expert_only": pcfg.train_expert_only,
+        "image_padding": pad.name(),
         "label_dropout": dropout,
         "first_loss": losses.first(),
         "final_loss_mean_last_100": tail.iter().sum::<f64>() / tail.len().max(1) as f64,

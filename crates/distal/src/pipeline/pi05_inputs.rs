@@ -4,6 +4,10 @@
 //! image tensors ([`frame_images`]), and the frames' features, the kNN
 //! reward's inputs ([`embed_frames`]). `distal policy`, `distal embed`,
 //! `distal serve --policy pi05:DIR` and [`super::pi05_finetune`] use these.
+//!
+//! Non-square cameras are padded as the checkpoint's own stack pads them
+//! (LeRobot's -3 for a checkpoint in LeRobot's naming, openpi's -1 for one
+//! in openpi's; [`Pi05Checkpoint::padding`] overrides it).
 
 use std::path::PathBuf;
 
@@ -11,10 +15,10 @@ use anyhow::{Context, Result, bail};
 use candle_core::{DType, Device, Tensor};
 use distal_data::{Column, Dataset, Frames};
 use distal_nn::hf_tokenizer::HfTokenizer;
-use distal_nn::image::{Padding, rgb8_to_chw_padded};
+use distal_nn::image::{ABSENT, Padding, rgb8_to_chw_padded};
 use distal_nn::pi05::normalize::Normalizer;
 use distal_nn::pi05::prompt::{PromptBuilder, PromptFormat};
-use distal_nn::pi05::{self, Pi05, Pi05Config, Pi05Obs};
+use distal_nn::pi05::{self, Naming, Pi05, Pi05Config, Pi05Obs, Weights};
 
 use crate::progress;
 
@@ -34,9 +38,30 @@ pub struct Pi05Checkpoint {
     /// Dataset camera → image slot mappings, `DATASET_KEY=SLOT_KEY` (the
     /// CLI's `--camera`); cameras named like a slot map to it.
     pub cameras: Vec<String>,
+    /// How non-square images are padded (the CLI's `--image-padding`);
+    /// None: as the checkpoint's own stack pads them
+    /// ([`Naming::image_padding`]).
+    pub padding: Option<Padding>,
+}
+
+/// A loaded pi0.5 checkpoint.
+#[derive(Debug)]
+pub struct LoadedPi05 {
+    /// The network.
+    pub model: Pi05,
+    /// The naming its weights were in.
+    pub naming: Naming,
+    /// The padding its images get ([`Pi05Checkpoint::padding_for`]).
+    pub padding: Padding,
 }
 
 impl Pi05Checkpoint {
+    /// The padding of this checkpoint's images, given the naming of its
+    /// weights: the override, else that of the stack the naming belongs to.
+    pub fn padding_for(&self, naming: Naming) -> Padding {
+        self.padding.unwrap_or(naming.image_padding())
+    }
+
     /// The tokenizer file.
     pub fn tokenizer_path(&self) -> PathBuf {
         self.tokenizer
@@ -44,13 +69,21 @@ impl Pi05Checkpoint {
             .unwrap_or_else(|| self.model.join("tokenizer.json"))
     }
 
-    /// Loads the checkpoint.
-    pub fn load(&self, device: &Device) -> Result<Pi05> {
+    /// Loads the checkpoint (as [`pi05::load_dir`]), with the padding its
+    /// images get.
+    pub fn load(&self, device: &Device) -> Result<LoadedPi05> {
         let sp = progress::spinner("loading pi0.5");
-        let m = pi05::load_dir(&self.model, self.dtype, device)
-            .with_context(|| format!("loading the pi0.5 checkpoint {}", self.model.display()))?;
+        let what = || format!("loading the pi0.5 checkpoint {}", self.model.display());
+        let cfg = pi05::read_config(&self.model, None).with_context(what)?;
+        let weights =
+            Weights::read(&self.model.join(pi05::MODEL_FILE), device).with_context(what)?;
+        let model = pi05::load::build(&weights, &cfg, self.dtype, device).with_context(what)?;
         sp.finish_and_clear();
-        Ok(m)
+        Ok(LoadedPi05 {
+            model,
+            naming: weights.naming,
+            padding: self.padding_for(weights.naming),
+        })
     }
 
     /// The prompt builder over the tokenizer.
@@ -101,18 +134,18 @@ impl Pi05Checkpoint {
 }
 
 /// The images `(B, slots, 3, S, S)` and slot masks `(B, slots)` of the
-/// frames read with the slots' cameras, each resized with openpi's padding
-/// to `size` (an empty slot is all padding, masked out).
+/// frames read with the slots' cameras, each resized with padding `pad` to
+/// `size` (an empty slot is [`ABSENT`] everywhere, masked out).
 pub fn frame_images(
     frames: &Frames,
     slots: &[Option<String>],
     size: usize,
+    pad: Padding,
     device: &Device,
 ) -> Result<(Tensor, Tensor)> {
     let b = frames.len();
     let s = slots.len();
-    let pad = Padding::Openpi;
-    let mut data = vec![pad.value(); b * s * 3 * size * size];
+    let mut data = vec![ABSENT; b * s * 3 * size * size];
     let mut mask = vec![0u8; b * s];
     for (j, cam) in slots.iter().enumerate() {
         let Some(cam) = cam else { continue };
@@ -177,7 +210,7 @@ pub fn embed_frames(
         bail!("embedding needs batches of at least one frame");
     }
     let device = Device::Cpu;
-    let model = ckpt.load(&device)?;
+    let LoadedPi05 { model, padding, .. } = ckpt.load(&device)?;
     let cfg = model.config().clone();
     let slots = ckpt.slot_cameras(ds, &cfg)?;
     let post = kind == Pi05Features::PostLm;
@@ -209,7 +242,7 @@ pub fn embed_frames(
             j += 1;
         }
         let fr = ds.read_frames(frames[i]..frames[j - 1] + 1, Some(&cols))?;
-        let (images, masks) = frame_images(&fr, &slots, cfg.vision.image_size, &device)?;
+        let (images, masks) = frame_images(&fr, &slots, cfg.vision.image_size, padding, &device)?;
         let feats = if post {
             let prompts = prompts.as_ref().expect("post-LM has prompts");
             let norm = norm.as_ref().expect("post-LM has stats");
