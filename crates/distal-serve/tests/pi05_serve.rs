@@ -83,6 +83,8 @@ fn pi05_answers_with_its_own_chunk() {
     let (h, d) = served.action_shape();
     let spec = served.input_spec().unwrap();
     assert_eq!((spec.cameras, spec.image_size, spec.state_dim), (2, 32, 6));
+    // The mapping pads non-square images as the policy's checkpoint says.
+    assert_eq!(spec.padding, Padding::LeRobot);
     let cfg = ServeConfig {
         port: 0,
         mapping: mapping_cfg(),

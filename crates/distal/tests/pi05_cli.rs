@@ -703,7 +703,8 @@ fn non_square_cameras_get_the_padding_of_the_checkpoints_stack() {
 /// `pi05_finetune::finetune`) writes the checkpoint in the layout it read:
 /// for LeRobot-written checkpoints (f32, and bf16 with f32 norms), the same
 /// tensor names (`model.` prefix, both tied `lm_head`s), dtypes, shapes and
-/// file metadata; the expert's tensors change, the frozen ones do not.
+/// file metadata, and likewise openpi's names for an openpi checkpoint;
+/// the expert's tensors change, the frozen ones do not.
 /// With `DISTAL_FINETUNE_OUT=DIR` set, the f32 output is also copied to
 /// DIR (`tools/fixtures/check_finetune_lerobot.py` loads it with LeRobot).
 #[test]
@@ -724,7 +725,7 @@ fn finetune_writes_the_checkpoint_in_the_layout_it_read() {
         seed: 0,
         resume: false,
     };
-    for weights in ["lerobot", "bf16"] {
+    for weights in ["lerobot", "bf16", "openpi"] {
         let ckpt = checkpoint_with(tmp.path(), &format!("in_{weights}"), weights);
         let out = tmp.path().join(format!("out_{weights}"));
         let done = finetune(
@@ -747,12 +748,14 @@ fn finetune_writes_the_checkpoint_in_the_layout_it_read() {
             .iter()
             .map(|t| t.name.as_str())
             .collect();
-        assert!(names.iter().all(|n| n.starts_with("model.")), "{weights}");
+        let prefix = if weights == "openpi" { "" } else { "model." };
+        assert!(names.iter().all(|n| n.starts_with(prefix)), "{weights}");
         for tied in [
-            "model.paligemma_with_expert.paligemma.lm_head.weight",
-            "model.paligemma_with_expert.gemma_expert.lm_head.weight",
+            "paligemma_with_expert.paligemma.lm_head.weight",
+            "paligemma_with_expert.gemma_expert.lm_head.weight",
         ] {
-            assert!(names.contains(&tied), "{weights}: {tied} dropped");
+            let tied = format!("{prefix}{tied}");
+            assert!(names.contains(&tied.as_str()), "{weights}: {tied} dropped");
         }
         if weights == "bf16" {
             assert!(after.dtypes.contains_key("BF16") && after.dtypes.contains_key("F32"));
