@@ -658,6 +658,7 @@ fn one_experiment_at_a_time_per_run_directory() {
 
     // A run killed with SIGKILL while it holds the lock leaves the file but
     // not the lock: `--resume` runs.
+    let child_log = tmp.path().join("child.stderr");
     let mut child = Command::new(env!("CARGO_BIN_EXE_distal"))
         .args([
             "experiment",
@@ -668,7 +669,7 @@ fn one_experiment_at_a_time_per_run_directory() {
             "--resume",
         ])
         .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
+        .stderr(std::fs::File::create(&child_log).unwrap())
         .spawn()
         .unwrap();
     let pid = child.id().to_string();
@@ -679,10 +680,12 @@ fn one_experiment_at_a_time_per_run_directory() {
             .map(|s| s.trim().to_string())
     };
     while holder().as_deref() != Some(pid.as_str()) {
-        assert!(
-            child.try_wait().unwrap().is_none(),
-            "the run ended before it was killed"
-        );
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!(
+                "the run ended ({status}) before it was killed; its stderr:\n{}",
+                std::fs::read_to_string(&child_log).unwrap_or_default()
+            );
+        }
         assert!(Instant::now() < deadline, "the run never took the lock");
         std::thread::sleep(Duration::from_millis(1));
     }
