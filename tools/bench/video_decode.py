@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Decoded frames/s: distal's video decoder vs LeRobot's own, same file, same threads.
+"""Decoded frames/s: distal's two video decoders vs LeRobot's own, same file, same threads.
 
 Makes two test videos with LeRobot's own encoder (lerobot.datasets.video_utils
 .encode_video_frames: libsvtav1 and h264, yuv420p, g=2, crf=30, as LeRobot
@@ -12,15 +12,22 @@ then decodes every frame of each file:
     for "pyav"; torch.set_num_threads(1). A fresh decoder cache each run, so
     opening the file is timed, as on distal's side.
   - torchcodec alone (uint8, no conversion to float), for reference.
-  - distal: `distal dataset bench-decode FILE --decoder-threads 1 --repeat 1`
-    (decode + conversion to RGB8; it times itself, excluding process start).
+  - distal: `distal dataset bench-decode FILE --decoder-threads 1 --repeat 1
+    --decoder native|ffmpeg` (decode + conversion to RGB8; it times itself,
+    excluding process start): "native" is the default build's pure-Rust path
+    (re_mp4, rav1d without assembly, OpenH264), "ffmpeg" the `ffmpeg`
+    feature's (the system FFmpeg). One binary built with the feature runs
+    both (the native path is the same code in either build).
 
 Runs are interleaved (distal, lerobot, distal, ...) ROUNDS times and the best
 of each is reported, to damp noise from other processes on the machine.
 
 Pins: lerobot==0.4.4, torchcodec==0.10.0, av==15.1.0, torch==2.10.0.
-Run (after `cargo build --release -p distal`):
-    /work/pylerobot/bin/python tools/bench/video_decode.py [ROUNDS]
+Run from the repository root:
+    python3 -m venv .venv
+    .venv/bin/pip install lerobot==0.4.4 torch==2.10.0 torchcodec==0.10.0 av==15.1.0
+    cargo build --release --features ffmpeg
+    .venv/bin/python tools/bench/video_decode.py [ROUNDS]
 """
 
 import json
@@ -94,12 +101,13 @@ def torchcodec_raw_fps(path: pathlib.Path) -> float:
     return N / dt
 
 
-def distal_fps(path: pathlib.Path) -> float:
+def distal_fps(path: pathlib.Path, decoder: str) -> float:
     r = subprocess.run(
-        [str(DISTAL), "dataset", "bench-decode", str(path), "--decoder-threads", "1", "--repeat", "1"],
+        [str(DISTAL), "dataset", "bench-decode", str(path), "--decoder-threads", "1", "--repeat", "1",
+         "--decoder", decoder],
         check=True, capture_output=True, text=True)
     v = json.loads(r.stdout.strip().splitlines()[-1])
-    assert v["frames"] == N, v
+    assert v["frames"] == N and v["decoder"] == decoder, v
     return v["fps"]
 
 
@@ -111,22 +119,25 @@ def main() -> None:
         vids = make_videos(pathlib.Path(d))
         rows = []
         for codec, p in vids.items():
-            best = {"distal": 0.0, "torchcodec": 0.0, "pyav": 0.0, "raw": 0.0}
+            best = {"native": 0.0, "ffmpeg": 0.0, "torchcodec": 0.0, "pyav": 0.0, "raw": 0.0}
             lerobot_fps(p, "torchcodec")  # warm-up (page cache, library init)
-            distal_fps(p)
+            distal_fps(p, "native")
+            distal_fps(p, "ffmpeg")
             for _ in range(rounds):
-                best["distal"] = max(best["distal"], distal_fps(p))
+                best["native"] = max(best["native"], distal_fps(p, "native"))
+                best["ffmpeg"] = max(best["ffmpeg"], distal_fps(p, "ffmpeg"))
                 best["torchcodec"] = max(best["torchcodec"], lerobot_fps(p, "torchcodec"))
                 best["pyav"] = max(best["pyav"], lerobot_fps(p, "pyav"))
                 best["raw"] = max(best["raw"], torchcodec_raw_fps(p))
             rows.append((codec, p.stat().st_size, best))
     print(f"{W}x{H}, {N} frames, 1 decoder thread, best of {rounds} interleaved rounds")
     print("frames/s:")
-    print(f"{'codec':<10} {'MB':>6} {'distal':>9} {'lerobot(torchcodec)':>20} {'lerobot(pyav)':>14} "
-          f"{'torchcodec uint8':>17} {'distal/lerobot':>15} {'distal/torchcodec uint8':>24}")
+    print(f"{'codec':<10} {'MB':>6} {'native':>8} {'ffmpeg':>8} {'lerobot(torchcodec)':>20} {'lerobot(pyav)':>14} "
+          f"{'torchcodec uint8':>17} {'native/lerobot':>15} {'native/pyav':>12} {'ffmpeg/lerobot':>15}")
     for codec, size, b in rows:
-        print(f"{codec:<10} {size / 1e6:6.2f} {b['distal']:9.1f} {b['torchcodec']:20.1f} {b['pyav']:14.1f} "
-              f"{b['raw']:17.1f} {b['distal'] / b['torchcodec']:14.2f}x {b['distal'] / b['raw']:23.2f}x")
+        print(f"{codec:<10} {size / 1e6:6.2f} {b['native']:8.1f} {b['ffmpeg']:8.1f} {b['torchcodec']:20.1f} "
+              f"{b['pyav']:14.1f} {b['raw']:17.1f} {b['native'] / b['torchcodec']:14.2f}x "
+              f"{b['native'] / b['pyav']:11.2f}x {b['ffmpeg'] / b['torchcodec']:14.2f}x")
 
 
 if __name__ == "__main__":

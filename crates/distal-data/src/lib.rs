@@ -48,6 +48,11 @@ pub mod stats;
 mod v21;
 mod value;
 mod video;
+mod videocodec;
+#[cfg(feature = "ffmpeg")]
+mod videoenc;
+#[cfg(not(feature = "ffmpeg"))]
+#[path = "videoenc_none.rs"]
 mod videoenc;
 mod writer;
 
@@ -73,8 +78,11 @@ pub use labels::{SuccessLabels, VARIANT_NAMES_PATH};
 pub use reader::{Dataset, FrameStream, Frames};
 pub use stats::FeatureStats;
 pub use value::{Column, Frame, RgbImage, Value};
-pub use video::{DEFAULT_FRAME_CACHE_BYTES, decode_all_frames};
-pub use videoenc::VideoCodec;
+pub use video::{
+    DEFAULT_FRAME_CACHE_BYTES, VideoBackend, decode_all_frames, decode_all_frames_with,
+    decode_frames_with,
+};
+pub use videocodec::VideoCodec;
 pub use writer::{DatasetWriter, WriterOptions};
 
 #[cfg(test)]

@@ -23,7 +23,9 @@ use crate::meta_v30::{VIDEO_CHUNK_INDEX, video_column};
 use crate::sidecar::{SIDECAR_PATH, parse_sidecar};
 use crate::stats::{FeatureStats, parse_stats_json};
 use crate::value::{Column, RgbImage};
-use crate::video::{DEFAULT_FRAME_CACHE_BYTES, FrameCache, SharedCache, VideoReader};
+use crate::video::{
+    DEFAULT_FRAME_CACHE_BYTES, FrameCache, SharedCache, VideoBackend, VideoReader,
+};
 
 /// A run of frames: the default columns, plus the requested features.
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -97,14 +99,20 @@ impl VideoPool {
     /// At most this many files open at once (v2.1 opens one per episode).
     const MAX_OPEN: usize = 8;
 
-    fn get(&mut self, path: &Path, field: &str, threads: usize) -> Result<&mut VideoReader> {
+    fn get(
+        &mut self,
+        path: &Path,
+        field: &str,
+        threads: usize,
+        backend: VideoBackend,
+    ) -> Result<&mut VideoReader> {
         if let Some(i) = self.readers.iter().position(|(p, _)| p == path) {
             return Ok(&mut self.readers[i].1);
         }
         if self.readers.len() >= Self::MAX_OPEN {
             self.readers.remove(0);
         }
-        let r = VideoReader::open(path, field, threads)?;
+        let r = VideoReader::open(path, field, threads, backend)?;
         self.readers.push((path.to_path_buf(), r));
         Ok(&mut self.readers.last_mut().expect("just pushed").1)
     }
@@ -173,8 +181,10 @@ pub struct Dataset {
     episode_fields: Vec<serde_json::Map<String, Json>>,
     /// Decoded video frames, bounded (shared by clones).
     cache: SharedCache,
-    /// Decoder threads per video (0: FFmpeg's choice).
+    /// Decoder threads per video (0: the decoder's choice).
     video_threads: usize,
+    /// Which decoder reads mp4 video.
+    video_backend: VideoBackend,
 }
 
 impl Dataset {
@@ -314,6 +324,7 @@ impl Dataset {
                 DEFAULT_FRAME_CACHE_BYTES,
             ))),
             video_threads: 0,
+            video_backend: VideoBackend::Auto,
         })
     }
 
@@ -558,9 +569,18 @@ impl Dataset {
         (c.len(), c.used_bytes())
     }
 
-    /// Decoder threads per video stream (0, the default: FFmpeg's choice).
+    /// Decoder threads per video stream (0, the default: the decoder's
+    /// choice, about one per core).
     pub fn with_video_threads(mut self, threads: usize) -> Self {
         self.video_threads = threads;
+        self
+    }
+
+    /// Which decoder reads mp4 video (default [`VideoBackend::Auto`]:
+    /// FFmpeg with the `ffmpeg` feature, else the native one). The frame
+    /// cache is shared by clones whatever their decoder.
+    pub fn with_video_backend(mut self, backend: VideoBackend) -> Self {
+        self.video_backend = backend;
         self
     }
 
@@ -615,7 +635,7 @@ impl Dataset {
                     format!("episode {ep}'s timestamps do not increase"),
                 ));
             }
-            let reader = pool.get(&path, &feat.name, self.video_threads)?;
+            let reader = pool.get(&path, &feat.name, self.video_threads, self.video_backend)?;
             let imgs = reader.frames_at(&times, tolerance)?;
             let mut c = self.lock_cache();
             for (k, img) in (i..j).zip(imgs) {

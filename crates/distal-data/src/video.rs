@@ -1,6 +1,14 @@
-//! Video features: decode mp4 (AV1, H.264, anything the system's FFmpeg
-//! decodes) to RGB8 frames through `ffmpeg-next`, and a bounded frame
-//! cache.
+//! Video features: decode mp4 to RGB8 frames, and a bounded frame cache.
+//!
+//! Two decoders ([`VideoBackend`]):
+//!
+//! - **native** (always built, the default without the `ffmpeg` feature):
+//!   mp4 demuxing with `re_mp4`, AV1 with `re_rav1d` (dav1d's Rust port,
+//!   8-bit, built without assembly) and H.264 with OpenH264 (its bundled
+//!   source), then the same YUV → RGB conversion as FFmpeg's libswscale
+//!   (`native.rs`, `yuv.rs`). No system library.
+//! - **ffmpeg** (the `ffmpeg` feature, then the default): the system
+//!   FFmpeg through `ffmpeg-next`, for every codec it has (`ffmpeg.rs`).
 //!
 //! Frames are looked up as LeRobot does: the frame of an episode at
 //! timestamp `t` is the frame of its mp4 whose presentation time
@@ -11,55 +19,115 @@
 
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, Mutex, Once};
-
-use ff::format::Pixel;
-use ff::software::scaling;
-use ffmpeg_next as ff;
+use std::sync::{Arc, Mutex};
 
 use crate::error::{Error, Result};
 use crate::value::RgbImage;
+
+#[cfg(feature = "ffmpeg")]
+pub(crate) mod ffmpeg;
+mod native;
+pub(crate) mod yuv;
 
 /// How far ahead of the decoder's position a request may be and still be
 /// reached by decoding on instead of seeking (seconds).
 const DECODE_ON_S: f64 = 2.0;
 
-pub(crate) fn init() {
-    static INIT: Once = Once::new();
-    INIT.call_once(|| {
-        // Registers nothing on FFmpeg >= 4 but is the documented entry
-        // point; quiet FFmpeg's own stderr logging (errors come back as
-        // values).
-        let _ = ff::init();
-        ff::util::log::set_level(ff::util::log::Level::Fatal);
-    });
+/// Which decoder reads mp4 video.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum VideoBackend {
+    /// FFmpeg when distal-data is built with its `ffmpeg` feature, else
+    /// [`VideoBackend::Native`].
+    #[default]
+    Auto,
+    /// Pure Rust demuxing, `rav1d` (AV1, 8-bit) and OpenH264 (H.264): no
+    /// system library.
+    Native,
+    /// The system FFmpeg (every codec it has); needs the `ffmpeg` feature.
+    Ffmpeg,
 }
 
-/// An RGB/YUV converter that may move between threads.
-pub(crate) struct Scaler(pub(crate) scaling::Context);
+impl VideoBackend {
+    /// Whether this build has the FFmpeg decoder (the `ffmpeg` feature).
+    pub const FFMPEG_BUILT: bool = cfg!(feature = "ffmpeg");
 
-// SAFETY: `scaling::Context` wraps an `SwsContext*` that this value owns
-// exclusively (created by `sws_getContext`, freed on drop, never shared or
-// aliased). libswscale keeps no thread-local or thread-affine state in it;
-// FFmpeg only forbids *concurrent* use of one context, and `Scaler` is not
-// `Sync`, so it is only ever used through `&mut` from one thread at a time.
-// Moving it to another thread is therefore sound.
-unsafe impl Send for Scaler {}
+    /// The decoder `Auto` stands for in this build.
+    pub fn resolve(self) -> VideoBackend {
+        match self {
+            VideoBackend::Auto if Self::FFMPEG_BUILT => VideoBackend::Ffmpeg,
+            VideoBackend::Auto => VideoBackend::Native,
+            b => b,
+        }
+    }
 
-/// An open mp4: demuxer, decoder and RGB converter for its first video
-/// stream, with the decode position kept so that consecutive requests
-/// decode on without seeking.
+    /// `native` or `ffmpeg` (after [`resolve`](Self::resolve)).
+    pub fn name(self) -> &'static str {
+        match self.resolve() {
+            VideoBackend::Ffmpeg => "ffmpeg",
+            _ => "native",
+        }
+    }
+}
+
+impl std::str::FromStr for VideoBackend {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s.to_ascii_lowercase().as_str() {
+            "auto" => Ok(VideoBackend::Auto),
+            "native" | "rust" => Ok(VideoBackend::Native),
+            "ffmpeg" => Ok(VideoBackend::Ffmpeg),
+            other => Err(format!(
+                "unknown video decoder {other:?} (auto, native or ffmpeg)"
+            )),
+        }
+    }
+}
+
+/// The error for FFmpeg-only work in a build without the `ffmpeg` feature.
+#[cfg_attr(feature = "ffmpeg", allow(dead_code))]
+pub(crate) fn needs_ffmpeg(what: &str) -> Error {
+    Error::Usage(format!(
+        "{what} needs distal-data's `ffmpeg` feature, which this build lacks: \
+         rebuild with `cargo build --release --features ffmpeg` (the system \
+         FFmpeg dev packages are needed; see the README)"
+    ))
+}
+
+/// One decoder's frames in presentation order.
+enum Source {
+    Native(Box<native::NativeSource>),
+    #[cfg(feature = "ffmpeg")]
+    Ffmpeg(Box<ffmpeg::FfmpegSource>),
+}
+
+impl Source {
+    /// Restart at the last keyframe at or before `t` seconds.
+    fn seek(&mut self, t: f64) -> Result<()> {
+        match self {
+            Source::Native(s) => s.seek(t),
+            #[cfg(feature = "ffmpeg")]
+            Source::Ffmpeg(s) => s.seek(t),
+        }
+    }
+
+    /// The next frame (presentation time in seconds, RGB8); `None` at the
+    /// end of the file.
+    fn next_frame(&mut self) -> Result<Option<(f64, RgbImage)>> {
+        match self {
+            Source::Native(s) => s.next_frame(),
+            #[cfg(feature = "ffmpeg")]
+            Source::Ffmpeg(s) => s.next_frame(),
+        }
+    }
+}
+
+/// An open mp4: one decoder's frames of its first video stream, with the
+/// decode position kept so that consecutive requests decode on without
+/// seeking.
 pub(crate) struct VideoReader {
     path: PathBuf,
     field: String,
-    input: ff::format::context::Input,
-    stream: usize,
-    time_base: f64,
-    decoder: ff::decoder::Video,
-    scaler: Option<(Pixel, u32, u32, Scaler)>,
-    /// Reused decoder output and RGB buffers (no allocation per frame).
-    frame: ff::frame::Video,
-    rgb: ff::frame::Video,
+    source: Source,
     /// Decoded frames not consumed yet, in presentation order.
     pending: VecDeque<(f64, RgbImage)>,
     /// Presentation time of the last decoded frame.
@@ -79,49 +147,33 @@ impl std::fmt::Debug for VideoReader {
 }
 
 impl VideoReader {
-    /// Open `path` (named `field` in errors); `threads` decoder threads
-    /// (0: FFmpeg's choice).
-    pub(crate) fn open(path: &Path, field: &str, threads: usize) -> Result<Self> {
-        init();
-        let bad = |m: String| Error::format(path, field, m);
+    /// Open `path` (named `field` in errors) with `backend`; `threads`
+    /// decoder threads (0: the decoder's choice).
+    pub(crate) fn open(
+        path: &Path,
+        field: &str,
+        threads: usize,
+        backend: VideoBackend,
+    ) -> Result<Self> {
         if !path.is_file() {
             return Err(Error::Missing {
                 path: path.to_path_buf(),
                 what: "video file named by the episode metadata",
             });
         }
-        let input = ff::format::input(&path).map_err(|e| bad(format!("cannot open video: {e}")))?;
-        let st = input
-            .streams()
-            .best(ff::media::Type::Video)
-            .ok_or_else(|| bad("the file has no video stream".into()))?;
-        let stream = st.index();
-        let tb = st.time_base();
-        if tb.denominator() == 0 {
-            return Err(bad("video stream has a zero time base".into()));
-        }
-        let time_base = f64::from(tb.numerator()) / f64::from(tb.denominator());
-        let mut ctx = ff::codec::context::Context::from_parameters(st.parameters())
-            .map_err(|e| bad(format!("video codec parameters: {e}")))?;
-        ctx.set_threading(ff::codec::threading::Config {
-            kind: ff::codec::threading::Type::Frame,
-            count: threads,
-            ..Default::default()
-        });
-        let decoder = ctx
-            .decoder()
-            .video()
-            .map_err(|e| bad(format!("no decoder for this video's codec: {e}")))?;
+        let source = match backend.resolve() {
+            #[cfg(feature = "ffmpeg")]
+            VideoBackend::Ffmpeg => {
+                Source::Ffmpeg(Box::new(ffmpeg::FfmpegSource::open(path, field, threads)?))
+            }
+            #[cfg(not(feature = "ffmpeg"))]
+            VideoBackend::Ffmpeg => return Err(needs_ffmpeg("the FFmpeg video decoder")),
+            _ => Source::Native(Box::new(native::NativeSource::open(path, field, threads)?)),
+        };
         Ok(VideoReader {
             path: path.to_path_buf(),
             field: field.to_string(),
-            input,
-            stream,
-            time_base,
-            decoder,
-            scaler: None,
-            frame: ff::frame::Video::empty(),
-            rgb: ff::frame::Video::empty(),
+            source,
             pending: VecDeque::new(),
             position: None,
             eof: false,
@@ -134,12 +186,7 @@ impl VideoReader {
     }
 
     fn seek(&mut self, t: f64) -> Result<()> {
-        let us = (t.max(0.0) * 1e6).floor() as i64;
-        // The last keyframe at or before `t`.
-        self.input
-            .seek(us, ..us + 1)
-            .map_err(|e| self.err(format!("seek to {t:.4} s failed: {e}")))?;
-        self.decoder.flush();
+        self.source.seek(t)?;
         self.pending.clear();
         self.position = None;
         self.eof = false;
@@ -148,84 +195,22 @@ impl VideoReader {
 
     /// Decode one more frame into `pending`; false at the end of the file.
     fn decode_one(&mut self) -> Result<bool> {
-        loop {
-            match self.decoder.receive_frame(&mut self.frame) {
-                Ok(()) => {
-                    let pts = self
-                        .frame
-                        .timestamp()
-                        .or(self.frame.pts())
-                        .ok_or_else(|| self.err("decoded frame has no timestamp".into()))?;
-                    let t = pts as f64 * self.time_base;
-                    let img = self.convert_rgb()?;
-                    self.decoded += 1;
-                    self.position = Some(t);
-                    self.pending.push_back((t, img));
-                    return Ok(true);
-                }
-                Err(ff::Error::Eof) => return Ok(false),
-                Err(ff::Error::Other { errno }) if errno == ff::util::error::EAGAIN => {}
-                Err(e) => return Err(self.err(format!("video decode failed: {e}"))),
+        if self.eof {
+            return Ok(false);
+        }
+        match self.source.next_frame()? {
+            Some((t, img)) => {
+                self.decoded += 1;
+                self.position = Some(t);
+                self.pending.push_back((t, img));
+                Ok(true)
             }
-            if self.eof {
-                return Ok(false);
-            }
-            // Feed the next packet of our stream (or EOF).
-            let mut fed = false;
-            for (s, packet) in self.input.packets() {
-                if s.index() == self.stream {
-                    self.decoder.send_packet(&packet).map_err(|e| {
-                        Error::format(&self.path, &self.field, format!("corrupt video data: {e}"))
-                    })?;
-                    fed = true;
-                    break;
-                }
-            }
-            if !fed {
+            None => {
                 self.eof = true;
-                self.decoder
-                    .send_eof()
-                    .map_err(|e| self.err(format!("video decode failed at the end: {e}")))?;
+                Ok(false)
             }
         }
     }
-
-    fn convert_rgb(&mut self) -> Result<RgbImage> {
-        let frame = &self.frame;
-        let (fmt, w, h) = (frame.format(), frame.width(), frame.height());
-        if w == 0 || h == 0 {
-            return Err(self.err("decoded an empty frame".into()));
-        }
-        if !matches!(&self.scaler, Some((f, ww, hh, _)) if *f == fmt && *ww == w && *hh == h) {
-            let sc = scaling::Context::get(fmt, w, h, Pixel::RGB24, w, h, scaling::Flags::BILINEAR)
-                .map_err(|e| self.err(format!("cannot convert {fmt:?} to RGB: {e}")))?;
-            self.scaler = Some((fmt, w, h, Scaler(sc)));
-            self.rgb = ff::frame::Video::empty();
-        }
-        let (_, _, _, sc) = self.scaler.as_mut().expect("set above");
-        let rgb = &mut self.rgb;
-        sc.0.run(&self.frame, rgb).map_err(|e| {
-            Error::format(
-                &self.path,
-                &self.field,
-                format!("RGB conversion failed: {e}"),
-            )
-        })?;
-        let stride = rgb.stride(0);
-        let row = w as usize * 3;
-        let src = rgb.data(0);
-        let data = if stride == row {
-            src[..row * h as usize].to_vec()
-        } else {
-            let mut data = Vec::with_capacity(row * h as usize);
-            for y in 0..h as usize {
-                data.extend_from_slice(&src[y * stride..y * stride + row]);
-            }
-            data
-        };
-        RgbImage::new(w, h, data)
-    }
-
     /// The frames presented nearest to each time in `times` (seconds into
     /// the file, ascending), each within `tolerance` seconds.
     pub(crate) fn frames_at(&mut self, times: &[f64], tolerance: f64) -> Result<Vec<RgbImage>> {
@@ -302,10 +287,28 @@ impl VideoReader {
 }
 
 /// Decode every frame of the first video stream of `path` to RGB8 with
-/// `threads` decoder threads (0: FFmpeg's choice) and return how many
-/// there were; the frames are dropped (for benchmarks and checks).
+/// `threads` decoder threads (0: the decoder's choice) and return how many
+/// there were; the frames are dropped (for benchmarks and checks). Uses
+/// [`VideoBackend::Auto`].
 pub fn decode_all_frames(path: &Path, threads: usize) -> Result<u64> {
-    VideoReader::open(path, "video", threads)?.decode_all()
+    decode_all_frames_with(path, threads, VideoBackend::Auto)
+}
+
+/// [`decode_all_frames`] with the given decoder.
+pub fn decode_all_frames_with(path: &Path, threads: usize, backend: VideoBackend) -> Result<u64> {
+    VideoReader::open(path, "video", threads, backend)?.decode_all()
+}
+
+/// Every frame of the first video stream of `path`, decoded to RGB8 with
+/// `backend`, with its presentation time in seconds (for checks: it holds
+/// all of them in memory).
+pub fn decode_frames_with(path: &Path, backend: VideoBackend) -> Result<Vec<(f64, RgbImage)>> {
+    let mut r = VideoReader::open(path, "video", 1, backend)?;
+    let mut out = Vec::new();
+    while r.decode_one()? {
+        out.extend(r.pending.drain(..));
+    }
+    Ok(out)
 }
 
 /// A bounded least-recently-used cache of decoded video frames, keyed by

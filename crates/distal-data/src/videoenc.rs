@@ -1,6 +1,7 @@
 //! Encode RGB8 frames to an mp4 (AV1 or H.264, yuv420p) through
 //! `ffmpeg-next`, with LeRobot's encoder settings (`g = 2`, `crf = 30`;
-//! SVT-AV1 preset 12).
+//! SVT-AV1 preset 12). Only with the `ffmpeg` feature (`videoenc_none.rs`
+//! stands in without it).
 
 use std::path::{Path, PathBuf};
 
@@ -11,41 +12,13 @@ use ffmpeg_next as ff;
 
 use crate::error::{Error, Result};
 use crate::value::RgbImage;
+use crate::videocodec::VideoCodec;
 
-/// The codec of video features written by [`crate::DatasetWriter`].
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum VideoCodec {
-    /// AV1 (LeRobot's default): FFmpeg's `libsvtav1`, else `libaom-av1`.
-    Av1,
-    /// H.264: FFmpeg's `libx264`, else `libopenh264`.
-    H264,
-}
-
-impl VideoCodec {
-    /// `video.codec` in `info.json`, as LeRobot records it.
-    pub fn info_name(self) -> &'static str {
-        match self {
-            VideoCodec::Av1 => "av1",
-            VideoCodec::H264 => "h264",
-        }
-    }
-
-    fn encoders(self) -> &'static [&'static str] {
-        match self {
-            VideoCodec::Av1 => &["libsvtav1", "libaom-av1"],
-            VideoCodec::H264 => &["libx264", "libopenh264"],
-        }
-    }
-}
-
-impl std::str::FromStr for VideoCodec {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s.to_ascii_lowercase().as_str() {
-            "av1" | "libsvtav1" => Ok(VideoCodec::Av1),
-            "h264" | "libx264" => Ok(VideoCodec::H264),
-            other => Err(format!("unknown video codec {other:?} (av1 or h264)")),
-        }
+/// FFmpeg's encoders for `codec`, in order of preference.
+fn encoders(codec: VideoCodec) -> &'static [&'static str] {
+    match codec {
+        VideoCodec::Av1 => &["libsvtav1", "libaom-av1"],
+        VideoCodec::H264 => &["libx264", "libopenh264"],
     }
 }
 
@@ -54,7 +27,7 @@ pub(crate) struct VideoEncoder {
     field: String,
     octx: ff::format::context::Output,
     enc: ff::encoder::video::Encoder,
-    scaler: crate::video::Scaler,
+    scaler: crate::video::ffmpeg::Scaler,
     stream: usize,
     enc_tb: Rational,
     st_tb: Rational,
@@ -82,7 +55,7 @@ impl VideoEncoder {
         height: u32,
         fps: u32,
     ) -> Result<Self> {
-        crate::video::init();
+        crate::video::ffmpeg::init();
         let bad = |m: String| Error::format(path, field, m);
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
@@ -100,7 +73,7 @@ impl VideoEncoder {
         // libaom then takes over).
         let mut tried = Vec::new();
         let mut opened = None;
-        for name in codec.encoders() {
+        for name in encoders(codec) {
             let Some(c) = ff::encoder::find_by_name(name) else {
                 tried.push(format!("{name}: not in this FFmpeg"));
                 continue;
@@ -174,7 +147,7 @@ impl VideoEncoder {
             field: field.to_string(),
             octx,
             enc,
-            scaler: crate::video::Scaler(scaler),
+            scaler: crate::video::ffmpeg::Scaler(scaler),
             stream,
             enc_tb,
             st_tb,

@@ -35,7 +35,8 @@ use crate::stats::{
     stats_json,
 };
 use crate::value::{Frame, RgbImage, Value};
-use crate::videoenc::{VideoCodec, VideoEncoder};
+use crate::videocodec::VideoCodec;
+use crate::videoenc::VideoEncoder;
 
 /// One video feature's output: the mp4 being written and where it is.
 struct VideoOut {
@@ -58,7 +59,9 @@ pub struct WriterOptions {
     pub png_compression: PngCompression,
     /// Store image features as mp4 video (LeRobot's `video` dtype, one
     /// mp4 per camera shared by many episodes) instead of PNG in the
-    /// parquet. `None` (the default): PNG in parquet.
+    /// parquet. `None` (the default): PNG in parquet. Encoding needs the
+    /// `ffmpeg` feature: without it, [`DatasetWriter::create_with`] fails
+    /// with an error naming the feature.
     pub video: Option<VideoCodec>,
 }
 
@@ -232,6 +235,16 @@ impl DatasetWriter {
             if features[..i].iter().any(|g| g.name == f.name) {
                 return Err(Error::input(&f.name, "declared twice"));
             }
+        }
+        if let Some(codec) = options.video
+            && !crate::VideoBackend::FFMPEG_BUILT
+            && features.iter().any(|f| f.dtype == Dtype::Image)
+        {
+            // Fail before anything is written (no temporary directory).
+            return Err(crate::video::needs_ffmpeg(&format!(
+                "writing image features as video ({} mp4, WriterOptions::video)",
+                codec.info_name()
+            )));
         }
         match std::fs::read_dir(&root) {
             Ok(mut it) => {

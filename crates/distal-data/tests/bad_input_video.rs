@@ -1,12 +1,13 @@
 //! Broken v2.1 and video datasets (copies of the LeRobot-written
 //! fixtures): every error names the file and the field; nothing panics.
+//! Video is read with every decoder of the build.
 
 mod common;
 
-use common::copy_dir;
+use common::{copy_dir, video_backends};
 use std::path::{Path, PathBuf};
 
-use distal_data::{Dataset, Error};
+use distal_data::{Dataset, Error, VideoBackend};
 
 fn copy(name: &str, tmp: &tempfile::TempDir, tag: &str) -> PathBuf {
     let src = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -22,7 +23,10 @@ fn copy(name: &str, tmp: &tempfile::TempDir, tag: &str) -> PathBuf {
 fn names(e: Error, file: &str, field: Option<&str>) -> String {
     let msg = e.to_string();
     match (&e, field) {
-        (Error::Format { path, field: f, .. }, Some(want)) => {
+        (
+            Error::Format { path, field: f, .. } | Error::Unsupported { path, field: f, .. },
+            Some(want),
+        ) => {
             assert!(path.ends_with(file), "{msg}");
             assert_eq!(f, want, "{msg}");
         }
@@ -38,48 +42,60 @@ const TOP: &str = "observation.images.top";
 #[test]
 fn corrupt_and_missing_mp4() {
     let tmp = tempfile::tempdir().unwrap();
-    for name in ["lerobot_v30_av1", "lerobot_v21_h264"] {
-        let root = copy(name, &tmp, &format!("{name}_corrupt"));
-        let ds = Dataset::open(&root).unwrap();
-        let mp4 = ds.video_file(TOP, 0).unwrap();
-        let rel = mp4
-            .strip_prefix(&root)
-            .unwrap()
-            .to_str()
-            .unwrap()
-            .to_string();
-        // Keep the header, garble the rest.
-        let mut b = std::fs::read(&mp4).unwrap();
-        let keep = 64.min(b.len());
-        for x in &mut b[keep..] {
-            *x = x.wrapping_mul(31).wrapping_add(7);
+    for b in video_backends() {
+        for name in ["lerobot_v30_av1", "lerobot_v21_h264", "lerobot_v30_h264", "lerobot_v21_av1"] {
+            corrupt_and_missing(&tmp, name, b);
         }
-        std::fs::write(&mp4, &b).unwrap();
-        let e = ds.read_episode(0, Some(&[TOP])).unwrap_err();
-        let m = names(e, &rel, Some(TOP));
-        eprintln!("{m}");
-        // Truncated to a few bytes.
-        std::fs::write(&mp4, &b[..10]).unwrap();
-        let e = ds.read_episode(0, Some(&[TOP])).unwrap_err();
-        names(e, &rel, Some(TOP));
-        // Missing.
-        std::fs::remove_file(&mp4).unwrap();
-        let e = ds.read_episode(0, Some(&[TOP])).unwrap_err();
-        names(e, &rel, None);
-        // The other camera still reads: only requested cameras are opened.
-        ds.read_episode(0, Some(&["observation.images.wrist"]))
-            .unwrap();
     }
+}
+
+fn corrupt_and_missing(tmp: &tempfile::TempDir, name: &str, b: VideoBackend) {
+    let root = copy(name, tmp, &format!("{name}_corrupt_{}", b.name()));
+    let ds = Dataset::open(&root).unwrap().with_video_backend(b);
+    let mp4 = ds.video_file(TOP, 0).unwrap();
+    let rel = mp4
+        .strip_prefix(&root)
+        .unwrap()
+        .to_str()
+        .unwrap()
+        .to_string();
+    // Keep the header, garble the rest.
+    let mut bytes = std::fs::read(&mp4).unwrap();
+    let keep = 64.min(bytes.len());
+    for x in &mut bytes[keep..] {
+        *x = x.wrapping_mul(31).wrapping_add(7);
+    }
+    std::fs::write(&mp4, &bytes).unwrap();
+    let e = ds.read_episode(0, Some(&[TOP])).unwrap_err();
+    let m = names(e, &rel, Some(TOP));
+    eprintln!("{m}");
+    // Truncated to a few bytes.
+    std::fs::write(&mp4, &bytes[..10]).unwrap();
+    let e = ds.read_episode(0, Some(&[TOP])).unwrap_err();
+    names(e, &rel, Some(TOP));
+    // Missing.
+    std::fs::remove_file(&mp4).unwrap();
+    let e = ds.read_episode(0, Some(&[TOP])).unwrap_err();
+    names(e, &rel, None);
+    // The other camera still reads: only requested cameras are opened.
+    ds.read_episode(0, Some(&["observation.images.wrist"]))
+        .unwrap();
 }
 
 #[test]
 fn video_shorter_than_the_episode_metadata() {
+    for b in video_backends() {
+        video_shorter(b);
+    }
+}
+
+fn video_shorter(b: VideoBackend) {
     let tmp = tempfile::tempdir().unwrap();
     let root = copy("lerobot_v30_h264", &tmp, "short");
     // Claim episode 2 starts later in the file than the video lasts.
     let p = root.join("meta/episodes/chunk-000/file-000.parquet");
     rewrite_f64_column(&p, &format!("videos/{TOP}/from_timestamp"), 2, 9.0);
-    let ds = Dataset::open(&root).unwrap();
+    let ds = Dataset::open(&root).unwrap().with_video_backend(b);
     let e = ds.read_episode(2, Some(&[TOP])).unwrap_err();
     let m = names(e, "file-000.mp4", Some(TOP));
     assert!(m.contains("no frame at"), "{m}");
@@ -87,6 +103,12 @@ fn video_shorter_than_the_episode_metadata() {
 
 #[test]
 fn video_frames_of_the_wrong_shape() {
+    for b in video_backends() {
+        wrong_shape(b);
+    }
+}
+
+fn wrong_shape(b: VideoBackend) {
     let tmp = tempfile::tempdir().unwrap();
     let root = copy("lerobot_v21_av1", &tmp, "shape");
     let p = root.join("meta/info.json");
@@ -96,7 +118,7 @@ fn video_frames_of_the_wrong_shape() {
         1,
     );
     std::fs::write(&p, t).unwrap();
-    let ds = Dataset::open(&root).unwrap();
+    let ds = Dataset::open(&root).unwrap().with_video_backend(b);
     let e = ds.read_episode(1, Some(&[TOP])).unwrap_err();
     let m = names(e, "episode_000001.mp4", Some(TOP));
     assert!(m.contains("32x32") && m.contains("[48, 32, 3]"), "{m}");

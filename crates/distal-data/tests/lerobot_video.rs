@@ -2,11 +2,13 @@
 //! v3.0 with AV1 and H.264 video (lerobot 0.4.4), v2.1 with PNG images and
 //! with AV1 and H.264 video (lerobot 0.3.3). distal must read the same
 //! values LeRobot was given, and decode the same frames PyAV decodes
-//! (mean absolute error <= 1 per frame; exact for PNG).
+//! (mean absolute error <= 1 per frame; exact for PNG). Video is checked
+//! with every decoder of the build: the native one always, FFmpeg's too
+//! with the `ffmpeg` feature.
 
 use std::path::PathBuf;
 
-use distal_data::{Column, Dataset, RgbImage};
+use distal_data::{Column, Dataset, RgbImage, VideoBackend};
 use serde_json::Value as Json;
 
 const CAMS: [&str; 2] = ["observation.images.top", "observation.images.wrist"];
@@ -15,8 +17,23 @@ fn dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
 }
 
+/// The decoders this build has.
+fn backends() -> Vec<VideoBackend> {
+    let mut b = vec![VideoBackend::Native];
+    if VideoBackend::FFMPEG_BUILT {
+        b.push(VideoBackend::Ffmpeg);
+    }
+    b
+}
+
 fn load(name: &str) -> (Dataset, Json) {
-    let ds = Dataset::open(dir().join(name)).unwrap();
+    load_with(name, VideoBackend::Auto)
+}
+
+fn load_with(name: &str, backend: VideoBackend) -> (Dataset, Json) {
+    let ds = Dataset::open(dir().join(name))
+        .unwrap()
+        .with_video_backend(backend);
     let exp: Json = serde_json::from_str(
         &std::fs::read_to_string(dir().join(format!("{name}.expected.json"))).unwrap(),
     )
@@ -97,7 +114,14 @@ fn check_values(ds: &Dataset, exp: &Json) {
 }
 
 fn check_video(name: &str) {
-    let (ds, exp) = load(name);
+    for b in backends() {
+        check_video_with(name, b);
+    }
+}
+
+fn check_video_with(name: &str, backend: VideoBackend) {
+    let (ds, exp) = load_with(name, backend);
+    let label = format!("{name} ({})", backend.name());
     check_values(&ds, &exp);
     let n = ds.num_frames();
     for cam in CAMS {
@@ -111,9 +135,9 @@ fn check_video(name: &str) {
             assert_eq!((img.height(), img.width()), (32, 32));
             let e = mae(img, &refs[i]);
             worst = worst.max(e);
-            assert!(e <= 1.0, "{name} {cam} frame {i}: MAE {e} vs PyAV");
+            assert!(e <= 1.0, "{label} {cam} frame {i}: MAE {e} vs PyAV");
         }
-        eprintln!("{name} {cam}: worst MAE vs PyAV {worst:.3}");
+        eprintln!("{label} {cam}: worst MAE vs PyAV {worst:.3}");
         // ... and per episode, streamed in batches of 3, cache off (decoded
         // again), with identical frames.
         ds.set_frame_cache_bytes(0);
@@ -133,7 +157,7 @@ fn check_video(name: &str) {
             assert_eq!(
                 got.as_slice(),
                 &imgs[ep.frames()],
-                "{name} {cam} ep {e} streamed"
+                "{label} {cam} ep {e} streamed"
             );
         }
         // Random single frames, backwards (seeks).

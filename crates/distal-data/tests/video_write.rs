@@ -1,10 +1,14 @@
 //! distal's writer with `WriterOptions::video`: image features stored as
 //! AV1 / H.264 mp4 (one per camera, many episodes each, rolled over by
 //! size), read back by distal's decoder. LeRobot loading these is checked
-//! by `tools/fixtures/gen_lerobot_video.py check-video`.
+//! by `tools/fixtures/gen_lerobot_video.py check-video`. Encoding needs
+//! the `ffmpeg` feature (tests/video_backends.rs checks the error without
+//! it); the frames are read back with every decoder.
+#![cfg(feature = "ffmpeg")]
 
 use distal_data::{
-    Dataset, DatasetWriter, Dtype, FeatureSpec, Frame, RgbImage, VideoCodec, WriterOptions,
+    Dataset, DatasetWriter, Dtype, FeatureSpec, Frame, RgbImage, VideoBackend, VideoCodec,
+    WriterOptions,
 };
 
 const H: usize = 32;
@@ -100,6 +104,21 @@ fn check(codec: VideoCodec, video_mb: Option<f64>) {
     }
     eprintln!("{codec:?}: worst MAE vs the originals {worst:.2}");
     assert!(worst <= 8.0, "{codec:?}: MAE {worst}");
+    // The native decoder reads what FFmpeg wrote as FFmpeg does.
+    let native = Dataset::open(&root)
+        .unwrap()
+        .with_video_backend(VideoBackend::Native)
+        .read_frames(0..ds.num_frames(), Some(&["observation.images.cam"]))
+        .unwrap();
+    let native = native
+        .column("observation.images.cam")
+        .unwrap()
+        .as_images()
+        .unwrap();
+    for (i, (a, b)) in native.iter().zip(imgs).enumerate() {
+        let e = mae(a, b);
+        assert!(e <= 1.0, "{codec:?} frame {i}: native vs FFmpeg MAE {e}");
+    }
     // Episodes after the first start later in a shared file, or at 0 in
     // a new one after a rollover.
     let files: std::collections::BTreeSet<_> = (0..3)

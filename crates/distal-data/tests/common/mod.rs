@@ -1,8 +1,18 @@
 //! Shared test data: a small dataset with every dtype the writer takes.
 #![allow(dead_code)]
 
-use distal_data::{DatasetWriter, FeatureSpec, Frame, RgbImage, WriterOptions};
+use distal_data::{DatasetWriter, FeatureSpec, Frame, RgbImage, VideoBackend, WriterOptions};
 use std::path::Path;
+
+/// The video decoders this build has: the native one, and FFmpeg's with
+/// the `ffmpeg` feature.
+pub fn video_backends() -> Vec<VideoBackend> {
+    let mut b = vec![VideoBackend::Native];
+    if VideoBackend::FFMPEG_BUILT {
+        b.push(VideoBackend::Ffmpeg);
+    }
+    b
+}
 
 /// Copies the directory tree `from` to `to` (for broken copies of fixtures).
 pub fn copy_dir(from: &Path, to: &Path) {

@@ -37,9 +37,11 @@ pub enum DatasetCommand {
     /// Frames/s of distal's video decoder on an mp4 (decode + RGB conversion).
     ///
     /// Decodes every frame of FILE --repeat times with --decoder-threads
-    /// threads and prints one JSON line: {"frames": …, "seconds": …, "fps": …}.
-    #[command(after_help = "Example:\n  \
-        distal dataset bench-decode videos/observation.images.top/chunk-000/file-000.mp4 --decoder-threads 1")]
+    /// threads and prints one JSON line: {"frames": …, "seconds": …, "fps": …,
+    /// "decoder": …}.
+    #[command(after_help = "Examples:\n  \
+        distal dataset bench-decode videos/observation.images.top/chunk-000/file-000.mp4 --decoder-threads 1\n  \
+        distal dataset bench-decode file-000.mp4 --decoder native   # the pure-Rust decoder in an FFmpeg build")]
     BenchDecode(BenchDecodeArgs),
 }
 
@@ -78,9 +80,15 @@ pub struct FramesArgs {
 pub struct BenchDecodeArgs {
     /// An mp4 file.
     pub file: PathBuf,
-    /// Decoder threads (0: FFmpeg's choice).
+    /// Decoder threads (0: the decoder's choice; the native H.264 decoder
+    /// uses one).
     #[arg(long, default_value_t = 1)]
     pub decoder_threads: usize,
+    /// Which decoder: native (pure Rust: AV1 and H.264), ffmpeg (the system
+    /// FFmpeg; only in a build with `--features ffmpeg`), or auto (ffmpeg
+    /// when built in, else native).
+    #[arg(long, default_value = "auto", value_name = "auto|native|ffmpeg")]
+    pub decoder: distal_data::VideoBackend,
     /// Decode the whole file this many times.
     #[arg(long, default_value_t = 3)]
     pub repeat: usize,
@@ -307,12 +315,13 @@ fn bench_decode(a: &BenchDecodeArgs) -> Result<()> {
     if a.repeat == 0 {
         bail!("--repeat must be positive");
     }
+    let decode = || distal_data::decode_all_frames_with(&a.file, a.decoder_threads, a.decoder);
     // Warm-up (page cache, codec init), not timed.
-    distal_data::decode_all_frames(&a.file, a.decoder_threads)?;
+    decode()?;
     let t = Instant::now();
     let mut frames = 0u64;
     for _ in 0..a.repeat {
-        frames += distal_data::decode_all_frames(&a.file, a.decoder_threads)?;
+        frames += decode()?;
     }
     let s = t.elapsed().as_secs_f64();
     println!(
@@ -320,6 +329,7 @@ fn bench_decode(a: &BenchDecodeArgs) -> Result<()> {
         serde_json::json!({
             "file": a.file, "decoder_threads": a.decoder_threads, "repeat": a.repeat,
             "frames": frames, "seconds": s, "fps": frames as f64 / s,
+            "decoder": a.decoder.name(),
         })
     );
     Ok(())
