@@ -11,7 +11,7 @@ sampler on two observations).
 
 Pinned: lerobot==0.4.4, transformers-openpi==4.53.3, torch==2.10.0.
 
-Run:  /work/pylerobot/bin/python tools/bench/pi05_torch.py tools/bench/pi05_medium --threads 2
+Run:  .venv/lerobot/bin/python tools/bench/pi05_torch.py tools/bench/pi05_medium --threads 2
 """
 
 import argparse

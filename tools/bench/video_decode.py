@@ -24,10 +24,10 @@ of each is reported, to damp noise from other processes on the machine.
 
 Pins: lerobot==0.4.4, torchcodec==0.10.0, av==15.1.0, torch==2.10.0.
 Run from the repository root:
-    python3 -m venv .venv
-    .venv/bin/pip install lerobot==0.4.4 torch==2.10.0 torchcodec==0.10.0 av==15.1.0
+    python3 -m venv .venv/lerobot
+    .venv/lerobot/bin/pip install lerobot==0.4.4 torch==2.10.0 torchcodec==0.10.0 av==15.1.0
     cargo build --release --features ffmpeg
-    .venv/bin/python tools/bench/video_decode.py [ROUNDS]
+    .venv/lerobot/bin/python tools/bench/video_decode.py [ROUNDS]
 """
 
 import json

@@ -3,7 +3,9 @@
 //! `tools/fixtures/gen_lerobot_video.py check-video DIR` to load through
 //! LeRobot and compare.
 //!
-//! Run: `cargo run -p distal-data --release --example write_video_dataset -- DIR av1|h264 [VIDEO_MB]`
+//! Run: `cargo run -p distal-data --release --features ffmpeg --example write_video_dataset -- DIR av1|h264 [VIDEO_MB]`
+//! (encoding needs the `ffmpeg` feature; without it the example stops with
+//! an error naming it)
 //! (writes `DIR/dataset/` and `DIR/expected.json`; VIDEO_MB sets
 //! `video_files_size_in_mb`, small to exercise mp4 rollover).
 

@@ -761,7 +761,11 @@ impl DatasetWriter {
 
     /// Append the episode's frames of every video feature to its mp4
     /// (rolling over to a new file at `video_files_size_in_mb`, as LeRobot
-    /// does); returns each feature's (chunk, file, from, to).
+    /// does); returns each feature's (chunk, file, from, to). Without the
+    /// `ffmpeg` feature no encoder can exist (`videoenc_none.rs`): the
+    /// code after one is used is then unreachable, and `create_with`
+    /// refuses video options before any.
+    #[cfg_attr(not(feature = "ffmpeg"), allow(unreachable_code))]
     fn encode_videos(&mut self, len: usize) -> Result<Vec<VideoSpan>> {
         let fps = self.info.fps;
         let limit = self.info.video_files_size_in_mb * 1024.0 * 1024.0;
