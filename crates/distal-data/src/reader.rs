@@ -23,9 +23,7 @@ use crate::meta_v30::{VIDEO_CHUNK_INDEX, video_column};
 use crate::sidecar::{SIDECAR_PATH, parse_sidecar};
 use crate::stats::{FeatureStats, parse_stats_json};
 use crate::value::{Column, RgbImage};
-use crate::video::{
-    DEFAULT_FRAME_CACHE_BYTES, FrameCache, SharedCache, VideoBackend, VideoReader,
-};
+use crate::video::{DEFAULT_FRAME_CACHE_BYTES, FrameCache, SharedCache, VideoBackend, VideoReader};
 
 /// A run of frames: the default columns, plus the requested features.
 #[derive(Clone, Debug, Default, PartialEq)]

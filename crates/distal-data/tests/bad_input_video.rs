@@ -43,7 +43,12 @@ const TOP: &str = "observation.images.top";
 fn corrupt_and_missing_mp4() {
     let tmp = tempfile::tempdir().unwrap();
     for b in video_backends() {
-        for name in ["lerobot_v30_av1", "lerobot_v21_h264", "lerobot_v30_h264", "lerobot_v21_av1"] {
+        for name in [
+            "lerobot_v30_av1",
+            "lerobot_v21_h264",
+            "lerobot_v30_h264",
+            "lerobot_v21_av1",
+        ] {
             corrupt_and_missing(&tmp, name, b);
         }
     }
@@ -52,6 +57,7 @@ fn corrupt_and_missing_mp4() {
 fn corrupt_and_missing(tmp: &tempfile::TempDir, name: &str, b: VideoBackend) {
     let root = copy(name, tmp, &format!("{name}_corrupt_{}", b.name()));
     let ds = Dataset::open(&root).unwrap().with_video_backend(b);
+    ds.set_frame_cache_bytes(0); // every read decodes the file as it is now
     let mp4 = ds.video_file(TOP, 0).unwrap();
     let rel = mp4
         .strip_prefix(&root)
@@ -59,8 +65,21 @@ fn corrupt_and_missing(tmp: &tempfile::TempDir, name: &str, b: VideoBackend) {
         .to_str()
         .unwrap()
         .to_string();
+    let good = std::fs::read(&mp4).unwrap();
+    // Garbled frame data (the second half of the file: samples, the
+    // metadata is at the front): an error naming the file, or frames of
+    // garbage, never a panic.
+    let mut bytes = good.clone();
+    let half = bytes.len() / 2;
+    for x in &mut bytes[half..] {
+        *x = x.wrapping_mul(31).wrapping_add(7);
+    }
+    std::fs::write(&mp4, &bytes).unwrap();
+    if let Err(e) = ds.read_episode(0, Some(&[TOP])) {
+        eprintln!("{}", names(e, &rel, Some(TOP)));
+    }
     // Keep the header, garble the rest.
-    let mut bytes = std::fs::read(&mp4).unwrap();
+    let mut bytes = good;
     let keep = 64.min(bytes.len());
     for x in &mut bytes[keep..] {
         *x = x.wrapping_mul(31).wrapping_add(7);

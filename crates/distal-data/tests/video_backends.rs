@@ -101,7 +101,10 @@ fn native_decodes_as_ffmpeg() {
         let name = mp4.strip_prefix(fixtures()).unwrap().display().to_string();
         assert_eq!(native.len(), ff.len(), "{name}: frame count");
         for (i, ((tn, a), (tf, b))) in native.iter().zip(&ff).enumerate() {
-            assert!((tn - tf).abs() < 1e-9, "{name} frame {i}: {tn} s vs FFmpeg {tf} s");
+            assert!(
+                (tn - tf).abs() < 1e-9,
+                "{name} frame {i}: {tn} s vs FFmpeg {tf} s"
+            );
             let (mean, max) = diff(a, b);
             assert!(mean <= 1.0, "{name} frame {i}: MAE {mean} vs FFmpeg");
             worst_mean = worst_mean.max(mean);

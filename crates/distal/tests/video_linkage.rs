@@ -10,7 +10,12 @@ use std::path::PathBuf;
 
 use distal_data::VideoBackend;
 
-const FFMPEG_LIBS: [&str; 4] = ["libavcodec.so", "libavformat.so", "libavutil.so", "libswscale.so"];
+const FFMPEG_LIBS: [&str; 4] = [
+    "libavcodec.so",
+    "libavformat.so",
+    "libavutil.so",
+    "libswscale.so",
+];
 
 fn fixture(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -49,6 +54,9 @@ fn ffmpeg_is_linked_only_with_the_feature() {
     if VideoBackend::FFMPEG_BUILT {
         assert!(!needed.is_empty(), "an FFmpeg build of distal needs libav*");
     } else {
-        assert!(needed.is_empty(), "the default distal binary needs {needed:?}");
+        assert!(
+            needed.is_empty(),
+            "the default distal binary needs {needed:?}"
+        );
     }
 }

@@ -96,10 +96,7 @@ struct Track {
 
 enum TrackCodec {
     Av1,
-    H264 {
-        length_size: usize,
-        params: Vec<u8>,
-    },
+    H264 { length_size: usize, params: Vec<u8> },
 }
 
 fn read_track(path: &Path, field: &str, file: &File) -> Result<Track> {
@@ -125,7 +122,11 @@ fn read_track(path: &Path, field: &str, file: &File) -> Result<Track> {
         StsdBoxContent::Avc1(avc) => {
             let c = &avc.avcc.contents;
             let mut params = Vec::new();
-            for nal in c.sequence_parameter_sets.iter().chain(&c.picture_parameter_sets) {
+            for nal in c
+                .sequence_parameter_sets
+                .iter()
+                .chain(&c.picture_parameter_sets)
+            {
                 params.extend_from_slice(&[0, 0, 0, 1]);
                 params.extend_from_slice(&nal.bytes);
             }
@@ -367,7 +368,9 @@ impl NativeSource {
                         .flush_remaining()
                         .map(|v| v.iter().map(|yuv| h264_rgb(conv, yuv)).collect::<Vec<_>>())
                 }))
-                .map_err(|_| bad("video decode failed at the end: the H.264 decoder failed".into()))?
+                .map_err(
+                    |_| bad("video decode failed at the end: the H.264 decoder failed".into()),
+                )?
                 .map_err(|e| bad(format!("video decode failed at the end: {e}")))?;
                 for img in frames {
                     push_h264(h, &mut self.out, img.map_err(bad)?, &bad)?;
@@ -398,8 +401,10 @@ fn send_av1(
     bad: &Bad<'_>,
 ) -> Result<()> {
     let failed = || bad("corrupt video data: the AV1 decoder failed".into());
-    let mut r = catch_unwind(AssertUnwindSafe(|| d.send_data(data, None, Some(pts), None)))
-        .map_err(|_| failed())?;
+    let mut r = catch_unwind(AssertUnwindSafe(|| {
+        d.send_data(data, None, Some(pts), None)
+    }))
+    .map_err(|_| failed())?;
     loop {
         match r {
             Ok(()) => break,
@@ -525,7 +530,11 @@ mod tests {
     #[test]
     fn annexb_from_length_prefixed_nal_units() {
         let mut out = Vec::new();
-        assert!(to_annexb(&[0, 0, 0, 2, 0x65, 1, 0, 0, 0, 1, 0x41], 4, &mut out));
+        assert!(to_annexb(
+            &[0, 0, 0, 2, 0x65, 1, 0, 0, 0, 1, 0x41],
+            4,
+            &mut out
+        ));
         assert_eq!(out, [0, 0, 0, 1, 0x65, 1, 0, 0, 0, 1, 0x41]);
         out.clear();
         assert!(to_annexb(&[0, 1, 9], 2, &mut out));

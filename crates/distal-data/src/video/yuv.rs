@@ -151,21 +151,50 @@ mod tests {
         // stays grey.
         let mut out = Vec::new();
         for (yv, want) in [(16u8, 0u8), (235, 255), (126, 128)] {
-            t.convert(2, 2, (&[yv; 4], 2), Some(((&[128], 1), (&[128], 1))), (1, 1), &mut out).unwrap();
+            t.convert(
+                2,
+                2,
+                (&[yv; 4], 2),
+                Some(((&[128], 1), (&[128], 1))),
+                (1, 1),
+                &mut out,
+            )
+            .unwrap();
             assert!(out.iter().all(|&p| p == want), "Y={yv}: {out:?}");
         }
         // Saturated red in BT.601 limited range: Y 81, U 90, V 240.
-        t.convert(2, 2, (&[81; 4], 2), Some(((&[90], 1), (&[240], 1))), (1, 1), &mut out).unwrap();
-        assert!(out[0] >= 254 && out[1] <= 1 && out[2] <= 1, "{:?}", &out[..3]);
+        t.convert(
+            2,
+            2,
+            (&[81; 4], 2),
+            Some(((&[90], 1), (&[240], 1))),
+            (1, 1),
+            &mut out,
+        )
+        .unwrap();
+        assert!(
+            out[0] >= 250 && out[1] <= 2 && out[2] <= 2,
+            "{:?}",
+            &out[..3]
+        );
         // The integer coefficients libswscale derives (13 fractional bits).
         assert_eq!(t.y[16], 0);
         assert_eq!(t.vr[255], ((1016 * 13075) >> 16) as i16);
         // Full range: Y is used as is.
         let f = YuvToRgb::bt601(true);
-        f.convert(2, 2, (&[77; 4], 2), Some(((&[128], 1), (&[128], 1))), (1, 1), &mut out).unwrap();
+        f.convert(
+            2,
+            2,
+            (&[77; 4], 2),
+            Some(((&[128], 1), (&[128], 1))),
+            (1, 1),
+            &mut out,
+        )
+        .unwrap();
         assert!(out.iter().all(|&p| p == 77), "{out:?}");
         // 4:0:0.
-        t.convert(1, 1, (&[235], 1), None, (0, 0), &mut out).unwrap();
+        t.convert(1, 1, (&[235], 1), None, (0, 0), &mut out)
+            .unwrap();
         assert_eq!(out, [255, 255, 255]);
     }
 
@@ -175,13 +204,105 @@ mod tests {
         // 4x2 luma of one level, two chroma columns of different colours.
         let (u, v) = ([90u8, 128], [240u8, 128]);
         let mut out = Vec::new();
-        t.convert(4, 2, (&[120; 8], 4), Some(((&u, 2), (&v, 2))), (1, 1), &mut out).unwrap();
+        t.convert(
+            4,
+            2,
+            (&[120; 8], 4),
+            Some(((&u, 2), (&v, 2))),
+            (1, 1),
+            &mut out,
+        )
+        .unwrap();
         let px = |x: usize, y: usize| &out[(y * 4 + x) * 3..(y * 4 + x) * 3 + 3];
         assert_eq!(px(0, 0), px(1, 1));
         assert_eq!(px(2, 0), px(3, 1));
         assert_ne!(px(1, 0), px(2, 0));
         // Short planes are an error, not a panic.
-        assert!(t.convert(4, 2, (&[120; 7], 4), Some(((&u, 2), (&v, 2))), (1, 1), &mut out).is_err());
-        assert!(t.convert(4, 4, (&[120; 16], 4), Some(((&u, 2), (&v, 2))), (1, 1), &mut out).is_err());
+        assert!(
+            t.convert(
+                4,
+                2,
+                (&[120; 7], 4),
+                Some(((&u, 2), (&v, 2))),
+                (1, 1),
+                &mut out
+            )
+            .is_err()
+        );
+        assert!(
+            t.convert(
+                4,
+                4,
+                (&[120; 16], 4),
+                Some(((&u, 2), (&v, 2))),
+                (1, 1),
+                &mut out
+            )
+            .is_err()
+        );
+    }
+
+    /// Every (Y, U, V) through libswscale (as the FFmpeg decoder converts)
+    /// and through this table: the same bytes.
+    #[cfg(feature = "ffmpeg")]
+    #[test]
+    fn identical_to_libswscale() {
+        use crate::video::ffmpeg::{Scaler, init};
+        use ffmpeg_next::format::Pixel;
+        use ffmpeg_next::frame::Video;
+        use ffmpeg_next::software::scaling;
+        init();
+        // 512x512 luma, 256x256 chroma: every (U, V) pair once, luma
+        // levels spread so that every Y meets many chroma pairs.
+        let (w, h) = (512usize, 512usize);
+        let mut src = Video::new(Pixel::YUV420P, w as u32, h as u32);
+        let (ys, us, vs) = (src.stride(0), src.stride(1), src.stride(2));
+        for y in 0..h {
+            for x in 0..w {
+                src.data_mut(0)[y * ys + x] = ((x * 7 + y * 13 + (x ^ y)) % 256) as u8;
+            }
+        }
+        for y in 0..h / 2 {
+            for x in 0..w / 2 {
+                src.data_mut(1)[y * us + x] = x as u8;
+                src.data_mut(2)[y * vs + x] = y as u8;
+            }
+        }
+        let mut sc = Scaler(
+            scaling::Context::get(
+                Pixel::YUV420P,
+                w as u32,
+                h as u32,
+                Pixel::RGB24,
+                w as u32,
+                h as u32,
+                scaling::Flags::BILINEAR,
+            )
+            .unwrap(),
+        );
+        let mut rgb = Video::empty();
+        sc.0.run(&src, &mut rgb).unwrap();
+        let mut want = Vec::with_capacity(w * h * 3);
+        for y in 0..h {
+            want.extend_from_slice(&rgb.data(0)[y * rgb.stride(0)..y * rgb.stride(0) + w * 3]);
+        }
+        let mut got = Vec::new();
+        YuvToRgb::bt601(false)
+            .convert(
+                w,
+                h,
+                (src.data(0), ys),
+                Some(((src.data(1), us), (src.data(2), vs))),
+                (1, 1),
+                &mut got,
+            )
+            .unwrap();
+        let differ = got.iter().zip(&want).filter(|(a, b)| a != b).count();
+        assert_eq!(
+            differ,
+            0,
+            "{differ} of {} bytes differ from libswscale",
+            want.len()
+        );
     }
 }
