@@ -6,7 +6,8 @@
 //!   mp4 demuxing with `re_mp4`, AV1 with `re_rav1d` (dav1d's Rust port,
 //!   8-bit, built without assembly) and H.264 with OpenH264 (its bundled
 //!   source), then the same YUV → RGB conversion as FFmpeg's libswscale
-//!   (`native.rs`, `yuv.rs`). No system library.
+//!   (`native.rs`, `yuv.rs`). No system library. With the `ffmpeg`
+//!   feature it reads H.264 only ([`VideoBackend::NATIVE_AV1`]).
 //! - **ffmpeg** (the `ffmpeg` feature, then the default): the system
 //!   FFmpeg through `ffmpeg-next`, for every codec it has (`ffmpeg.rs`).
 //!
@@ -40,8 +41,8 @@ pub enum VideoBackend {
     /// [`VideoBackend::Native`].
     #[default]
     Auto,
-    /// Pure Rust demuxing, `rav1d` (AV1, 8-bit) and OpenH264 (H.264): no
-    /// system library.
+    /// Pure Rust demuxing, `rav1d` (AV1, 8-bit; not in builds with the
+    /// `ffmpeg` feature) and OpenH264 (H.264): no system library.
     Native,
     /// The system FFmpeg (every codec it has); needs the `ffmpeg` feature.
     Ffmpeg,
@@ -50,6 +51,12 @@ pub enum VideoBackend {
 impl VideoBackend {
     /// Whether this build has the FFmpeg decoder (the `ffmpeg` feature).
     pub const FFMPEG_BUILT: bool = cfg!(feature = "ffmpeg");
+
+    /// Whether the native decoder reads AV1 in this build: not with the
+    /// `ffmpeg` feature, which leaves rav1d out (rav1d defines dav1d's C
+    /// symbols, which would take the place of the system libdav1d that
+    /// FFmpeg calls); FFmpeg decodes AV1 there.
+    pub const NATIVE_AV1: bool = !Self::FFMPEG_BUILT;
 
     /// The decoder `Auto` stands for in this build.
     pub fn resolve(self) -> VideoBackend {

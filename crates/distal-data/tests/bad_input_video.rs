@@ -42,13 +42,13 @@ const TOP: &str = "observation.images.top";
 #[test]
 fn corrupt_and_missing_mp4() {
     let tmp = tempfile::tempdir().unwrap();
-    for b in video_backends() {
-        for name in [
-            "lerobot_v30_av1",
-            "lerobot_v21_h264",
-            "lerobot_v30_h264",
-            "lerobot_v21_av1",
-        ] {
+    for name in [
+        "lerobot_v30_av1",
+        "lerobot_v21_h264",
+        "lerobot_v30_h264",
+        "lerobot_v21_av1",
+    ] {
+        for b in video_backends(name) {
             corrupt_and_missing(&tmp, name, b);
         }
     }
@@ -103,7 +103,7 @@ fn corrupt_and_missing(tmp: &tempfile::TempDir, name: &str, b: VideoBackend) {
 
 #[test]
 fn video_shorter_than_the_episode_metadata() {
-    for b in video_backends() {
+    for b in video_backends("lerobot_v30_h264") {
         video_shorter(b);
     }
 }
@@ -122,7 +122,7 @@ fn video_shorter(b: VideoBackend) {
 
 #[test]
 fn video_frames_of_the_wrong_shape() {
-    for b in video_backends() {
+    for b in video_backends("lerobot_v21_av1") {
         wrong_shape(b);
     }
 }

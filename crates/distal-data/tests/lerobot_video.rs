@@ -8,6 +8,8 @@
 
 use std::path::PathBuf;
 
+mod common;
+
 use distal_data::{Column, Dataset, RgbImage, VideoBackend};
 use serde_json::Value as Json;
 
@@ -15,15 +17,6 @@ const CAMS: [&str; 2] = ["observation.images.top", "observation.images.wrist"];
 
 fn dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
-}
-
-/// The decoders this build has.
-fn backends() -> Vec<VideoBackend> {
-    let mut b = vec![VideoBackend::Native];
-    if VideoBackend::FFMPEG_BUILT {
-        b.push(VideoBackend::Ffmpeg);
-    }
-    b
 }
 
 fn load(name: &str) -> (Dataset, Json) {
@@ -114,7 +107,7 @@ fn check_values(ds: &Dataset, exp: &Json) {
 }
 
 fn check_video(name: &str) {
-    for b in backends() {
+    for b in common::video_backends(name) {
         check_video_with(name, b);
     }
 }

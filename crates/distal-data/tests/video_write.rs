@@ -104,20 +104,23 @@ fn check(codec: VideoCodec, video_mb: Option<f64>) {
     }
     eprintln!("{codec:?}: worst MAE vs the originals {worst:.2}");
     assert!(worst <= 8.0, "{codec:?}: MAE {worst}");
-    // The native decoder reads what FFmpeg wrote as FFmpeg does.
-    let native = Dataset::open(&root)
-        .unwrap()
-        .with_video_backend(VideoBackend::Native)
-        .read_frames(0..ds.num_frames(), Some(&["observation.images.cam"]))
-        .unwrap();
-    let native = native
-        .column("observation.images.cam")
-        .unwrap()
-        .as_images()
-        .unwrap();
-    for (i, (a, b)) in native.iter().zip(imgs).enumerate() {
-        let e = mae(a, b);
-        assert!(e <= 1.0, "{codec:?} frame {i}: native vs FFmpeg MAE {e}");
+    // The native decoder reads what FFmpeg wrote as FFmpeg does (H.264:
+    // builds with the feature leave its AV1 decoder out).
+    if VideoBackend::NATIVE_AV1 || codec == VideoCodec::H264 {
+        let native = Dataset::open(&root)
+            .unwrap()
+            .with_video_backend(VideoBackend::Native)
+            .read_frames(0..ds.num_frames(), Some(&["observation.images.cam"]))
+            .unwrap();
+        let native = native
+            .column("observation.images.cam")
+            .unwrap()
+            .as_images()
+            .unwrap();
+        for (i, (a, b)) in native.iter().zip(imgs).enumerate() {
+            let e = mae(a, b);
+            assert!(e <= 1.0, "{codec:?} frame {i}: native vs FFmpeg MAE {e}");
+        }
     }
     // Episodes after the first start later in a shared file, or at 0 in
     // a new one after a rollover.

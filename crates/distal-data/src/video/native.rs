@@ -18,6 +18,7 @@ use std::path::{Path, PathBuf};
 use openh264::decoder::{DecodedYUV, Decoder as H264Decoder, DecoderConfig, Flush};
 use openh264::formats::YUVSource;
 use re_mp4::{Mp4, StsdBoxContent, TrackKind};
+#[cfg(not(feature = "ffmpeg"))]
 use re_rav1d::dav1d;
 
 use super::yuv::YuvToRgb;
@@ -35,6 +36,7 @@ struct Sample {
 }
 
 enum Codec {
+    #[cfg(not(feature = "ffmpeg"))]
     Av1(dav1d::Decoder),
     H264(H264),
 }
@@ -202,6 +204,7 @@ fn read_track(path: &Path, field: &str, file: &File) -> Result<Track> {
     })
 }
 
+#[cfg(not(feature = "ffmpeg"))]
 fn av1_decoder(threads: usize) -> std::result::Result<dav1d::Decoder, dav1d::Error> {
     let mut s = dav1d::Settings::new();
     s.set_n_threads(u32::try_from(threads).unwrap_or(u32::MAX));
@@ -227,10 +230,28 @@ impl NativeSource {
         let track = read_track(path, field, &file)?;
         let bad = |m: String| Error::format(path, field, m);
         let codec = match track.codec {
+            #[cfg(not(feature = "ffmpeg"))]
             TrackCodec::Av1 => Codec::Av1(
                 av1_decoder(threads)
                     .map_err(|e| bad(format!("cannot start the AV1 decoder: {e}")))?,
             ),
+            // rav1d defines dav1d's C API under dav1d's own symbol names
+            // (`dav1d_open`, `dav1d_send_data`, ...). In a program that also
+            // links FFmpeg, those definitions would take the place of the
+            // system libdav1d that FFmpeg's AV1 decoder calls (a different
+            // ABI version: it crashes), so builds with the `ffmpeg` feature
+            // leave rav1d out and decode AV1 with FFmpeg.
+            #[cfg(feature = "ffmpeg")]
+            TrackCodec::Av1 => {
+                let _ = threads;
+                return Err(Error::unsupported(
+                    path,
+                    field,
+                    "AV1 with the native decoder: builds with the `ffmpeg` feature leave \
+                     rav1d out (its dav1d symbols would replace the libdav1d FFmpeg \
+                     uses); decode AV1 with VideoBackend::Ffmpeg",
+                ));
+            }
             TrackCodec::H264 {
                 length_size,
                 params,
@@ -272,6 +293,7 @@ impl NativeSource {
         self.out.ready.clear();
         self.drained = false;
         match &mut self.codec {
+            #[cfg(not(feature = "ffmpeg"))]
             Codec::Av1(d) => {
                 d.flush();
                 // Anything still queued belongs to before the seek.
@@ -324,6 +346,7 @@ impl NativeSource {
         let bad = |m: String| Error::format(path, field, m);
         match &mut self.codec {
             // rav1d keeps the buffer until it is done with it.
+            #[cfg(not(feature = "ffmpeg"))]
             Codec::Av1(d) => send_av1(d, data, s.pts, &mut self.out, &bad),
             Codec::H264(h) => {
                 self.annexb.clear();
@@ -360,6 +383,7 @@ impl NativeSource {
         let (path, field) = (&self.path, &self.field);
         let bad = |m: String| Error::format(path, field, m);
         match &mut self.codec {
+            #[cfg(not(feature = "ffmpeg"))]
             Codec::Av1(d) => take_av1_pictures(d, &mut self.out, &bad),
             Codec::H264(h) => {
                 let conv = &self.out.conv;
@@ -393,6 +417,7 @@ fn push_h264(h: &mut H264, out: &mut Output, img: RgbImage, bad: &Bad<'_>) -> Re
     Ok(())
 }
 
+#[cfg(not(feature = "ffmpeg"))]
 fn send_av1(
     d: &mut dav1d::Decoder,
     data: Vec<u8>,
@@ -420,6 +445,7 @@ fn send_av1(
     take_av1_pictures(d, out, bad)
 }
 
+#[cfg(not(feature = "ffmpeg"))]
 fn av1_error(e: dav1d::Error, bad: &Bad<'_>) -> Error {
     match e {
         dav1d::Error::UnsupportedBitstream => bad(
@@ -431,6 +457,7 @@ fn av1_error(e: dav1d::Error, bad: &Bad<'_>) -> Error {
     }
 }
 
+#[cfg(not(feature = "ffmpeg"))]
 /// Every picture the AV1 decoder has ready.
 fn take_av1_pictures(d: &mut dav1d::Decoder, out: &mut Output, bad: &Bad<'_>) -> Result<()> {
     loop {
@@ -484,6 +511,7 @@ fn h264_rgb(conv: &YuvToRgb, yuv: &DecodedYUV<'_>) -> std::result::Result<RgbIma
     rgb_image(w, h, data)
 }
 
+#[cfg(not(feature = "ffmpeg"))]
 fn av1_rgb(conv: &YuvToRgb, pic: &dav1d::Picture) -> std::result::Result<RgbImage, String> {
     use dav1d::{PixelLayout, PlanarImageComponent as C};
     if pic.bit_depth() != 8 {

@@ -4,10 +4,14 @@
 use distal_data::{DatasetWriter, FeatureSpec, Frame, RgbImage, VideoBackend, WriterOptions};
 use std::path::Path;
 
-/// The video decoders this build has: the native one, and FFmpeg's with
-/// the `ffmpeg` feature.
-pub fn video_backends() -> Vec<VideoBackend> {
-    let mut b = vec![VideoBackend::Native];
+/// The video decoders this build has for a fixture (`av1` in its name:
+/// AV1): the native one (for AV1 only without the `ffmpeg` feature), and
+/// FFmpeg's with the feature.
+pub fn video_backends(fixture: &str) -> Vec<VideoBackend> {
+    let mut b = Vec::new();
+    if VideoBackend::NATIVE_AV1 || !fixture.contains("av1") {
+        b.push(VideoBackend::Native);
+    }
     if VideoBackend::FFMPEG_BUILT {
         b.push(VideoBackend::Ffmpeg);
     }
