@@ -15,9 +15,10 @@ then decodes every frame of each file:
   - distal: `distal dataset bench-decode FILE --decoder-threads 1 --repeat 1
     --decoder native|ffmpeg` (decode + conversion to RGB8; it times itself,
     excluding process start): "native" is the default build's pure-Rust path
-    (re_mp4, rav1d without assembly, OpenH264), "ffmpeg" the `ffmpeg`
-    feature's (the system FFmpeg). One binary built with the feature runs
-    both (the native path is the same code in either build).
+    (re_mp4, rav1d without assembly, OpenH264), run from $DISTAL_NATIVE (a
+    copy of the default build's binary: the feature build leaves native AV1
+    out), "ffmpeg" the `ffmpeg` feature's (the system FFmpeg), run from
+    target/release/distal built with `--features ffmpeg`.
 
 Runs are interleaved (distal, lerobot, distal, ...) ROUNDS times and the best
 of each is reported, to damp noise from other processes on the machine.
@@ -26,8 +27,9 @@ Pins: lerobot==0.4.4, torchcodec==0.10.0, av==15.1.0, torch==2.10.0.
 Run from the repository root:
     python3 -m venv .venv/lerobot
     .venv/lerobot/bin/pip install lerobot==0.4.4 torch==2.10.0 torchcodec==0.10.0 av==15.1.0
+    cargo build --release && cp target/release/distal /tmp/distal-native
     cargo build --release --features ffmpeg
-    .venv/lerobot/bin/python tools/bench/video_decode.py [ROUNDS]
+    DISTAL_NATIVE=/tmp/distal-native .venv/lerobot/bin/python tools/bench/video_decode.py [ROUNDS]
 """
 
 import json
@@ -51,7 +53,11 @@ from PIL import Image  # noqa: E402
 from lerobot.datasets import video_utils as vu  # noqa: E402
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
+# The `ffmpeg` column: a distal built with `--features ffmpeg`; the
+# `native` one: the default build (DISTAL_NATIVE; the feature build leaves
+# the native AV1 decoder out).
 DISTAL = REPO / "target" / "release" / "distal"
+DISTAL_NATIVE = pathlib.Path(os.environ.get("DISTAL_NATIVE", DISTAL))
 H, W, N, FPS = 480, 640, 300, 30
 
 
@@ -102,8 +108,9 @@ def torchcodec_raw_fps(path: pathlib.Path) -> float:
 
 
 def distal_fps(path: pathlib.Path, decoder: str) -> float:
+    exe = DISTAL_NATIVE if decoder == "native" else DISTAL
     r = subprocess.run(
-        [str(DISTAL), "dataset", "bench-decode", str(path), "--decoder-threads", "1", "--repeat", "1",
+        [str(exe), "dataset", "bench-decode", str(path), "--decoder-threads", "1", "--repeat", "1",
          "--decoder", decoder],
         check=True, capture_output=True, text=True)
     v = json.loads(r.stdout.strip().splitlines()[-1])

@@ -68,7 +68,9 @@ fn corrupt_and_missing(tmp: &tempfile::TempDir, name: &str, b: VideoBackend) {
     let good = std::fs::read(&mp4).unwrap();
     // Garbled frame data (the second half of the file: samples, the
     // metadata is at the front): an error naming the file, or frames of
-    // garbage, never a panic.
+    // garbage, never a panic. (With the `ffmpeg` feature this is also what
+    // crashed when rav1d's dav1d_* symbols took the place of the libdav1d
+    // FFmpeg calls; see video/native.rs.)
     let mut bytes = good.clone();
     let half = bytes.len() / 2;
     for x in &mut bytes[half..] {

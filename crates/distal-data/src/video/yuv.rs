@@ -30,6 +30,9 @@ fn round_to_i16(f: i64) -> i16 {
     ((f + (1 << 15)) >> 16).clamp(i16::MIN.into(), i16::MAX.into()) as i16
 }
 
+/// One plane: its samples and its stride (bytes per row).
+pub(crate) type Plane<'a> = (&'a [u8], usize);
+
 /// Per-value lookup tables of one conversion: every term of the formula
 /// above depends on one 8-bit sample.
 #[derive(Clone, Debug)]
@@ -94,14 +97,14 @@ impl YuvToRgb {
         &self,
         w: usize,
         h: usize,
-        y: (&[u8], usize),
-        uv: Option<((&[u8], usize), (&[u8], usize))>,
+        y: Plane<'_>,
+        uv: Option<(Plane<'_>, Plane<'_>)>,
         (ss_x, ss_y): (u32, u32),
         out: &mut Vec<u8>,
     ) -> Result<(), String> {
         let cw = (w + (1 << ss_x) - 1) >> ss_x;
         let ch = (h + (1 << ss_y) - 1) >> ss_y;
-        let fits = |(p, stride): (&[u8], usize), pw: usize, ph: usize| {
+        let fits = |(p, stride): Plane<'_>, pw: usize, ph: usize| {
             ph == 0 || (stride >= pw && p.len() >= (ph - 1) * stride + pw)
         };
         if !fits(y, w, h) || uv.is_some_and(|(u, v)| !fits(u, cw, ch) || !fits(v, cw, ch)) {
