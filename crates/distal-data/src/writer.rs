@@ -35,7 +35,8 @@ use crate::stats::{
     stats_json,
 };
 use crate::value::{Frame, RgbImage, Value};
-use crate::videoenc::{VideoCodec, VideoEncoder};
+use crate::videocodec::VideoCodec;
+use crate::videoenc::VideoEncoder;
 
 /// One video feature's output: the mp4 being written and where it is.
 struct VideoOut {
@@ -58,7 +59,9 @@ pub struct WriterOptions {
     pub png_compression: PngCompression,
     /// Store image features as mp4 video (LeRobot's `video` dtype, one
     /// mp4 per camera shared by many episodes) instead of PNG in the
-    /// parquet. `None` (the default): PNG in parquet.
+    /// parquet. `None` (the default): PNG in parquet. Encoding needs the
+    /// `ffmpeg` feature: without it, [`DatasetWriter::create_with`] fails
+    /// with an error naming the feature.
     pub video: Option<VideoCodec>,
 }
 
@@ -232,6 +235,16 @@ impl DatasetWriter {
             if features[..i].iter().any(|g| g.name == f.name) {
                 return Err(Error::input(&f.name, "declared twice"));
             }
+        }
+        if let Some(codec) = options.video
+            && !crate::VideoBackend::FFMPEG_BUILT
+            && features.iter().any(|f| f.dtype == Dtype::Image)
+        {
+            // Fail before anything is written (no temporary directory).
+            return Err(crate::video::needs_ffmpeg(&format!(
+                "writing image features as video ({} mp4, WriterOptions::video)",
+                codec.info_name()
+            )));
         }
         match std::fs::read_dir(&root) {
             Ok(mut it) => {
@@ -748,7 +761,11 @@ impl DatasetWriter {
 
     /// Append the episode's frames of every video feature to its mp4
     /// (rolling over to a new file at `video_files_size_in_mb`, as LeRobot
-    /// does); returns each feature's (chunk, file, from, to).
+    /// does); returns each feature's (chunk, file, from, to). Without the
+    /// `ffmpeg` feature no encoder can exist (`videoenc_none.rs`): the
+    /// code after one is used is then unreachable, and `create_with`
+    /// refuses video options before any.
+    #[cfg_attr(not(feature = "ffmpeg"), allow(unreachable_code))]
     fn encode_videos(&mut self, len: usize) -> Result<Vec<VideoSpan>> {
         let fps = self.info.fps;
         let limit = self.info.video_files_size_in_mb * 1024.0 * 1024.0;
