@@ -43,12 +43,27 @@ pub fn prompt(task: &str, label: Option<AdvantageLabel>) -> String {
     }
 }
 
+/// A prompt with more tokens than the policy's prompt length: it would have
+/// been cut, and with it (at the end of the prompt) the advantage label.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error(
+    "the prompt {prompt:?} is {tokens} tokens, more than the policy's max_prompt_len of {max_len}"
+)]
+pub struct PromptTooLong {
+    /// The prompt.
+    pub prompt: String,
+    /// Its length in tokens.
+    pub tokens: usize,
+    /// The tokenizer's (and the policy's) prompt length.
+    pub max_len: usize,
+}
+
 /// Word-level vocabulary.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct WordTokenizer {
     /// Word → id (ids 0 and 1 are `[PAD]` and `[UNK]`).
     vocab: BTreeMap<String, u32>,
-    /// Prompt length in tokens (longer prompts are truncated).
+    /// Prompt length in tokens (a longer prompt is an error, never cut).
     pub max_len: usize,
 }
 
@@ -113,17 +128,54 @@ impl WordTokenizer {
         self.vocab.is_empty()
     }
 
-    /// Token ids, padded with `[PAD]` to `max_len`, and the validity mask.
-    pub fn encode(&self, text: &str) -> (Vec<u32>, Vec<u8>) {
+    /// Token ids, padded with `[PAD]` to `max_len`, and the validity mask;
+    /// a prompt of more than `max_len` tokens is an error (cutting it would
+    /// drop the advantage label at its end).
+    pub fn encode(&self, text: &str) -> Result<(Vec<u32>, Vec<u8>), PromptTooLong> {
         let mut ids: Vec<u32> = words(text)
             .map(|w| self.vocab.get(&w).copied().unwrap_or(UNK))
-            .take(self.max_len)
             .collect();
         let n = ids.len();
+        if n > self.max_len {
+            return Err(PromptTooLong {
+                prompt: text.to_string(),
+                tokens: n,
+                max_len: self.max_len,
+            });
+        }
         ids.resize(self.max_len, PAD);
         let mut mask = vec![1u8; n];
         mask.resize(self.max_len, 0);
-        (ids, mask)
+        Ok((ids, mask))
+    }
+
+    /// The words of `text` as this tokenizer splits them (lowercased,
+    /// punctuation its own token): what `encode` maps to ids.
+    pub fn words(text: &str) -> Vec<String> {
+        words(text).collect()
+    }
+
+    /// The number of tokens of `text` (its words as `encode` splits them).
+    pub fn token_count(text: &str) -> usize {
+        words(text).count()
+    }
+
+    /// The prompt length that holds every one of `instructions` with either
+    /// advantage label appended: the longest instruction plus the longest
+    /// suffix, in tokens.
+    pub fn prompt_len_for<'a>(instructions: impl IntoIterator<Item = &'a str>) -> usize {
+        let suffix = [AdvantageLabel::Positive, AdvantageLabel::Negative]
+            .iter()
+            .map(|l| Self::token_count(l.suffix()))
+            .max()
+            .unwrap_or(0);
+        let longest = instructions
+            .into_iter()
+            .map(Self::token_count)
+            .max()
+            .unwrap_or(0);
+        // `prompt` joins with a space, which adds no token.
+        longest + suffix
     }
 
     /// How many words of `text` are unknown.
@@ -139,15 +191,34 @@ mod tests {
     #[test]
     fn encodes_with_unknowns_padding_and_advantage_words() {
         let t = WordTokenizer::build(["push the red block", "pick up the object"], 8);
-        let (ids, mask) = t.encode(&prompt("push the red cube", Some(AdvantageLabel::Positive)));
+        let enc = |text: &str| t.encode(text).unwrap();
+        let (ids, mask) = enc(&prompt("push the red cube", Some(AdvantageLabel::Positive)));
         assert_eq!(ids.len(), 8);
         assert_eq!(ids[3], UNK, "cube is unseen");
         assert_eq!(mask, vec![1, 1, 1, 1, 1, 1, 1, 0]);
         assert_eq!(t.unknown_words("push the red cube"), 1);
-        let (neg, _) = t.encode(&prompt("push the red cube", Some(AdvantageLabel::Negative)));
+        let (neg, _) = enc(&prompt("push the red cube", Some(AdvantageLabel::Negative)));
         assert_ne!(ids, neg);
-        let (none, m) = t.encode(&prompt("push the red cube", None));
+        let (none, m) = enc(&prompt("push the red cube", None));
         assert_eq!(&none[..4], &ids[..4]);
         assert_eq!(m.iter().filter(|&&v| v == 1).count(), 4);
+    }
+
+    #[test]
+    fn an_over_long_prompt_is_an_error_never_cut() {
+        let task = "put the red block on the left and the blue block on the right";
+        assert_eq!(WordTokenizer::token_count(task), 14);
+        let need = WordTokenizer::prompt_len_for([task, "push the block"]);
+        assert_eq!(need, 17, "14 words + `advantage` `:` `positive`");
+        let short = WordTokenizer::build([task], need - 1);
+        let long = prompt(task, Some(AdvantageLabel::Positive));
+        let err = short.encode(&long).unwrap_err();
+        assert_eq!((err.tokens, err.max_len), (17, 16));
+        assert!(err.to_string().contains(&long), "{err}");
+        let fits = WordTokenizer::build([task], need);
+        let (ids, mask) = fits.encode(&long).unwrap();
+        assert!(mask.iter().all(|&m| m == 1));
+        assert_eq!(ids[16], fits.encode("positive").unwrap().0[0]);
+        assert_ne!(ids[16], UNK);
     }
 }

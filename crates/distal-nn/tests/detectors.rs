@@ -567,7 +567,7 @@ fn tiny_policy() -> PolicyConfig {
         mlp: 64,
         expert_mlp: 48,
         vocab_size: 32,
-        max_prompt_len: 6,
+        max_prompt_len: 7,
         state_dim: 2,
         action_dim: 3,
         action_horizon: 4,
@@ -588,7 +588,7 @@ fn obs_batch(cfg: &PolicyConfig, prompts: &[String], seed: u64) -> Result<ObsBat
     let tok = WordTokenizer::build(["push the red block", "pick the cube"], cfg.max_prompt_len);
     let (mut ids, mut mask) = (Vec::new(), Vec::new());
     for p in prompts {
-        let (i, m) = tok.encode(p);
+        let (i, m) = tok.encode(p).unwrap();
         ids.extend(i);
         mask.extend(m);
     }

@@ -40,7 +40,7 @@ fn tiny() -> PolicyConfig {
         mlp: 64,
         expert_mlp: 48,
         vocab_size: 32,
-        max_prompt_len: 6,
+        max_prompt_len: 7,
         state_dim: 2,
         action_dim: 3,
         action_horizon: 4,
@@ -66,7 +66,7 @@ fn batch(
     let state = sample_noise(&mut rng, b, 1, cfg.state_dim, &dev)?.reshape((b, cfg.state_dim))?;
     let (mut ids, mut mask) = (Vec::new(), Vec::new());
     for p in prompts {
-        let (i, m) = tok.encode(p);
+        let (i, m) = tok.encode(p).unwrap();
         ids.extend(i);
         mask.extend(m);
     }
@@ -80,7 +80,7 @@ fn batch(
 }
 
 fn tokenizer() -> WordTokenizer {
-    WordTokenizer::build(["push the red block", "pick the cube"], 6)
+    WordTokenizer::build(["push the red block", "pick the cube"], 7)
 }
 
 fn grads_by_name(vm: &VarMap, loss: &Tensor) -> Result<Vec<(String, Option<f32>)>> {
@@ -141,7 +141,7 @@ fn unconditional(
     let prompts: Vec<String> = tasks.iter().map(|t| prompt(t, None)).collect();
     let (mut ids, mut mask) = (Vec::new(), Vec::new());
     for p in &prompts {
-        let (i, m) = tok.encode(p);
+        let (i, m) = tok.encode(p).unwrap();
         ids.extend(i);
         mask.extend(m);
     }

@@ -54,7 +54,7 @@ fn batch(cfg: &ValueConfig, prompts: &[String], seed: u64) -> Result<ObsBatch> {
     let tok = tokenizer();
     let (mut ids, mut mask) = (Vec::new(), Vec::new());
     for p in prompts {
-        let (i, m) = tok.encode(p);
+        let (i, m) = tok.encode(p).unwrap();
         ids.extend(i);
         mask.extend(m);
     }
@@ -210,7 +210,7 @@ fn episodes(cfg: &ValueConfig) -> Result<Episodes> {
         // Each episode has its own scene; frames drift smoothly from it.
         let base = randn(&mut rng, per);
         let drift = randn(&mut rng, per);
-        let (i, m) = tok.encode(texts[task[e]]);
+        let (i, m) = tok.encode(texts[task[e]]).unwrap();
         for t in 0..*len {
             let p = t as f32 / *len as f32;
             img.extend(base.iter().zip(&drift).map(|(b, d)| b + p * d));

@@ -155,7 +155,10 @@ impl<P: FlowPolicy + Send + 'static> FlowServePolicy<P> {
             } else {
                 it.prompt.clone()
             };
-            let (i, m) = self.tok.encode(&text);
+            let (i, m) = self
+                .tok
+                .encode(&text)
+                .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
             ids.extend(i);
             mask.extend(m);
         }

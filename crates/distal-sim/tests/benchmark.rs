@@ -218,3 +218,26 @@ fn hidden_overrides_are_checked() {
         .clone();
     assert!(Env::with_hidden(v, 0, EnvConfig::default(), &not_number).is_err());
 }
+
+#[test]
+fn every_instruction_an_episode_gives_is_among_its_tasks_instructions() {
+    // What sizes a policy's prompt: an instruction missing from
+    // `all_instructions` could be longer than the prompt length allows.
+    for t in TaskKind::ALL {
+        let all = distal_sim::tasks::all_instructions(t);
+        assert!(all.len() >= 4, "{t}: {all:?}");
+        for v in Variant::all_of(t)
+            .into_iter()
+            .filter(|v| v.level(PerturbKind::Language) > 0 || v.perturbation.is_none())
+        {
+            for seed in 0..16 {
+                let env = Env::new(v, seed, no_cameras());
+                assert!(
+                    all.iter().any(|i| i == env.instruction()),
+                    "{v} seed {seed}: {:?} is not in {all:?}",
+                    env.instruction()
+                );
+            }
+        }
+    }
+}

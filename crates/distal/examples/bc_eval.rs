@@ -43,9 +43,13 @@ fn main() -> anyhow::Result<()> {
         if perception.is_some() {
             store.replay_layouts()?;
         }
-        let tok = WordTokenizer::build(store.episodes.iter().map(|e| e.instruction.as_str()), 16);
+        let tok = WordTokenizer::build(
+            store.episodes.iter().map(|e| e.instruction.as_str()),
+            WordTokenizer::prompt_len_for(store.episodes.iter().map(|e| e.instruction.as_str())),
+        );
         let pcfg = PolicyConfig {
             vocab_size: tok.len(),
+            max_prompt_len: tok.max_len,
             cameras: cams,
             perception_dim: if perception.is_some() {
                 distal_sim::LAYOUT_DIM

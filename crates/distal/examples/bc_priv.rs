@@ -67,9 +67,13 @@ fn main() -> anyhow::Result<()> {
         layouts: None,
         privileged: false,
     };
-    let tok = WordTokenizer::build(store.episodes.iter().map(|e| e.instruction.as_str()), 16);
+    let tok = WordTokenizer::build(
+        store.episodes.iter().map(|e| e.instruction.as_str()),
+        WordTokenizer::prompt_len_for(store.episodes.iter().map(|e| e.instruction.as_str())),
+    );
     let pcfg = PolicyConfig {
         vocab_size: tok.len(),
+        max_prompt_len: tok.max_len,
         cameras: cams,
         state_dim: 8 + LAYOUT_DIM,
         ..PolicyConfig::default()

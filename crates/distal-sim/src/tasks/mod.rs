@@ -27,6 +27,14 @@ pub trait Task: Send {
     fn instruction(&self) -> String;
     /// Paraphrases of the instruction for language levels 1, 2, 3.
     fn paraphrases(&self) -> [String; 3];
+    /// Every instruction an episode of this task can give, over all seeds
+    /// and language levels: what a prompt length must hold. A task whose
+    /// instruction depends on the seed overrides this.
+    fn all_instructions(&self) -> Vec<String> {
+        std::iter::once(self.instruction())
+            .chain(self.paraphrases())
+            .collect()
+    }
     /// Whether the task is accomplished now.
     fn success(&self, world: &World) -> bool;
     /// The scripted expert's next action (noise included).
@@ -83,6 +91,19 @@ pub fn build(
     };
     add_distractors(&mut world, rng, layout.distractors);
     (world, task)
+}
+
+/// Every instruction an episode of `task` can give, over all seeds and
+/// language levels ([`Task::all_instructions`]): what a policy's prompt
+/// length must hold.
+pub fn all_instructions(task: TaskKind) -> Vec<String> {
+    use rand::SeedableRng;
+    let v = Variant::clean(task);
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let effectors = initial_effectors(&v, &mut rng);
+    build(&v, &mut rng, effectors, &serde_json::Map::new())
+        .1
+        .all_instructions()
 }
 
 /// Distractor objects: inert coloured discs and boxes away from the task's

@@ -76,26 +76,40 @@ impl SortBlocks {
     }
 }
 
-impl Task for SortBlocks {
-    fn instruction(&self) -> String {
-        if self.red_left {
-            "put the red block on the left and the blue block on the right".into()
-        } else {
-            "put the red block on the right and the blue block on the left".into()
-        }
-    }
-
-    fn paraphrases(&self) -> [String; 3] {
-        let (r, b) = if self.red_left {
-            ("left", "right")
-        } else {
-            ("right", "left")
-        };
+/// The instruction and its three paraphrases, for "red goes left" or not.
+fn texts(red_left: bool) -> (String, [String; 3]) {
+    let (r, b) = if red_left {
+        ("left", "right")
+    } else {
+        ("right", "left")
+    };
+    (
+        format!("put the red block on the {r} and the blue block on the {b}"),
         [
             format!("move the red block to the {r} and the blue block to the {b}"),
             format!("the blue block goes on the {b} and the red block on the {r}"),
             format!("slide the scarlet cube {r}ward and the navy cube {b}ward"),
-        ]
+        ],
+    )
+}
+
+impl Task for SortBlocks {
+    fn instruction(&self) -> String {
+        texts(self.red_left).0
+    }
+
+    fn paraphrases(&self) -> [String; 3] {
+        texts(self.red_left).1
+    }
+
+    fn all_instructions(&self) -> Vec<String> {
+        [true, false]
+            .into_iter()
+            .flat_map(|red_left| {
+                let (i, p) = texts(red_left);
+                std::iter::once(i).chain(p)
+            })
+            .collect()
     }
 
     fn success(&self, world: &World) -> bool {

@@ -26,6 +26,7 @@ use std::path::Path;
 use anyhow::{Context, Result, bail};
 use distal_core::reward::DistalRewardConfig;
 use distal_nn::mini_pi05::PolicyConfig;
+use distal_nn::tokenizer::WordTokenizer;
 use distal_nn::train::TrainConfig;
 use distal_sim::{PerturbKind, TaskKind, Variant};
 use serde::{Deserialize, Serialize};
@@ -166,8 +167,8 @@ pub struct ExperimentConfig {
     pub privileged_layout: bool,
     /// Stage 1.
     pub demos: DemoConfig,
-    /// The policy's sizes (`vocab_size` and the image size are set from the
-    /// data).
+    /// The policy's sizes (`vocab_size`, `max_prompt_len` and the image size
+    /// are set from the data: [`ExperimentConfig::prompt_len`]).
     pub policy: PolicyConfig,
     /// Perception pretraining of the tower before behaviour cloning (used
     /// when `policy.perception_dim` > 0; see `distal::pipeline::perception`).
@@ -505,7 +506,7 @@ impl ExperimentConfig {
     /// generous beside the presets, so that a typo (`image_size = 100000`)
     /// is an error that states the range instead of a 40 GB allocation
     /// half way through a run. Sizes the run sets from the data
-    /// (`policy.vocab_size`, `policy.vision.image_size`,
+    /// (`policy.vocab_size`, `policy.max_prompt_len`, `policy.vision.image_size`,
     /// `policy.cnn.image_size`, `detect.vae.input_dim`, the value net's
     /// input sizes) are not listed.
     pub fn sizes(&self) -> Vec<SizeRange> {
@@ -533,7 +534,6 @@ impl ExperimentConfig {
         add("policy.head_dim", p.head_dim, 1, 1024);
         add("policy.mlp", p.mlp, 1, MLP);
         add("policy.expert_mlp", p.expert_mlp, 1, MLP);
-        add("policy.max_prompt_len", p.max_prompt_len, 1, 4096);
         add("policy.state_dim", p.state_dim, 1, 4096);
         add("policy.action_dim", p.action_dim, 1, 4096);
         add("policy.action_horizon", p.action_horizon, 1, 1024);
@@ -849,9 +849,26 @@ impl ExperimentConfig {
         Ok(())
     }
 
-    /// The policy configuration for a tokenizer of `vocab` words.
-    pub fn policy_config(&self, vocab: usize) -> PolicyConfig {
+    /// The policy's prompt length, from the data: the longest instruction
+    /// that any seed and language level of the configured tasks gives, plus
+    /// the advantage label, in tokens. `policy.max_prompt_len` is replaced by
+    /// it, so that no prompt, and no label at a prompt's end, is ever cut.
+    pub fn prompt_len(&self) -> Result<usize> {
+        let all: Vec<String> = self
+            .task_kinds()?
+            .into_iter()
+            .flat_map(distal_sim::tasks::all_instructions)
+            .collect();
+        Ok(WordTokenizer::prompt_len_for(
+            all.iter().map(String::as_str),
+        ))
+    }
+
+    /// The policy configuration for a tokenizer of `vocab` words and
+    /// prompts of `prompt_len` tokens ([`Self::prompt_len`]).
+    pub fn policy_config(&self, vocab: usize, prompt_len: usize) -> PolicyConfig {
         let mut p = self.policy.clone();
+        p.max_prompt_len = prompt_len;
         if self.privileged_layout {
             p.state_dim = distal_sim::STATE_DIM + distal_sim::LAYOUT_DIM;
         }
@@ -928,6 +945,54 @@ mod tests {
             let back =
                 ExperimentConfig::with_overrides(&c, &c.to_toml(), Path::new("x.toml")).unwrap();
             assert_eq!(back, c, "{name}");
+        }
+    }
+
+    #[test]
+    fn every_prompt_of_every_preset_keeps_its_whole_advantage_label() {
+        // Issue 18: with 16 tokens, sort_blocks lost "positive"/"negative"
+        // in every variant and a peg_insert paraphrase kept only
+        // "advantage". The prompt length now comes from the data.
+        use distal_nn::tokenizer::{AdvantageLabel, UNK, prompt};
+        use distal_sim::{Env, EnvConfig};
+        let env_cfg = EnvConfig {
+            wrist_cameras: 0,
+            ..EnvConfig::default()
+        };
+        for name in ExperimentConfig::PRESETS {
+            let c = ExperimentConfig::preset(name).unwrap();
+            let len = c.prompt_len().unwrap();
+            let demos: Vec<String> = c
+                .task_kinds()
+                .unwrap()
+                .into_iter()
+                .flat_map(|t| (0..8).map(move |s| Env::new(Variant::clean(t), s, env_cfg)))
+                .map(|e| e.instruction().to_string())
+                .collect();
+            let tok = WordTokenizer::build(demos.iter().map(String::as_str), len);
+            let mut variants = c.variants(true).unwrap();
+            for t in c.task_kinds().unwrap() {
+                variants.extend(
+                    (1..=3).map(|l| Variant::perturbed(t, PerturbKind::Language, l).unwrap()),
+                );
+            }
+            for v in variants {
+                for seed in 0..8 {
+                    let instruction = Env::new(v, seed, env_cfg).instruction().to_string();
+                    let n = WordTokenizer::token_count(&instruction);
+                    for label in [AdvantageLabel::Positive, AdvantageLabel::Negative] {
+                        let text = prompt(&instruction, Some(label));
+                        let (ids, mask) = tok
+                            .encode(&text)
+                            .unwrap_or_else(|e| panic!("{name} {v} seed {seed}: {e}"));
+                        let valid = mask.iter().filter(|&&m| m == 1).count();
+                        assert_eq!(valid, n + 3, "{name} {v} seed {seed}: {text:?}");
+                        let (want, _) = tok.encode(label.suffix()).unwrap();
+                        assert_eq!(&ids[n..n + 3], &want[..3], "{name} {v}: {text:?}");
+                        assert!(ids[n..n + 3].iter().all(|&i| i != UNK));
+                    }
+                }
+            }
         }
     }
 

@@ -72,7 +72,13 @@ pub fn run(cfg: &ExperimentConfig, out: &Path, resume: bool, log: Log<'_>) -> Re
     let perception = (cfg.policy.perception_dim > 0).then_some(&cfg.perception);
     let k_base = StageKey::new(
         "base",
-        &(&cfg.policy, &cfg.bc, perception, cfg.privileged_layout),
+        &(
+            &cfg.policy,
+            cfg.prompt_len()?,
+            &cfg.bc,
+            perception,
+            cfg.privileged_layout,
+        ),
         &[&k_demos],
     );
     let base_dir = ctx.stage("base", &k_base, |c, work| stages::base(c.cfg, &demos, work))?;

@@ -22,7 +22,7 @@ pub use crate::pipeline::auroc::AurocCell;
 pub use crate::pipeline::detect::DetectorScores;
 pub use crate::pipeline::eval::{EvalEpisode, EvalFile};
 use crate::pipeline::frames::FrameStore;
-use crate::pipeline::labels::LabelRun;
+use crate::pipeline::labels::{LabelRun, ValidationRun};
 use crate::pipeline::rollout::VariantRecord;
 
 /// The four policies of Table III, in order.
@@ -153,6 +153,9 @@ pub struct LabelFile {
     pub summary: distal_core::advantage::LabelSummary,
     /// Value-net training losses.
     pub losses: Vec<f64>,
+    /// The value net's held-out split and early stopping.
+    #[serde(default)]
+    pub validation: Option<ValidationRun>,
 }
 
 impl From<LabelRun> for LabelFile {
@@ -165,6 +168,7 @@ impl From<LabelRun> for LabelFile {
             labels: r.labels.labels,
             summary: r.labels.summary,
             losses: r.losses,
+            validation: r.validation,
         }
     }
 }
@@ -211,6 +215,10 @@ pub struct LabelBrief {
     pub value_loss: [f64; 2],
     /// Mean |V − G| over frames.
     pub value_mae: f64,
+    /// The value net's held-out split: validation MAE and loss of the kept
+    /// weights, the constant baseline's MAE, the curve.
+    #[serde(default)]
+    pub validation: Option<ValidationRun>,
     /// Mean reward per frame of successful and of failed episodes.
     pub mean_reward: [f64; 2],
     /// Positive-label fraction in successful and in failed episodes.

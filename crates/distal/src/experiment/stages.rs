@@ -177,9 +177,9 @@ fn train_and_save(
 pub(super) fn base(cfg: &ExperimentConfig, demos: &FrameStore, work: &Path) -> Result<()> {
     let tok = WordTokenizer::build(
         demos.episodes.iter().map(|e| e.instruction.as_str()),
-        cfg.policy.max_prompt_len,
+        cfg.prompt_len()?,
     );
-    let pcfg = cfg.policy_config(tok.len());
+    let pcfg = cfg.policy_config(tok.len(), tok.max_len);
     let frames: Vec<usize> = (0..demos.len()).collect();
     let train = PolicyTrainConfig {
         train: seeded(cfg, &cfg.bc.train),

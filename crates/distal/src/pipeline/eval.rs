@@ -42,6 +42,10 @@ pub struct EvalConfig {
     pub sweep_episodes_per_task: usize,
     /// Evaluate the perturbed variants too (not only the clean tasks).
     pub perturbed: bool,
+    /// Also run a conditioned policy's test seeds prompted "Advantage:
+    /// negative" (same episodes, same CFG weight): conditioning that works
+    /// shows a gap between the two.
+    pub negative_prompt: bool,
     /// How policies are run (its `guidance`, `label` and `seed` are set
     /// per policy and seed).
     pub rollout: RolloutConfig,
@@ -56,6 +60,7 @@ impl Default for EvalConfig {
             guidance: vec![1.0, 1.5, 2.0, 2.5],
             sweep_episodes_per_task: 0,
             perturbed: true,
+            negative_prompt: true,
             rollout: RolloutConfig::default(),
         }
     }
@@ -86,6 +91,11 @@ pub struct EvalEpisode {
     pub guidance: f64,
     /// Variant name.
     pub variant: String,
+    /// The episode's environment seed: with the variant, the episode's key,
+    /// shared by every policy evaluated with the same configuration (what
+    /// pairs their outcomes).
+    #[serde(default)]
+    pub episode_seed: u64,
     /// Success.
     pub success: bool,
 }
@@ -109,6 +119,10 @@ pub struct EvalFile {
     pub guidance: f64,
     /// Every episode (held-out and test).
     pub episodes: Vec<EvalEpisode>,
+    /// A conditioned policy's test episodes prompted "Advantage: negative"
+    /// at the same weight (with `negative_prompt`; empty otherwise).
+    #[serde(default)]
+    pub negative: Vec<EvalEpisode>,
 }
 
 impl EvalSetup<'_> {
@@ -182,11 +196,12 @@ impl EvalSetup<'_> {
                 seed: seed_of[&s.seed],
                 guidance,
                 variant: s.variant,
+                episode_seed: s.seed,
                 success: s.success,
             })
             .collect();
         // Completion order depends on episode lengths; keep a stable order.
-        out.sort_by_key(|e| e.seed);
+        out.sort_by_key(|e| (e.seed, e.episode_seed));
         Ok(out)
     }
 }
@@ -208,8 +223,10 @@ pub fn evaluate(
     } else {
         0
     };
+    let negative = conditioned && cfg.negative_prompt;
+    let passes = if negative { 2 } else { 1 };
     let pb = progress::bar(
-        (sweeps + cfg.seeds * per_seed) as u64,
+        (sweeps + passes * cfg.seeds * per_seed) as u64,
         &format!("eval {name}"),
     );
     let label = conditioned.then_some(AdvantageLabel::Positive);
@@ -231,6 +248,12 @@ pub fn evaluate(
     }
     let test: Vec<usize> = (1..=cfg.seeds).collect();
     episodes.extend(setup.run(&policy, &tok, &test, guidance, label, &pb)?);
+    let negative = if negative {
+        let neg = Some(AdvantageLabel::Negative);
+        setup.run(&policy, &tok, &test, guidance, neg, &pb)?
+    } else {
+        Vec::new()
+    };
     pb.finish_and_clear();
     Ok(EvalFile {
         policy: name.into(),
@@ -238,5 +261,6 @@ pub fn evaluate(
         sweep,
         guidance,
         episodes,
+        negative,
     })
 }

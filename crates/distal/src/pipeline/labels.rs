@@ -15,6 +15,9 @@ use distal_nn::traits::ValueModel;
 use distal_nn::value::{ValueConfig, ValueNet};
 use distal_nn::value_vlm::VlmValueConfig;
 use distal_nn::value_vlm::VlmValueNet;
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::frames::FrameStore;
@@ -37,6 +40,8 @@ pub struct ValueStageConfig {
     pub advantage: AdvantageKind,
     /// Per-task percentile of the threshold (70 → 30% positive).
     pub percentile: f64,
+    /// The held-out split and early stopping (the authors' `train_value.py`).
+    pub validation: ValidationConfig,
     /// The paper's value net (SigLIP → Gemma3 → MLP head, its own vision
     /// tower on the raw images) instead of the benchmark's `net`. Its model
     /// sizes come from here; `cameras`, `state_dim`, `max_prompt_len`,
@@ -59,9 +64,92 @@ impl Default for ValueStageConfig {
             returns: ReturnConfig::default(),
             advantage: AdvantageKind::MonteCarlo,
             percentile: 70.0,
+            validation: ValidationConfig::default(),
             vlm: None,
         }
     }
+}
+
+/// The value net's held-out episodes and early stopping, as the authors'
+/// `train_value.py` has them: a stratified episode-level split, the
+/// validation MAE every `every` steps, training stopped after `patience`
+/// evaluations without an improvement of `min_delta`, and the advantages
+/// computed with the best evaluation's weights.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ValidationConfig {
+    /// Fraction of the episodes of each outcome (success, failure) held out;
+    /// 0 trains on every episode, without early stopping.
+    pub fraction: f64,
+    /// Validation every this many optimizer steps (and after the last).
+    pub every: usize,
+    /// Evaluations without an improvement before training stops.
+    pub patience: usize,
+    /// The smallest decrease of the validation MAE that counts.
+    pub min_delta: f64,
+    /// Seed of the split (with the run's seed).
+    pub seed: u64,
+}
+
+impl Default for ValidationConfig {
+    fn default() -> Self {
+        Self {
+            fraction: 0.1,
+            every: 100,
+            patience: 20,
+            min_delta: 0.001,
+            seed: 0,
+        }
+    }
+}
+
+/// What the validation measured.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ValidationRun {
+    /// Episodes trained on and held out.
+    pub train_episodes: usize,
+    /// Held-out episodes.
+    pub val_episodes: usize,
+    /// `(step, validation MAE, validation cross-entropy)` at every
+    /// evaluation.
+    pub curve: Vec<(usize, f64, f64)>,
+    /// The step whose weights were kept.
+    pub best_step: usize,
+    /// Validation MAE of the kept weights.
+    pub val_mae: f64,
+    /// Validation cross-entropy of the kept weights.
+    pub val_loss: f64,
+    /// Training-episode MAE of the kept weights.
+    pub train_mae: f64,
+    /// Validation MAE of the constant prediction by the mean training
+    /// return (what a value net has to beat).
+    pub mean_baseline_mae: f64,
+    /// Whether training stopped before `steps` for want of improvement.
+    pub stopped_early: bool,
+}
+
+/// Episode indices held out: `fraction` of each outcome class (rounded,
+/// at least one of a class that has two or more, never all of it), drawn
+/// with `seed`; sorted.
+pub fn stratified_split(success: &[bool], fraction: f64, seed: u64) -> Vec<usize> {
+    if fraction <= 0.0 {
+        return Vec::new();
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut held = Vec::new();
+    for class in [true, false] {
+        let mut eps: Vec<usize> = (0..success.len())
+            .filter(|&e| success[e] == class)
+            .collect();
+        if eps.len() < 2 {
+            continue;
+        }
+        eps.shuffle(&mut rng);
+        let k = ((eps.len() as f64 * fraction).round() as usize).clamp(1, eps.len() - 1);
+        held.extend_from_slice(&eps[..k]);
+    }
+    held.sort_unstable();
+    held
 }
 
 /// Everything the labels stage computed, per frame.
@@ -78,6 +166,8 @@ pub struct LabelRun {
     pub labels: AdvantageLabels,
     /// Value-net training losses.
     pub losses: Vec<f64>,
+    /// The held-out split and early stopping (None with `fraction` 0).
+    pub validation: Option<ValidationRun>,
 }
 
 /// Per-episode task ids (position of the task in `distal_sim::TaskKind::ALL`).
@@ -150,39 +240,133 @@ pub fn label_deployment(
     let n = store.len();
     let targets = net.targets(&returns.returns, cfg.targets)?;
     let prompts = store.frame_prompts();
-    let mut trainer = Trainer::new(&varmap, cfg.train.clone(), &freeze, n)?;
-    let loss_fn =
-        |batch: &[usize], _rng: &mut rand_chacha::ChaCha8Rng| -> candle_core::Result<Tensor> {
-            let err = |e: anyhow::Error| candle_core::Error::Msg(format!("{e:#}"));
-            let p: Vec<String> = batch.iter().map(|&f| prompts[f].clone()).collect();
-            let obs = frame_batch(store, batch, cameras, &p, tok, cache).map_err(err)?;
-            let idx = Tensor::from_vec(
-                batch.iter().map(|&f| f as u32).collect::<Vec<_>>(),
-                batch.len(),
-                &dev,
-            )?;
-            net.loss(&obs, &targets.index_select(&idx, 0)?)
+    let vcfg = &cfg.validation;
+    let held = stratified_split(&success, vcfg.fraction, vcfg.seed ^ cfg.train.seed);
+    let ep_of = layout.episode_of_frames();
+    let is_held: Vec<bool> = {
+        let mut v = vec![false; store.episodes.len()];
+        for &e in &held {
+            v[e] = true;
+        }
+        v
+    };
+    let (train_frames, val_frames): (Vec<usize>, Vec<usize>) =
+        (0..n).partition(|&f| !is_held[ep_of[f]]);
+    // Expected values of `frames` under the current weights.
+    let predict = |frames: &[usize]| -> Result<Vec<f64>> {
+        Ok(super::par::map_chunks(
+            frames.len(),
+            256,
+            |r| {
+                let batch: Vec<usize> = r.map(|i| frames[i]).collect();
+                let p: Vec<String> = batch.iter().map(|&f| prompts[f].clone()).collect();
+                let obs = frame_batch(store, &batch, cameras, &p, tok, cache)?;
+                Ok(net.expected_values(&obs)?)
+            },
+            &|_| {},
+        )?
+        .into_iter()
+        .flatten()
+        .map(f64::from)
+        .collect())
+    };
+    let mae = |frames: &[usize], values: &[f64]| -> f64 {
+        frames
+            .iter()
+            .zip(values)
+            .map(|(&f, v)| (v - returns.returns[f]).abs())
+            .sum::<f64>()
+            / frames.len().max(1) as f64
+    };
+    let mut trainer = Trainer::new(&varmap, cfg.train.clone(), &freeze, train_frames.len())?;
+    let loss_of = |frames: &[usize]| -> candle_core::Result<Tensor> {
+        let err = |e: anyhow::Error| candle_core::Error::Msg(format!("{e:#}"));
+        let p: Vec<String> = frames.iter().map(|&f| prompts[f].clone()).collect();
+        let obs = frame_batch(store, frames, cameras, &p, tok, cache).map_err(err)?;
+        let idx = Tensor::from_vec(
+            frames.iter().map(|&f| f as u32).collect::<Vec<_>>(),
+            frames.len(),
+            &dev,
+        )?;
+        net.loss(&obs, &targets.index_select(&idx, 0)?)
+    };
+    let loss_fn = |batch: &[usize], _rng: &mut ChaCha8Rng| -> candle_core::Result<Tensor> {
+        let frames: Vec<usize> = batch.iter().map(|&i| train_frames[i]).collect();
+        loss_of(&frames)
+    };
+    let validation = if val_frames.is_empty() {
+        trainer.run(cfg.train.steps, loss_fn, on_step)?;
+        if trainer.ema().is_some() {
+            trainer.swap_ema()?;
+        }
+        None
+    } else {
+        // The validation loss, in chunks of at most 256 frames.
+        let val_loss = || -> Result<f64> {
+            let mut sum = 0.0;
+            for c in val_frames.chunks(256) {
+                sum += f64::from(loss_of(c)?.to_scalar::<f32>()?) * c.len() as f64;
+            }
+            Ok(sum / val_frames.len() as f64)
         };
-    trainer.run(cfg.train.steps, loss_fn, on_step)?;
+        let every = vcfg.every.max(1);
+        let mut curve = Vec::new();
+        let mut best: Option<(f64, usize, f64, Vec<(String, Tensor)>)> = None;
+        let mut since = 0;
+        let mut stopped_early = false;
+        while trainer.step_count() < cfg.train.steps {
+            let stats = trainer.step(loss_fn)?;
+            on_step(&stats);
+            let t = trainer.step_count();
+            if t % every != 0 && t != cfg.train.steps {
+                continue;
+            }
+            let ema = trainer.ema().is_some();
+            if ema {
+                trainer.swap_ema()?;
+            }
+            let m = mae(&val_frames, &predict(&val_frames)?);
+            let l = val_loss()?;
+            curve.push((t, m, l));
+            let better = best.as_ref().is_none_or(|(b, ..)| m < b - vcfg.min_delta);
+            if better {
+                best = Some((m, t, l, snapshot(&varmap)?));
+                since = 0;
+            } else {
+                since += 1;
+            }
+            if ema {
+                trainer.swap_ema()?;
+            }
+            if since >= vcfg.patience && t < cfg.train.steps {
+                stopped_early = true;
+                break;
+            }
+        }
+        let (val_mae, best_step, val_loss, weights) =
+            best.expect("the last step is always evaluated");
+        restore(&varmap, &weights)?;
+        let train_mean = train_frames
+            .iter()
+            .map(|&f| returns.returns[f])
+            .sum::<f64>()
+            / train_frames.len().max(1) as f64;
+        let baseline = vec![train_mean; val_frames.len()];
+        Some(ValidationRun {
+            train_episodes: store.episodes.len() - held.len(),
+            val_episodes: held.len(),
+            curve,
+            best_step,
+            val_mae,
+            val_loss,
+            train_mae: mae(&train_frames, &predict(&train_frames)?),
+            mean_baseline_mae: mae(&val_frames, &baseline),
+            stopped_early,
+        })
+    };
     let losses = trainer.losses().to_vec();
-    if trainer.ema().is_some() {
-        trainer.swap_ema()?;
-    }
-    let values: Vec<f64> = super::par::map_chunks(
-        n,
-        256,
-        |r| {
-            let batch: Vec<usize> = r.collect();
-            let p: Vec<String> = batch.iter().map(|&f| prompts[f].clone()).collect();
-            let obs = frame_batch(store, &batch, cameras, &p, tok, cache)?;
-            Ok(net.expected_values(&obs)?)
-        },
-        &|_| {},
-    )?
-    .into_iter()
-    .flatten()
-    .map(f64::from)
-    .collect();
+    let all: Vec<usize> = (0..n).collect();
+    let values = predict(&all)?;
     let (adv, labels) = advantage_labels(
         &returns,
         &values,
@@ -198,5 +382,65 @@ pub fn label_deployment(
         advantages: adv,
         labels,
         losses,
+        validation,
     })
+}
+
+/// A copy of every variable of `varmap`.
+fn snapshot(varmap: &VarMap) -> Result<Vec<(String, Tensor)>> {
+    let data = varmap
+        .data()
+        .lock()
+        .expect("the varmap lock is not poisoned");
+    data.iter()
+        .map(|(k, v)| Ok((k.clone(), v.as_tensor().copy()?)))
+        .collect()
+}
+
+/// Puts `weights` (from [`snapshot`]) back into `varmap`.
+fn restore(varmap: &VarMap, weights: &[(String, Tensor)]) -> Result<()> {
+    let data = varmap
+        .data()
+        .lock()
+        .expect("the varmap lock is not poisoned");
+    for (k, t) in weights {
+        if let Some(v) = data.get(k) {
+            v.set(t)?;
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_split_holds_out_a_fraction_of_each_outcome() {
+        let success: Vec<bool> = (0..30).map(|e| e % 3 != 0).collect(); // 20 ok, 10 failed
+        let held = stratified_split(&success, 0.1, 7);
+        assert_eq!(held.iter().filter(|&&e| success[e]).count(), 2);
+        assert_eq!(held.iter().filter(|&&e| !success[e]).count(), 1);
+        assert!(held.windows(2).all(|w| w[0] < w[1]), "sorted, distinct");
+        assert_eq!(held, stratified_split(&success, 0.1, 7), "deterministic");
+        assert_ne!(held, stratified_split(&success, 0.1, 8), "seeded");
+        assert!(stratified_split(&success, 0.0, 7).is_empty());
+    }
+
+    #[test]
+    fn the_split_keeps_one_of_a_small_class_and_never_all_of_it() {
+        // Two failures: one held out, one trained on; one failure: none
+        // held out (it cannot be both).
+        let two = [true, true, true, true, false, false];
+        let held = stratified_split(&two, 0.1, 0);
+        assert_eq!(held.iter().filter(|&&e| !two[e]).count(), 1);
+        assert_eq!(held.iter().filter(|&&e| two[e]).count(), 1);
+        let one = [true, true, true, false];
+        let held = stratified_split(&one, 0.5, 0);
+        assert!(held.iter().all(|&e| one[e]));
+        assert_eq!(held.len(), 2);
+        // Even a fraction of 1 leaves one episode of each class to train on.
+        let held = stratified_split(&two, 1.0, 0);
+        assert_eq!(held.len(), 4 - 1 + 2 - 1);
+    }
 }

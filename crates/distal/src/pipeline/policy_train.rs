@@ -156,7 +156,7 @@ pub fn frame_batch(
     cache: Option<&TokenCache>,
 ) -> Result<ObsBatch> {
     let dev = Device::Cpu;
-    let (ids, mask) = tokens(prompts, tok);
+    let (ids, mask) = tokens(prompts, tok)?;
     let b = frames.len();
     let (images, image_tokens) = match cache {
         Some(c) => (None, Some(c.get(frames)?)),

@@ -16,7 +16,7 @@ use distal_nn::flow::SampleOpts;
 use distal_nn::image::{self, rgb8_to_chw};
 use distal_nn::mini_pi05::MiniPi05;
 use distal_nn::obs::ObsBatch;
-use distal_nn::tokenizer::{AdvantageLabel, WordTokenizer, prompt};
+use distal_nn::tokenizer::{AdvantageLabel, PromptTooLong, WordTokenizer, prompt};
 use distal_sim::record::{self, EpisodeSummary};
 use distal_sim::{ACTION_DIM, Env, EnvConfig, Observation, TaskKind, Variant};
 use rand::SeedableRng;
@@ -170,7 +170,7 @@ pub fn obs_batch(
         state.extend_from_slice(&o.state);
     }
     let sd = obs[0].state.len();
-    let (ids, mask) = tokens(prompts, tok);
+    let (ids, mask) = tokens(prompts, tok)?;
     let l = tok.max_len;
     Ok(ObsBatch {
         images: Some(image::to_tensor(images, b, cams, size, device)?),
@@ -181,15 +181,19 @@ pub fn obs_batch(
     })
 }
 
-/// Token ids and masks of prompts, concatenated.
-pub fn tokens(prompts: &[String], tok: &WordTokenizer) -> (Vec<u32>, Vec<u8>) {
+/// Token ids and masks of prompts, concatenated; a prompt longer than the
+/// tokenizer's length is an error that names it.
+pub fn tokens(
+    prompts: &[String],
+    tok: &WordTokenizer,
+) -> Result<(Vec<u32>, Vec<u8>), PromptTooLong> {
     let (mut ids, mut mask) = (Vec::new(), Vec::new());
     for p in prompts {
-        let (i, m) = tok.encode(p);
+        let (i, m) = tok.encode(p)?;
         ids.extend(i);
         mask.extend(m);
     }
-    (ids, mask)
+    Ok((ids, mask))
 }
 
 fn episode_rng(seed: u64, variant: &Variant, episode_seed: u64) -> ChaCha8Rng {
@@ -305,7 +309,7 @@ fn sample_chunks(
     // The unconditional branch differs only in its prompt (the policy reads
     // the images once, from `cond`).
     let uncond = if cfg.label.is_some() && cfg.guidance != 1.0 {
-        let (ids, mask) = tokens(instr, tok);
+        let (ids, mask) = tokens(instr, tok)?;
         let l = tok.max_len;
         Some(ObsBatch {
             images: None,

@@ -154,25 +154,26 @@ impl Prompts {
         })
     }
 
-    /// `(ids, mask)` padded or truncated to `len`.
-    fn encode(&self, text: &str, len: usize) -> (Vec<u32>, Vec<u8>) {
-        match self {
-            Prompts::Word(w) => {
-                let (mut ids, mut mask) = w.encode(text);
-                ids.resize(len, 0);
-                mask.resize(len, 0);
-                (ids, mask)
-            }
+    /// `(ids, mask)` padded to `len`; a prompt of more than `len` tokens is
+    /// an error that names it (never cut silently).
+    fn encode(&self, text: &str, len: usize) -> Result<(Vec<u32>, Vec<u8>)> {
+        let (mut ids, mut mask) = match self {
+            Prompts::Word(w) => w.encode(text)?,
             Prompts::Spm(t) => {
-                let mut ids = t.encode(text);
-                ids.truncate(len);
-                let n = ids.len();
-                ids.resize(len, 0);
-                let mut mask = vec![1u8; n];
-                mask.resize(len, 0);
+                let ids = t.encode(text);
+                if ids.len() > len {
+                    bail!(
+                        "the prompt {text:?} is {} tokens, more than the value net's max_prompt_len of {len}",
+                        ids.len()
+                    );
+                }
+                let mask = vec![1u8; ids.len()];
                 (ids, mask)
             }
-        }
+        };
+        ids.resize(len, 0);
+        mask.resize(len, 0);
+        Ok((ids, mask))
     }
 
     fn max_id(&self) -> usize {
@@ -316,10 +317,17 @@ fn load_frames(
                 ));
             }
             let task = fr.task_index[t];
-            let (ids, mask) = prompt_cache.entry(task).or_insert_with(|| {
-                let text = ds.task(task).unwrap_or("");
-                prompts.encode(text, prompt_len)
-            });
+            let (ids, mask) = match prompt_cache.entry(task) {
+                std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
+                std::collections::hash_map::Entry::Vacant(e) => {
+                    let text = ds.task(task).unwrap_or("");
+                    e.insert(
+                        prompts
+                            .encode(text, prompt_len)
+                            .with_context(|| format!("{}: task {task}", ds.root().display()))?,
+                    )
+                }
+            };
             out.tokens.extend_from_slice(ids);
             out.mask.extend_from_slice(mask);
         }

@@ -5,6 +5,7 @@ use serde::{Deserialize, Serialize};
 
 use super::Report;
 use super::markdown::pct;
+use super::premises::{FOR_DETECTORS, FOR_SUCCESS, failing};
 use crate::pipeline::detect::DetectorId;
 
 /// One of the paper's claims and this run's verdict on it.
@@ -18,19 +19,39 @@ pub struct Claim {
     pub measured: String,
     /// Whether the measured ordering agrees (None: not measurable here).
     pub holds: Option<bool>,
-    /// For success-rate comparisons: whether the two 95% CIs overlap (the
-    /// difference is then within seed-to-seed noise).
-    pub ci_overlap: Option<bool>,
+    /// For success-rate comparisons: whether the paired difference's 95% CI
+    /// includes 0 (the ordering is then not established by this run).
+    pub ci_includes_zero: Option<bool>,
+    /// For success-rate comparisons: the minimum detectable difference at
+    /// this run's counts (α = 0.05, power 0.8), as a fraction.
+    pub mde: Option<f64>,
+    /// Whether every premise the claim rests on passes (the report's
+    /// "Can this run test the paper?"); the verdict says which do not.
+    pub conclusive: bool,
     /// The verdict in words.
     pub verdict: String,
 }
 
-fn verdict(holds: Option<bool>, ci_overlap: Option<bool>, tie: bool) -> String {
-    match (holds, ci_overlap) {
+/// `claim` marked conclusive or not by the premises `needs` of `r`.
+fn gated(r: &Report, mut claim: Claim, needs: &[&str]) -> Claim {
+    let missing = failing(&r.premises, needs);
+    claim.conclusive = missing.is_empty();
+    if !claim.conclusive && claim.holds.is_some() {
+        claim.verdict = format!(
+            "inconclusive ({} not met); measured: {}",
+            missing.join(", "),
+            claim.verdict
+        );
+    }
+    claim
+}
+
+fn verdict(holds: Option<bool>, ci_includes_zero: Option<bool>, tie: bool) -> String {
+    match (holds, ci_includes_zero) {
         (None, _) => "not measurable here",
         _ if tie => "no difference",
-        (Some(true), Some(true)) => "same direction, within the 95% CIs",
-        (Some(false), Some(true)) => "opposite direction, within the 95% CIs",
+        (Some(true), Some(true)) => "same direction, paired 95% CI includes 0",
+        (Some(false), Some(true)) => "opposite direction, paired 95% CI includes 0",
         (Some(true), _) => "holds",
         (Some(false), _) => "does not hold",
     }
@@ -68,45 +89,69 @@ fn rank_claim(
         paper: paper.into(),
         measured: format!("mean AUROC ({level}): {}", shown.join(", ")),
         holds,
-        ci_overlap: None,
+        ci_includes_zero: None,
+        mde: None,
+        conclusive: false,
         verdict: verdict(holds, None, false),
     }
 }
 
 fn success_claim(r: &Report, claim: &str, paper: &str, better: &str, worse: &str) -> Claim {
-    match (r.evaluation.get(better), r.evaluation.get(worse)) {
-        (Some(b), Some(w)) => {
-            let holds = Some(b.all.mean > w.all.mean);
-            let overlap = Some(b.all.ci95[0] <= w.all.ci95[1] && w.all.ci95[0] <= b.all.ci95[1]);
+    let paired = r
+        .comparisons
+        .iter()
+        .find(|c| c.a == better && c.b == worse && c.scope == "all");
+    let rows = (r.evaluation.get(better), r.evaluation.get(worse));
+    match (
+        rows,
+        paired.and_then(|c| c.difference.as_ref().map(|d| (c, d))),
+    ) {
+        ((Some(b), Some(w)), Some((c, d))) => {
+            let holds = Some(d.difference > 0.0);
+            let includes_zero = Some(!d.excludes_zero());
+            let mde = c
+                .mde
+                .map_or("n/a".to_string(), |m| format!("{:.1}", 100.0 * m));
             Claim {
                 claim: claim.into(),
                 paper: paper.into(),
                 measured: format!(
-                    "success over everything evaluated: {better} {}, {worse} {} ({:+.1} pts)",
+                    "success over everything evaluated: {better} {}, {worse} {}; paired difference {:+.1} pts [{:+.1}, {:+.1}] over {} shared episodes (MDE {mde} pts)",
                     pct(&b.all),
                     pct(&w.all),
-                    100.0 * (b.all.mean - w.all.mean)
+                    100.0 * d.difference,
+                    100.0 * d.ci[0],
+                    100.0 * d.ci[1],
+                    d.n_episodes,
                 ),
                 holds,
-                ci_overlap: overlap,
-                verdict: verdict(holds, overlap, b.all.mean == w.all.mean),
+                ci_includes_zero: includes_zero,
+                mde: c.mde,
+                conclusive: false,
+                verdict: verdict(holds, includes_zero, d.difference == 0.0),
             }
         }
         _ => Claim {
             claim: claim.into(),
             paper: paper.into(),
-            measured: "not evaluated".into(),
+            measured: match paired.and_then(|c| c.error.as_ref()) {
+                Some(e) => format!("not compared: {e}"),
+                None => "not evaluated".into(),
+            },
             holds: None,
-            ci_overlap: None,
+            ci_includes_zero: None,
+            mde: None,
+            conclusive: false,
             verdict: verdict(None, None, false),
         },
     }
 }
 
-/// The paper's claims (§V-A, §V-B) checked against this run's numbers.
+/// The paper's claims (§V-A, §V-B) checked against this run's numbers,
+/// each marked conclusive only where the premises it rests on pass.
 pub fn claims(r: &Report) -> Vec<Claim> {
     let others = &DetectorId::ALL[1..];
-    vec![
+    let detectors = [
         rank_claim(
             r,
             "trajectory_mean",
@@ -139,6 +184,8 @@ pub fn claims(r: &Report) -> Vec<Claim> {
             DetectorId::KNN,
             &[DetectorId::Mahalanobis],
         ),
+    ];
+    let success = [
         success_claim(
             r,
             "DistAL improves on the base policy",
@@ -167,5 +214,10 @@ pub fn claims(r: &Report) -> Vec<Claim> {
             "recap",
             "base",
         ),
-    ]
+    ];
+    detectors
+        .into_iter()
+        .map(|c| gated(r, c, &FOR_DETECTORS))
+        .chain(success.into_iter().map(|c| gated(r, c, &FOR_SUCCESS)))
+        .collect()
 }

@@ -4,7 +4,7 @@
 
 use std::fmt::Write as _;
 
-use super::Report;
+use super::{Report, Status};
 use crate::experiment::outputs::{AurocCell, LabelBrief, POLICIES, SuccessStat};
 use crate::pipeline::detect::DetectorId;
 
@@ -27,6 +27,7 @@ pub fn report_markdown(r: &Report) -> String {
         md,
         "Everything below was measured in this run; `report.json` holds every number and `config.toml` every setting.\n"
     );
+    md.push_str(&premises_markdown(r));
     let _ = writeln!(md, "## Protocol and counts\n");
     let _ = writeln!(
         md,
@@ -168,10 +169,11 @@ pub fn report_markdown(r: &Report) -> String {
         }
     }
     let _ = writeln!(md, "\n![success](success.png)\n");
+    md.push_str(&comparisons_markdown(r));
     let _ = writeln!(md, "## The paper's claims and this run\n");
     let _ = writeln!(
         md,
-        "Each claim beside what this run measured, whichever way it goes. The benchmark and its hyperparameters were not tuned to favour any method. Success comparisons whose 95% CIs overlap are within seed-to-seed noise.\n"
+        "Each claim beside what this run measured, whichever way it goes. The benchmark and its hyperparameters were not tuned to favour any method. A success claim holds only where its paired 95% CI excludes 0.\n"
     );
     md.push_str(&claims_markdown(r));
     md.push('\n');
@@ -189,6 +191,73 @@ pub fn report_markdown(r: &Report) -> String {
             if t.reused { "yes" } else { "" }
         );
     }
+    md
+}
+
+/// "Can this run test the paper?": the premises as a markdown section.
+pub fn premises_markdown(r: &Report) -> String {
+    let mut md = String::from("## Can this run test the paper?\n\n");
+    md.push_str("The claims below are conclusive only where the premises they rest on pass: the detector claims need the base band and the visual drop, the success claims every premise except the label agreement (which is for reading them) and the minimum detectable differences (which say how small a difference the run could have found).\n\n");
+    md.push_str("| premise | requirement | this run | status |\n|---|---|---|---|\n");
+    for p in &r.premises {
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} | {} |",
+            p.name,
+            p.requirement,
+            p.measured,
+            p.status.word()
+        );
+    }
+    let conclusive = r.claims.iter().filter(|c| c.conclusive).count();
+    let _ = writeln!(
+        md,
+        "\n{conclusive} of {} claims are conclusive in this run.\n",
+        r.claims.len()
+    );
+    md
+}
+
+/// The paired comparisons as a markdown section (empty without any).
+pub fn comparisons_markdown(r: &Report) -> String {
+    if r.comparisons.is_empty() {
+        return String::new();
+    }
+    let mut md = String::from("### Paired comparisons\n\n");
+    md.push_str(
+        "Every policy runs the same test episodes (variant and environment seed), so differences are paired: the 95% CI resamples the shared episodes (one resample for both policies). Each policy here has one training run, so the CI covers episode-to-episode variation, not what another training run would do. MDE: the smallest true difference these counts detect at α = 0.05 with 80% power. Points are percentage points.\n\n",
+    );
+    md.push_str("| A − B | episodes | A − B [95% CI] | p | MDE | shared episodes |\n|---|---|---|---|---|---|\n");
+    for c in &r.comparisons {
+        match (&c.difference, &c.error) {
+            (Some(d), _) => {
+                let _ = writeln!(
+                    md,
+                    "| {} − {} | {} | {:+.1} [{:+.1}, {:+.1}] | {:.3} | {} | {} |",
+                    c.a,
+                    c.b,
+                    c.scope,
+                    100.0 * d.difference,
+                    100.0 * d.ci[0],
+                    100.0 * d.ci[1],
+                    d.p_value,
+                    c.mde.map_or("n/a".into(), |m| format!("{:.1}", 100.0 * m)),
+                    d.n_episodes
+                );
+            }
+            (None, e) => {
+                let _ = writeln!(
+                    md,
+                    "| {} − {} | {} | not computed: {} | | | |",
+                    c.a,
+                    c.b,
+                    c.scope,
+                    e.as_deref().unwrap_or("unknown")
+                );
+            }
+        }
+    }
+    md.push('\n');
     md
 }
 
@@ -436,11 +505,27 @@ pub fn terminal_summary(r: &Report) -> String {
             );
         }
     }
+    let failed: Vec<&str> = r
+        .premises
+        .iter()
+        .filter(|p| matches!(p.status, Status::Fail | Status::NotMeasured))
+        .map(|p| p.name.as_str())
+        .collect();
+    if failed.is_empty() {
+        let _ = writeln!(s, "can this run test the paper? every premise passes");
+    } else {
+        let _ = writeln!(
+            s,
+            "can this run test the paper? not fully: {} fail or are not measured",
+            failed.join(", ")
+        );
+    }
     let held = r.claims.iter().filter(|c| c.holds == Some(true)).count();
     let measurable = r.claims.iter().filter(|c| c.holds.is_some()).count();
+    let conclusive = r.claims.iter().filter(|c| c.conclusive).count();
     let _ = writeln!(
         s,
-        "the paper's claims: {held} of {measurable} measurable ones hold in this run (report.md lists each)"
+        "the paper's claims: {held} of {measurable} measurable ones hold in this run, {conclusive} conclusive (report.md lists each)"
     );
     s
 }

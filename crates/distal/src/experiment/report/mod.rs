@@ -12,6 +12,7 @@ pub mod claims;
 pub mod figures;
 pub mod markdown;
 pub mod plots;
+pub mod premises;
 pub mod statistics;
 
 use std::collections::BTreeMap;
@@ -22,7 +23,9 @@ use serde::{Deserialize, Serialize};
 pub use claims::{Claim, claims};
 pub use figures::matched_episodes;
 pub use markdown::terminal_summary;
-use statistics::{label_brief, mean_aurocs, policy_result};
+pub use premises::{Premise, Status};
+pub use statistics::Comparison;
+use statistics::{comparisons, conditioning_gaps, label_brief, mean_aurocs, policy_result};
 
 use super::config::ExperimentConfig;
 use super::outputs::{
@@ -69,6 +72,24 @@ pub struct Report {
     pub finetunes: BTreeMap<String, TrainSummary>,
     /// Table III.
     pub evaluation: BTreeMap<String, PolicyResult>,
+    /// The policy's prompt length in tokens (from the data: the longest
+    /// instruction plus the advantage label).
+    #[serde(default)]
+    pub prompt_len: usize,
+    /// How often DistAL's and RECAP's labels agree, per task.
+    #[serde(default)]
+    pub label_agreement: BTreeMap<String, f64>,
+    /// "Can this run test the paper?": the premises the claims rest on.
+    #[serde(default)]
+    pub premises: Vec<Premise>,
+    /// Each conditioned policy prompted "Advantage: positive" against the
+    /// same episodes prompted "Advantage: negative".
+    #[serde(default)]
+    pub conditioning_gaps: Vec<Comparison>,
+    /// Paired comparisons of the policies on the same test episodes
+    /// (DistAL − base, DistAL − RECAP, RECAP − base, DistAL − SFT).
+    #[serde(default)]
+    pub comparisons: Vec<Comparison>,
     /// The paper's claims beside what this run measured.
     #[serde(default)]
     pub claims: Vec<Claim>,
@@ -148,8 +169,19 @@ pub fn build(o: &RunOutputs) -> Report {
         ablations: o.ablations.clone(),
         rounds: o.rounds.clone(),
         sweep: o.sweep.clone(),
+        prompt_len: cfg.prompt_len().unwrap_or_default(),
+        label_agreement: premises::label_agreement(
+            &o.distal.labels,
+            &o.recap.labels,
+            &o.deploy.layout.episode_of_frames(),
+            |e| o.deploy.episodes[e].task_kind.clone(),
+        ),
+        premises: Vec::new(),
+        conditioning_gaps: conditioning_gaps(&o.evals, cfg),
+        comparisons: comparisons(&o.evals, cfg),
         claims: Vec::new(),
     };
+    report.premises = premises::premises(&report);
     report.claims = claims(&report);
     report
 }

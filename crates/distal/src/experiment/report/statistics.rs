@@ -1,8 +1,13 @@
 //! The report's statistics: Student-t intervals of success rates over
-//! seeds, each policy's Table III row, the labels' summaries and the mean
-//! AUROCs.
+//! seeds, each policy's Table III row, the paired comparisons of the
+//! claims, the labels' summaries and the mean AUROCs.
 
 use std::collections::BTreeMap;
+
+use distal_core::compare::{
+    self, BootstrapSpec, DEFAULT_ALPHA, DEFAULT_POWER, Outcomes, PairedDifference,
+};
+use serde::{Deserialize, Serialize};
 
 use crate::experiment::config::ExperimentConfig;
 use crate::experiment::outputs::{
@@ -13,13 +18,6 @@ use crate::pipeline::detect::DetectorId;
 use crate::pipeline::frames::FrameStore;
 use crate::pipeline::rollout::VariantRecord;
 
-/// Two-sided 95% Student-t quantiles for 1..=30 degrees of freedom.
-const T975: [f64; 30] = [
-    12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160,
-    2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056,
-    2.052, 2.048, 2.045, 2.042,
-];
-
 impl SuccessStat {
     /// From per-seed rates (and the episode count).
     pub fn from_rates(rates: Vec<f64>, episodes: usize) -> Self {
@@ -27,7 +25,8 @@ impl SuccessStat {
         let mean = rates.iter().sum::<f64>() / n.max(1) as f64;
         let half = if n >= 2 {
             let var = rates.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
-            let t = T975.get(n - 2).copied().unwrap_or(1.96);
+            // n ≥ 2 and the level is in (0, 1): the quantile exists.
+            let t = compare::student_t_two_sided(0.95, (n - 1) as f64).unwrap_or(f64::NAN);
             t * (var / n as f64).sqrt()
         } else {
             0.0
@@ -128,6 +127,7 @@ pub fn label_brief(f: &LabelFile, store: &FrameStore) -> LabelBrief {
         summary: f.summary.clone(),
         value_loss: head_tail_means(&f.losses).into(),
         value_mae: mae,
+        validation: f.validation.clone(),
         mean_reward: [mean(&r[0]), mean(&r[1])],
         positive_fraction: [mean(&p[0]), mean(&p[1])],
     }
@@ -157,6 +157,141 @@ pub fn mean_aurocs(cells: &[AurocCell]) -> BTreeMap<String, BTreeMap<String, Opt
     out
 }
 
+/// The paired comparisons behind the success claims, `A − B`.
+pub const COMPARISONS: [(&str, &str); 4] = [
+    ("distal", "base"),
+    ("distal", "recap"),
+    ("recap", "base"),
+    ("distal", "sft"),
+];
+
+/// One paired comparison of two policies on the test episodes of a scope.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Comparison {
+    /// The first policy.
+    pub a: String,
+    /// The second policy.
+    pub b: String,
+    /// Which test episodes: `all`, `clean` or `perturbed`.
+    pub scope: String,
+    /// `A − B` with its paired bootstrap CI (one episode resample shared by
+    /// both, as `distal_core::compare::paired_difference`), or None when it
+    /// could not be computed (`error` says why).
+    pub difference: Option<PairedDifference>,
+    /// The smallest true difference these counts detect at α = 0.05 with
+    /// 80% power (`(z_0.975 + z_0.8) · SE`).
+    pub mde: Option<f64>,
+    /// Why the comparison is missing.
+    pub error: Option<String>,
+}
+
+/// The test-seed outcomes of `eval` whose episodes `keep` admits, keyed
+/// by (variant, episode seed): one row (the policy's one training run).
+fn test_outcomes(
+    eval: &EvalFile,
+    keep: impl Fn(&EvalEpisode) -> bool,
+) -> distal_core::Result<Outcomes<(String, u64)>> {
+    let eps: Vec<&EvalEpisode> = eval
+        .episodes
+        .iter()
+        .filter(|e| e.seed >= 1 && keep(e))
+        .collect();
+    let keys = eps
+        .iter()
+        .map(|e| (e.variant.clone(), e.episode_seed))
+        .collect();
+    let row: Vec<bool> = eps.iter().map(|e| e.success).collect();
+    Outcomes::from_bools(keys, &[row])
+}
+
+/// Every comparison of [`COMPARISONS`] whose two policies were evaluated,
+/// over all test episodes, the clean ones and (when evaluated) the
+/// perturbed ones.
+pub fn comparisons(evals: &[EvalFile], cfg: &ExperimentConfig) -> Vec<Comparison> {
+    let spec = BootstrapSpec {
+        seed: cfg.seed,
+        ..BootstrapSpec::default()
+    };
+    let find = |name: &str| evals.iter().find(|e| e.policy == name);
+    let mut scopes: Vec<(&str, fn(&EvalEpisode) -> bool)> = vec![
+        ("all", |_| true),
+        ("clean", |e: &EvalEpisode| !e.is_perturbed()),
+    ];
+    if cfg.eval.perturbed {
+        scopes.push(("perturbed", |e: &EvalEpisode| e.is_perturbed()));
+    }
+    let mut out = Vec::new();
+    for (a, b) in COMPARISONS {
+        let (Some(ea), Some(eb)) = (find(a), find(b)) else {
+            continue;
+        };
+        for (scope, keep) in &scopes {
+            let d = test_outcomes(ea, keep)
+                .and_then(|oa| Ok((oa, test_outcomes(eb, keep)?)))
+                .and_then(|(oa, ob)| compare::paired_difference(&oa, &ob, &spec));
+            let (difference, mde, error) = match d {
+                Ok(d) => {
+                    let mde = d
+                        .minimum_detectable_difference(DEFAULT_ALPHA, DEFAULT_POWER)
+                        .ok();
+                    (Some(d), mde, None)
+                }
+                Err(e) => (None, None, Some(e.to_string())),
+            };
+            out.push(Comparison {
+                a: a.into(),
+                b: b.into(),
+                scope: (*scope).into(),
+                difference,
+                mde,
+                error,
+            });
+        }
+    }
+    out
+}
+
+/// For each conditioned policy evaluated with the negative prompt too: its
+/// test episodes prompted "Advantage: positive" − the same episodes
+/// prompted "Advantage: negative" (`a` = `NAME:positive`, `b` =
+/// `NAME:negative`, scope `all`).
+pub fn conditioning_gaps(evals: &[EvalFile], cfg: &ExperimentConfig) -> Vec<Comparison> {
+    let spec = BootstrapSpec {
+        seed: cfg.seed,
+        ..BootstrapSpec::default()
+    };
+    evals
+        .iter()
+        .filter(|e| e.conditioned && !e.negative.is_empty())
+        .map(|e| {
+            let neg = EvalFile {
+                episodes: e.negative.clone(),
+                ..e.clone()
+            };
+            let d = test_outcomes(e, |_| true)
+                .and_then(|p| Ok((p, test_outcomes(&neg, |_| true)?)))
+                .and_then(|(p, n)| compare::paired_difference(&p, &n, &spec));
+            let (difference, mde, error) = match d {
+                Ok(d) => {
+                    let mde = d
+                        .minimum_detectable_difference(DEFAULT_ALPHA, DEFAULT_POWER)
+                        .ok();
+                    (Some(d), mde, None)
+                }
+                Err(err) => (None, None, Some(err.to_string())),
+            };
+            Comparison {
+                a: format!("{}:positive", e.policy),
+                b: format!("{}:negative", e.policy),
+                scope: "all".into(),
+                difference,
+                mde,
+                error,
+            }
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -165,8 +300,8 @@ mod tests {
     fn t_interval_matches_closed_form() {
         let s = SuccessStat::from_rates(vec![0.2, 0.4, 0.6], 30);
         assert!((s.mean - 0.4).abs() < 1e-12);
-        // sd = 0.2, half = 4.303 · 0.2 / √3.
-        let half = 4.303 * 0.2 / 3f64.sqrt();
+        // sd = 0.2, half = t · 0.2 / √3 with t = scipy.stats.t.ppf(0.975, 2).
+        let half = 4.302_652_729_911_275 * 0.2 / 3f64.sqrt();
         assert!((s.ci95[1] - (0.4 + half).min(1.0)).abs() < 1e-9);
         assert_eq!(s.ci95[0], 0.0, "clipped at 0");
         let one = SuccessStat::from_rates(vec![0.5], 10);
