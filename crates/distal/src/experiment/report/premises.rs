@@ -222,7 +222,7 @@ fn value_validation(r: &Report) -> Premise {
             Some(v) => {
                 all &= v.val_mae < v.mean_baseline_mae;
                 parts.push(format!(
-                    "{k}: validation MAE {:.3} (step {}; train {:.3}) against {:.3} for the mean, on {} held-out episodes",
+                    "{k}: validation MAE {:.3} (step {}; train {:.3}) against {:.3} for the mean, on {} held-out episode(s)",
                     v.val_mae, v.best_step, v.train_mae, v.mean_baseline_mae, v.val_episodes
                 ));
             }
@@ -294,7 +294,14 @@ pub fn premises(r: &Report) -> Vec<Premise> {
                 Status::of(100.0 * m <= paper),
             ),
             None => (
-                format!("not computed: {}", c.error.as_deref().unwrap_or("unknown")),
+                match &c.difference {
+                    Some(d) => format!(
+                        "no MDE: the paired bootstrap SE is 0 (the two policies' outcomes agree on every one of the {} shared episodes, {:.0}% success)",
+                        d.n_episodes,
+                        100.0 * d.mean_a
+                    ),
+                    None => format!("not computed: {}", c.error.as_deref().unwrap_or("unknown")),
+                },
                 Status::NotMeasured,
             ),
         };

@@ -179,10 +179,22 @@ pub struct Comparison {
     /// could not be computed (`error` says why).
     pub difference: Option<PairedDifference>,
     /// The smallest true difference these counts detect at α = 0.05 with
-    /// 80% power (`(z_0.975 + z_0.8) · SE`).
+    /// 80% power (`(z_0.975 + z_0.8) · SE`); None when the SE is 0 (the
+    /// outcomes agree on every shared episode).
     pub mde: Option<f64>,
     /// Why the comparison is missing.
     pub error: Option<String>,
+}
+
+/// The MDE of `d`, or None when its SE is 0 (the two grids agree on every
+/// shared episode, so the bootstrap has nothing to say about differences).
+fn mde_of(d: &PairedDifference) -> Option<f64> {
+    if d.se > 0.0 {
+        d.minimum_detectable_difference(DEFAULT_ALPHA, DEFAULT_POWER)
+            .ok()
+    } else {
+        None
+    }
 }
 
 /// The test-seed outcomes of `eval` whose episodes `keep` admits, keyed
@@ -231,9 +243,7 @@ pub fn comparisons(evals: &[EvalFile], cfg: &ExperimentConfig) -> Vec<Comparison
                 .and_then(|(oa, ob)| compare::paired_difference(&oa, &ob, &spec));
             let (difference, mde, error) = match d {
                 Ok(d) => {
-                    let mde = d
-                        .minimum_detectable_difference(DEFAULT_ALPHA, DEFAULT_POWER)
-                        .ok();
+                    let mde = mde_of(&d);
                     (Some(d), mde, None)
                 }
                 Err(e) => (None, None, Some(e.to_string())),
@@ -273,9 +283,7 @@ pub fn conditioning_gaps(evals: &[EvalFile], cfg: &ExperimentConfig) -> Vec<Comp
                 .and_then(|(p, n)| compare::paired_difference(&p, &n, &spec));
             let (difference, mde, error) = match d {
                 Ok(d) => {
-                    let mde = d
-                        .minimum_detectable_difference(DEFAULT_ALPHA, DEFAULT_POWER)
-                        .ok();
+                    let mde = mde_of(&d);
                     (Some(d), mde, None)
                 }
                 Err(err) => (None, None, Some(err.to_string())),
