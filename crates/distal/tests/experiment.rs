@@ -79,8 +79,8 @@ fn strip(mut report: Value) -> Value {
 /// What of a report holds on any CPU: the keys and array lengths
 /// everywhere, the names (variants, detectors, columns, levels, claims) and
 /// the counts the episode plans fix (`episodes`, `demo_frames`); every
-/// measured value (numbers, booleans, the verdicts, the AUROC cells'
-/// results) is blanked.
+/// measured value (numbers, booleans, the verdicts, the premises' statuses,
+/// the AUROC cells' results) is blanked.
 fn plan_only(v: &Value, key: &str) -> Value {
     match v {
         Value::Object(o) => Value::Object(
@@ -96,7 +96,9 @@ fn plan_only(v: &Value, key: &str) -> Value {
                 .collect(),
         ),
         Value::Array(a) => Value::Array(a.iter().map(|x| plan_only(x, key)).collect()),
-        Value::String(_) if matches!(key, "measured" | "verdict") => Value::Null,
+        Value::String(_) if matches!(key, "measured" | "verdict" | "status" | "error") => {
+            Value::Null
+        }
         Value::String(s) => Value::String(s.clone()),
         _ => Value::Null,
     }
