@@ -311,7 +311,8 @@ pub fn label_deployment(
         };
         let every = vcfg.every.max(1);
         let mut curve = Vec::new();
-        let mut best: Option<(f64, usize, f64, Vec<(String, Tensor)>)> = None;
+        // (validation MAE, step, validation loss, weights) of the best evaluation.
+        let mut best: Option<(f64, usize, f64, Weights)> = None;
         let mut since = 0;
         let mut stopped_early = false;
         while trainer.step_count() < cfg.train.steps {
@@ -386,8 +387,11 @@ pub fn label_deployment(
     })
 }
 
+/// Named copies of a varmap's variables.
+type Weights = Vec<(String, Tensor)>;
+
 /// A copy of every variable of `varmap`.
-fn snapshot(varmap: &VarMap) -> Result<Vec<(String, Tensor)>> {
+fn snapshot(varmap: &VarMap) -> Result<Weights> {
     let data = varmap
         .data()
         .lock()

@@ -216,6 +216,9 @@ fn test_outcomes(
     Outcomes::from_bools(keys, &[row])
 }
 
+/// Which evaluation episodes a scope keeps.
+type EpisodeFilter = fn(&EvalEpisode) -> bool;
+
 /// Every comparison of [`COMPARISONS`] whose two policies were evaluated,
 /// over all test episodes, the clean ones and (when evaluated) the
 /// perturbed ones.
@@ -225,7 +228,7 @@ pub fn comparisons(evals: &[EvalFile], cfg: &ExperimentConfig) -> Vec<Comparison
         ..BootstrapSpec::default()
     };
     let find = |name: &str| evals.iter().find(|e| e.policy == name);
-    let mut scopes: Vec<(&str, fn(&EvalEpisode) -> bool)> = vec![
+    let mut scopes: Vec<(&str, EpisodeFilter)> = vec![
         ("all", |_| true),
         ("clean", |e: &EvalEpisode| !e.is_perturbed()),
     ];
