@@ -216,6 +216,35 @@ fn test_outcomes(
     Outcomes::from_bools(keys, &[row])
 }
 
+/// The paired comparison `A − B` of two evaluations' test episodes that
+/// `keep` admits.
+fn paired(
+    (a, ea): (&str, &EvalFile),
+    (b, eb): (&str, &EvalFile),
+    scope: &str,
+    keep: EpisodeFilter,
+    spec: &BootstrapSpec,
+) -> Comparison {
+    let d = test_outcomes(ea, keep)
+        .and_then(|oa| Ok((oa, test_outcomes(eb, keep)?)))
+        .and_then(|(oa, ob)| compare::paired_difference(&oa, &ob, spec));
+    let (difference, mde, error) = match d {
+        Ok(d) => {
+            let mde = mde_of(&d);
+            (Some(d), mde, None)
+        }
+        Err(e) => (None, None, Some(e.to_string())),
+    };
+    Comparison {
+        a: a.into(),
+        b: b.into(),
+        scope: scope.into(),
+        difference,
+        mde,
+        error,
+    }
+}
+
 /// Which evaluation episodes a scope keeps.
 type EpisodeFilter = fn(&EvalEpisode) -> bool;
 
@@ -240,25 +269,8 @@ pub fn comparisons(evals: &[EvalFile], cfg: &ExperimentConfig) -> Vec<Comparison
         let (Some(ea), Some(eb)) = (find(a), find(b)) else {
             continue;
         };
-        for (scope, keep) in &scopes {
-            let d = test_outcomes(ea, keep)
-                .and_then(|oa| Ok((oa, test_outcomes(eb, keep)?)))
-                .and_then(|(oa, ob)| compare::paired_difference(&oa, &ob, &spec));
-            let (difference, mde, error) = match d {
-                Ok(d) => {
-                    let mde = mde_of(&d);
-                    (Some(d), mde, None)
-                }
-                Err(e) => (None, None, Some(e.to_string())),
-            };
-            out.push(Comparison {
-                a: a.into(),
-                b: b.into(),
-                scope: (*scope).into(),
-                difference,
-                mde,
-                error,
-            });
+        for &(scope, keep) in &scopes {
+            out.push(paired((a, ea), (b, eb), scope, keep, &spec));
         }
     }
     out
@@ -281,24 +293,13 @@ pub fn conditioning_gaps(evals: &[EvalFile], cfg: &ExperimentConfig) -> Vec<Comp
                 episodes: e.negative.clone(),
                 ..e.clone()
             };
-            let d = test_outcomes(e, |_| true)
-                .and_then(|p| Ok((p, test_outcomes(&neg, |_| true)?)))
-                .and_then(|(p, n)| compare::paired_difference(&p, &n, &spec));
-            let (difference, mde, error) = match d {
-                Ok(d) => {
-                    let mde = mde_of(&d);
-                    (Some(d), mde, None)
-                }
-                Err(err) => (None, None, Some(err.to_string())),
-            };
-            Comparison {
-                a: format!("{}:positive", e.policy),
-                b: format!("{}:negative", e.policy),
-                scope: "all".into(),
-                difference,
-                mde,
-                error,
-            }
+            paired(
+                (&format!("{}:positive", e.policy), e),
+                (&format!("{}:negative", e.policy), &neg),
+                "all",
+                |_| true,
+                &spec,
+            )
         })
         .collect()
 }
