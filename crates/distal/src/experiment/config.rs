@@ -90,6 +90,11 @@ pub struct FinetuneConfig {
     /// Flow-matching draws per frame and step (see
     /// `PolicyTrainConfig::flow_samples`).
     pub flow_samples: usize,
+    /// Fraction of the deployment episodes of each outcome held out of
+    /// every fine-tune (the same episodes for all), on which the report
+    /// compares each fine-tune's flow-matching loss with the base's (the
+    /// authors hold out 10%); 0 trains on every episode.
+    pub validation_fraction: f64,
 }
 
 impl Default for FinetuneConfig {
@@ -104,6 +109,7 @@ impl Default for FinetuneConfig {
             },
             label_dropout: 0.3,
             flow_samples: 1,
+            validation_fraction: 0.1,
         }
     }
 }

@@ -57,6 +57,26 @@ pub struct TrainSummary {
     /// Loss per step (left out of the report).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub losses: Vec<f64>,
+    /// A fine-tune's loss on the held-out deployment episodes, beside the
+    /// base policy's on the same frames and draws.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub validation: Option<HeldOutLoss>,
+}
+
+/// A fine-tune's flow-matching loss on held-out deployment episodes and the
+/// base policy's on the same frames, noise and flow times.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HeldOutLoss {
+    /// Held-out episodes (those of them the fine-tune would have trained on:
+    /// SFT's are the successful ones).
+    pub episodes: usize,
+    /// Their frames.
+    pub frames: usize,
+    /// The fine-tune's loss (with each frame's advantage label in the
+    /// prompt for RECAP and DistAL).
+    pub loss: f64,
+    /// The base policy's loss (plain prompt).
+    pub base_loss: f64,
 }
 
 /// Mean of the first and of the last 10% (at least one) of `v`.
@@ -80,6 +100,7 @@ impl TrainSummary {
             loss_start,
             loss_end,
             losses,
+            validation: None,
         }
     }
 

@@ -18,14 +18,14 @@ use distal_sim::record;
 
 use super::config::ExperimentConfig;
 use super::manifest::{RunDir, StageKey};
-use super::outputs::{EvalFile, LabelFile, StageTiming, TrainSummary, VariantCount};
+use super::outputs::{EvalFile, HeldOutLoss, LabelFile, StageTiming, TrainSummary, VariantCount};
 use crate::json::{read_json, write_json};
 use crate::pipeline::eval::{EvalSetup, evaluate};
 use crate::pipeline::frames::FrameStore;
-use crate::pipeline::labels::label_deployment;
+use crate::pipeline::labels::{label_deployment, stratified_split};
 use crate::pipeline::perception::{PerceptionConfig, pretrain_tower, render_data};
 use crate::pipeline::policy_train::{
-    Conditioning, PolicyFiles, PolicyTrainConfig, TokenCache, train_policy,
+    Conditioning, PolicyFiles, PolicyTrainConfig, TokenCache, train_policy, validation_loss,
 };
 use crate::pipeline::recording::{record_demos, record_rollouts};
 use crate::pipeline::rewards::RewardSource;
@@ -354,29 +354,31 @@ fn finetune_stage(
         expert_only: true,
         flow_samples: cfg.finetune.flow_samples,
     };
-    let (frames, cond) = match labels {
-        None => {
-            let ep = store.layout.episode_of_frames();
-            (
-                (0..store.len())
-                    .filter(|&f| store.episodes[ep[f]].success)
-                    .collect::<Vec<_>>(),
-                Conditioning::None,
-            )
-        }
-        Some(l) => (
-            (0..store.len()).collect(),
-            Conditioning::Advantage {
-                labels: l.clone(),
-                dropout: cfg.finetune.label_dropout,
-            },
-        ),
+    // The held-out episodes: the same for every fine-tune of the run.
+    let success: Vec<bool> = store.episodes.iter().map(|e| e.success).collect();
+    let held = stratified_split(&success, cfg.finetune.validation_fraction, cfg.seed);
+    let mut is_held = vec![false; success.len()];
+    for &e in &held {
+        is_held[e] = true;
+    }
+    let ep = store.layout.episode_of_frames();
+    // SFT imitates (and is validated on) successful episodes only.
+    let wanted = |f: usize| labels.is_some() || success[ep[f]];
+    let (val, frames): (Vec<usize>, Vec<usize>) = (0..store.len())
+        .filter(|&f| wanted(f))
+        .partition(|&f| is_held[ep[f]]);
+    let cond = match labels {
+        None => Conditioning::None,
+        Some(l) => Conditioning::Advantage {
+            labels: l.clone(),
+            dropout: cfg.finetune.label_dropout,
+        },
     };
     let pcfg = base.policy.config().clone();
     if frames.is_empty() {
         // Nothing to imitate: success-filtered SFT is the base policy.
         log(&format!(
-            "finetune {what}: no successful deployment episode; it is the base policy"
+            "finetune {what}: no successful deployment episode to train on; it is the base policy"
         ));
         PolicyFiles::save(work, base.varmap, &pcfg, base.tok)?;
         return write_json(
@@ -395,7 +397,32 @@ fn finetune_stage(
         Some(cache),
         work,
         &format!("finetune {what}"),
-    )
+    )?;
+    if val.is_empty() {
+        return Ok(());
+    }
+    let (_, tuned, _) = PolicyFiles::load(work)?;
+    let l = labels.map(Vec::as_slice);
+    let loss = validation_loss(store, &val, base.tok, &tuned, l, Some(cache), cfg.seed)?;
+    let base_loss = validation_loss(
+        store,
+        &val,
+        base.tok,
+        base.policy,
+        None,
+        Some(cache),
+        cfg.seed,
+    )?;
+    let mut summary: TrainSummary = read_json(&work.join("train.json"))?;
+    let mut episodes: Vec<usize> = val.iter().map(|&f| ep[f]).collect();
+    episodes.dedup();
+    summary.validation = Some(HeldOutLoss {
+        episodes: episodes.len(),
+        frames: val.len(),
+        loss,
+        base_loss,
+    });
+    write_json(&work.join("train.json"), &summary)
 }
 
 /// An evaluation stage of the policy in `src` (a stage directory), keyed

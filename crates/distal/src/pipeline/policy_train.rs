@@ -301,6 +301,56 @@ pub fn train_policy(
     Ok((out, losses))
 }
 
+/// The flow-matching loss of `policy` on `frames` of `store`, averaged over
+/// the frames, with noise and flow times drawn from `seed` (the same draws
+/// for any policy, so two policies' numbers compare on equal terms). With
+/// `labels`, each frame's prompt carries its advantage label (no dropout);
+/// without, the plain instruction. Reads the frozen tower's tokens from
+/// `cache` when given.
+pub fn validation_loss(
+    store: &FrameStore,
+    frames: &[usize],
+    tok: &WordTokenizer,
+    policy: &MiniPi05,
+    labels: Option<&[bool]>,
+    cache: Option<&TokenCache>,
+    seed: u64,
+) -> Result<f64> {
+    use rand::SeedableRng;
+    if frames.is_empty() {
+        bail!("no frames to validate on");
+    }
+    let dev = Device::Cpu;
+    let cfg = policy.config();
+    let (h, a) = (cfg.action_horizon, cfg.action_dim);
+    let ep = store.layout.episode_of_frames();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut sum = 0.0;
+    for chunk in frames.chunks(256) {
+        let prompts: Vec<String> = chunk
+            .iter()
+            .map(|&f| {
+                let task = &store.episodes[ep[f]].instruction;
+                let label = labels.map(|l| {
+                    if l[f] {
+                        AdvantageLabel::Positive
+                    } else {
+                        AdvantageLabel::Negative
+                    }
+                });
+                prompt(task, label)
+            })
+            .collect();
+        let obs = frame_batch(store, chunk, cfg.cameras, &prompts, tok, cache)?;
+        let actions = store.chunk_tensor(chunk, h, &dev)?;
+        let (noise, t) = flow_inputs(&mut rng, chunk.len(), h, a, &dev)?;
+        let prefix = policy.prefix(&obs)?;
+        let loss = policy.loss_with_cache(&prefix, &actions, &noise, &t)?;
+        sum += f64::from(loss.to_scalar::<f32>()?) * chunk.len() as f64;
+    }
+    Ok(sum / frames.len() as f64)
+}
+
 /// Copies every variable of `src` into the same-named variable of `dst`.
 pub fn copy_varmap(src: &VarMap, dst: &VarMap) -> Result<()> {
     let s = src.data().lock().expect("VarMap lock");

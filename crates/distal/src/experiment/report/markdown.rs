@@ -86,6 +86,26 @@ pub fn report_markdown(r: &Report) -> String {
             "as many episodes as a test seed".to_string()
         }
     );
+    for p in POLICIES.iter().filter(|p| **p != "base") {
+        let Some(t) = r.finetunes.get(*p) else {
+            continue;
+        };
+        let _ = write!(
+            md,
+            "* fine-tune {p}: {} steps on {} frames in {:.0} s, loss {:.3} → {:.3}",
+            t.steps, t.frames, t.seconds, t.loss_start, t.loss_end
+        );
+        match &t.validation {
+            Some(v) => {
+                let _ = writeln!(
+                    md,
+                    "; on {} held-out episodes ({} frames) its loss is {:.4} against the base's {:.4}",
+                    v.episodes, v.frames, v.loss, v.base_loss
+                );
+            }
+            None => md.push('\n'),
+        }
+    }
     let _ = writeln!(md, "\n## Base policy in deployment\n");
     let _ = writeln!(md, "| variant | success |\n|---|---|");
     for c in &r.deployment {
