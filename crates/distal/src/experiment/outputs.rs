@@ -82,6 +82,10 @@ pub struct HeldOutLoss {
 /// Mean of the first and of the last 10% (at least one) of `v`.
 pub fn head_tail_means(v: &[f64]) -> (f64, f64) {
     let n = v.len();
+    if n == 0 {
+        // Not -0, the sum of nothing.
+        return (0.0, 0.0);
+    }
     let w = (n / 10).max(1).min(n);
     let mean = |s: &[f64]| s.iter().sum::<f64>() / s.len().max(1) as f64;
     (mean(&v[..w]), mean(&v[n - w..]))

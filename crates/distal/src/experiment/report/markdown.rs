@@ -90,6 +90,13 @@ pub fn report_markdown(r: &Report) -> String {
         let Some(t) = r.finetunes.get(*p) else {
             continue;
         };
+        if t.steps == 0 {
+            let _ = writeln!(
+                md,
+                "* fine-tune {p}: no training (nothing to train on): it is the base policy"
+            );
+            continue;
+        }
         let _ = write!(
             md,
             "* fine-tune {p}: {} steps on {} frames in {:.0} s, loss {:.3} → {:.3}",
@@ -99,7 +106,7 @@ pub fn report_markdown(r: &Report) -> String {
             Some(v) => {
                 let _ = writeln!(
                     md,
-                    "; on {} held-out episodes ({} frames) its loss is {:.4} against the base's {:.4}",
+                    "; on {} held-out episode(s) ({} frames) its loss is {:.4} against the base's {:.4}",
                     v.episodes, v.frames, v.loss, v.base_loss
                 );
             }
