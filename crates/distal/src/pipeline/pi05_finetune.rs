@@ -210,9 +210,61 @@ fn copy_atomic(src: &Path, dst: &Path) -> Result<()> {
     Ok(())
 }
 
+/// Fails when `out` is, or lies inside, one of `inputs` (`(what, path)`):
+/// writing there would overwrite an input (inputs are never modified).
+/// Paths are compared after resolving symbolic links and `..`; an `out`
+/// that does not exist yet is resolved through its nearest existing parent.
+pub fn refuse_overwriting_inputs(out: &Path, inputs: &[(&str, &Path)]) -> Result<()> {
+    // The deepest existing ancestor, resolved, then the rest: directories
+    // that do not exist hold no symbolic link, so `..` among them is
+    // lexical.
+    fn resolve(p: &Path) -> Option<std::path::PathBuf> {
+        use std::path::Component;
+        let abs = std::path::absolute(p).ok()?;
+        let mut rest = Vec::new();
+        let mut cur = abs.as_path();
+        loop {
+            if let Ok(mut c) = cur.canonicalize() {
+                for part in rest.iter().rev() {
+                    match part {
+                        Component::ParentDir => {
+                            c.pop();
+                        }
+                        Component::Normal(n) => c.push(n),
+                        _ => {}
+                    }
+                }
+                return Some(c);
+            }
+            match cur.components().next_back()? {
+                c @ (Component::ParentDir | Component::Normal(_)) => rest.push(c),
+                Component::CurDir => {}
+                _ => return None,
+            }
+            cur = cur.parent()?;
+        }
+    }
+    let Some(o) = resolve(out) else {
+        return Ok(());
+    };
+    for (what, input) in inputs {
+        if let Some(i) = resolve(input)
+            && o.starts_with(&i)
+        {
+            bail!(
+                "--out {} is inside the input {what} {}: the fine-tune would overwrite its own input; choose another directory",
+                out.display(),
+                input.display()
+            );
+        }
+    }
+    Ok(())
+}
+
 /// Fine-tunes the checkpoint `ckpt` on `dataset` (with the per-frame
 /// advantage labels of the table `labels`, if given) and writes the
 /// fine-tuned checkpoint directory `out`. Messages go to `log`.
+/// `out` must not be, or lie inside, the checkpoint or the dataset.
 pub fn finetune(
     ckpt: &Pi05Checkpoint,
     dataset: &Path,
@@ -227,6 +279,7 @@ pub fn finetune(
     if cfg.batch == 0 || cfg.steps == 0 {
         bail!("--batch and --steps must be at least 1");
     }
+    refuse_overwriting_inputs(out, &[("checkpoint", &ckpt.model), ("dataset", dataset)])?;
     let device = Device::Cpu;
     let dir = &ckpt.model;
     let sizes = pi05::read_sizes(dir)?;
@@ -341,4 +394,37 @@ pub fn finetune(
         steps: trainer.step_count(),
         frames: n,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn out_may_not_be_or_lie_inside_an_input() {
+        let tmp = tempfile::tempdir().unwrap();
+        let model = tmp.path().join("model");
+        let data = tmp.path().join("data");
+        std::fs::create_dir_all(&model).unwrap();
+        std::fs::create_dir_all(&data).unwrap();
+        let inputs = [("checkpoint", model.as_path()), ("dataset", data.as_path())];
+        let refused = |out: &Path| refuse_overwriting_inputs(out, &inputs).is_err();
+        assert!(refused(&model), "the checkpoint itself");
+        assert!(refused(&model.join("tuned")), "a new directory inside it");
+        assert!(refused(&data.join("a/b")), "deep inside the dataset");
+        assert!(refused(&tmp.path().join("x/../model")), "through ..");
+        #[cfg(unix)]
+        {
+            let link = tmp.path().join("link");
+            std::os::unix::fs::symlink(&model, &link).unwrap();
+            assert!(refused(&link), "through a symbolic link");
+        }
+        assert!(!refused(&tmp.path().join("tuned")), "a sibling is fine");
+        assert!(
+            !refused(&tmp.path().join("model-tuned")),
+            "a name prefix is not a parent"
+        );
+        let e = refuse_overwriting_inputs(&model, &inputs).unwrap_err();
+        assert!(e.to_string().contains("input checkpoint"), "{e}");
+    }
 }
