@@ -544,32 +544,13 @@ impl ExperimentConfig {
         add("policy.action_dim", p.action_dim, 1, 4096);
         add("policy.action_horizon", p.action_horizon, 1, 1024);
         add("policy.perception_dim", p.perception_dim, 0, WIDTH);
-        let v = &p.vision;
-        add(
-            "policy.vision.patch_size",
-            v.patch_size,
-            1,
-            self.image_size as usize,
-        );
-        add("policy.vision.num_channels", v.num_channels, 3, 3);
-        add("policy.vision.hidden_size", v.hidden_size, 1, WIDTH);
-        add(
-            "policy.vision.num_hidden_layers",
-            v.num_hidden_layers,
-            1,
-            DEPTH,
-        );
-        add(
-            "policy.vision.num_attention_heads",
-            v.num_attention_heads,
-            1,
-            HEADS,
-        );
-        add(
-            "policy.vision.intermediate_size",
-            v.intermediate_size,
-            1,
-            MLP,
+        let image = self.image_size as usize;
+        vit_sizes(
+            &mut add,
+            "policy.vision",
+            &p.vision,
+            image,
+            [WIDTH, DEPTH, HEADS, MLP],
         );
         let c = &p.cnn;
         for (i, &ch) in c.channels.iter().enumerate() {
@@ -660,32 +641,12 @@ impl ExperimentConfig {
                 1,
                 1 << 20,
             );
-            let v = &m.vision;
-            add(
-                "value.vlm.vision.patch_size",
-                v.patch_size,
-                1,
-                self.image_size as usize,
-            );
-            add("value.vlm.vision.num_channels", v.num_channels, 3, 3);
-            add("value.vlm.vision.hidden_size", v.hidden_size, 1, 16_384);
-            add(
-                "value.vlm.vision.num_hidden_layers",
-                v.num_hidden_layers,
-                1,
-                256,
-            );
-            add(
-                "value.vlm.vision.num_attention_heads",
-                v.num_attention_heads,
-                1,
-                256,
-            );
-            add(
-                "value.vlm.vision.intermediate_size",
-                v.intermediate_size,
-                1,
-                131_072,
+            vit_sizes(
+                &mut add,
+                "value.vlm.vision",
+                &m.vision,
+                image,
+                [16_384, 256, 256, 131_072],
             );
             add("value.vlm.cameras", m.cameras, 1, 3);
             add("value.vlm.head_hidden", m.head_hidden, 1, MLP);
@@ -883,6 +844,39 @@ impl ExperimentConfig {
         p.cnn.image_size = self.image_size as usize;
         p
     }
+}
+
+/// The sizes of a ViT tower under `prefix`, in [`ExperimentConfig::sizes`]
+/// order: the patch within the image, three channels, and `max` bounding
+/// the width, depth, heads and MLP width.
+fn vit_sizes(
+    add: &mut impl FnMut(&str, usize, usize, usize),
+    prefix: &str,
+    v: &distal_nn::vit::VitConfig,
+    image_size: usize,
+    [width, depth, heads, mlp]: [usize; 4],
+) {
+    add(&format!("{prefix}.patch_size"), v.patch_size, 1, image_size);
+    add(&format!("{prefix}.num_channels"), v.num_channels, 3, 3);
+    add(&format!("{prefix}.hidden_size"), v.hidden_size, 1, width);
+    add(
+        &format!("{prefix}.num_hidden_layers"),
+        v.num_hidden_layers,
+        1,
+        depth,
+    );
+    add(
+        &format!("{prefix}.num_attention_heads"),
+        v.num_attention_heads,
+        1,
+        heads,
+    );
+    add(
+        &format!("{prefix}.intermediate_size"),
+        v.intermediate_size,
+        1,
+        mlp,
+    );
 }
 
 /// The TOML document `text` of the file `path`.

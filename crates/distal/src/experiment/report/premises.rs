@@ -55,7 +55,7 @@ pub struct Premise {
     pub status: Status,
 }
 
-/// The premise names every claim rests on.
+/// The premise names the detector claims rest on.
 pub const FOR_DETECTORS: [&str; 2] = [BASE_BAND, VISUAL_DROP];
 /// The premise names the success claims rest on.
 pub const FOR_SUCCESS: [&str; 5] = [BASE_BAND, VISUAL_DROP, LABEL_VISIBLE, CONDITIONING, VALUE];

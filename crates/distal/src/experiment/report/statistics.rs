@@ -200,14 +200,10 @@ fn mde_of(d: &PairedDifference) -> Option<f64> {
 /// The test-seed outcomes of `eval` whose episodes `keep` admits, keyed
 /// by (variant, episode seed): one row (the policy's one training run).
 fn test_outcomes(
-    eval: &EvalFile,
+    episodes: &[EvalEpisode],
     keep: impl Fn(&EvalEpisode) -> bool,
 ) -> distal_core::Result<Outcomes<(String, u64)>> {
-    let eps: Vec<&EvalEpisode> = eval
-        .episodes
-        .iter()
-        .filter(|e| e.seed >= 1 && keep(e))
-        .collect();
+    let eps: Vec<&EvalEpisode> = episodes.iter().filter(|e| e.seed >= 1 && keep(e)).collect();
     let keys = eps
         .iter()
         .map(|e| (e.variant.clone(), e.episode_seed))
@@ -216,11 +212,11 @@ fn test_outcomes(
     Outcomes::from_bools(keys, &[row])
 }
 
-/// The paired comparison `A − B` of two evaluations' test episodes that
-/// `keep` admits.
+/// The paired comparison `A − B` of two evaluations' episodes: the test
+/// episodes that `keep` admits.
 fn paired(
-    (a, ea): (&str, &EvalFile),
-    (b, eb): (&str, &EvalFile),
+    (a, ea): (&str, &[EvalEpisode]),
+    (b, eb): (&str, &[EvalEpisode]),
     scope: &str,
     keep: EpisodeFilter,
     spec: &BootstrapSpec,
@@ -270,7 +266,13 @@ pub fn comparisons(evals: &[EvalFile], cfg: &ExperimentConfig) -> Vec<Comparison
             continue;
         };
         for &(scope, keep) in &scopes {
-            out.push(paired((a, ea), (b, eb), scope, keep, &spec));
+            out.push(paired(
+                (a, &ea.episodes),
+                (b, &eb.episodes),
+                scope,
+                keep,
+                &spec,
+            ));
         }
     }
     out
@@ -289,13 +291,9 @@ pub fn conditioning_gaps(evals: &[EvalFile], cfg: &ExperimentConfig) -> Vec<Comp
         .iter()
         .filter(|e| e.conditioned && !e.negative.is_empty())
         .map(|e| {
-            let neg = EvalFile {
-                episodes: e.negative.clone(),
-                ..e.clone()
-            };
             paired(
-                (&format!("{}:positive", e.policy), e),
-                (&format!("{}:negative", e.policy), &neg),
+                (&format!("{}:positive", e.policy), &e.episodes),
+                (&format!("{}:negative", e.policy), &e.negative),
                 "all",
                 |_| true,
                 &spec,
