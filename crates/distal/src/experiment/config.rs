@@ -507,6 +507,17 @@ impl ExperimentConfig {
         Ok(out)
     }
 
+    /// Every training configuration, by its key.
+    fn train_configs(&self) -> [(&'static str, &TrainConfig); 5] {
+        [
+            ("bc.train", &self.bc.train),
+            ("finetune.train", &self.finetune.train),
+            ("value.train", &self.value.train),
+            ("detect.vae_train", &self.detect.vae_train),
+            ("perception.train", &self.perception.train),
+        ]
+    }
+
     /// Every size of the configuration that drives an allocation or a loop,
     /// with its range: `(key, value, lo, hi)`. The ranges are sane bounds,
     /// generous beside the presets, so that a typo (`image_size = 100000`)
@@ -559,13 +570,7 @@ impl ExperimentConfig {
         add("policy.cnn.keypoints", c.keypoints, 1, 4096);
         add("policy.cnn.token_width", c.token_width, 1, WIDTH);
         add("perception.stride", self.perception.stride, 1, 100_000);
-        for (name, t) in [
-            ("bc.train", &self.bc.train),
-            ("finetune.train", &self.finetune.train),
-            ("value.train", &self.value.train),
-            ("detect.vae_train", &self.detect.vae_train),
-            ("perception.train", &self.perception.train),
-        ] {
+        for (name, t) in self.train_configs() {
             add(&format!("{name}.steps"), t.steps, 1, STEPS);
             add(&format!("{name}.batch_size"), t.batch_size, 1, BATCH);
             add(&format!("{name}.grad_accum"), t.grad_accum, 1, 1024);
@@ -803,13 +808,7 @@ impl ExperimentConfig {
                 self.image_size
             );
         }
-        for (name, t) in [
-            ("bc.train", &self.bc.train),
-            ("finetune.train", &self.finetune.train),
-            ("value.train", &self.value.train),
-            ("detect.vae_train", &self.detect.vae_train),
-            ("perception.train", &self.perception.train),
-        ] {
+        for (name, t) in self.train_configs() {
             t.validate()
                 .map_err(|e| anyhow::anyhow!("config `{name}`: {e}"))?;
         }
