@@ -28,6 +28,9 @@
 //! assert!((score[0] - 0.5).abs() < 1e-7);
 //! ```
 
+#[cfg(feature = "ann")]
+pub mod ann;
+pub mod approx;
 pub mod brute;
 mod kernel;
 mod pca;

@@ -1,0 +1,354 @@
+//! Checking an approximate kNN search against the exact one.
+//!
+//! The approximate index itself (HNSW through USearch) is [`super::ann`],
+//! behind the `ann` cargo feature. What is here needs no feature: the exact
+//! reference over rows that arrive in chunks (each chunk gets an exact
+//! [`KnnIndex`]; the per-chunk top-k lists are merged, which is also how an
+//! index sharded across machines is queried), and the comparison that gives
+//! recall@k and the relative error of the score.
+
+use rand::SeedableRng;
+use serde::{Deserialize, Serialize};
+
+use super::{BuildOptions, KnnIndex, Metric, Neighbors, Pruning, Reduce, SearchStats};
+use crate::error::{Result, invalid};
+
+/// How far an approximate search is from the exact one, on sampled queries.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ApproxCheck {
+    /// Queries compared.
+    pub queries: usize,
+    /// Neighbours per query.
+    pub k: usize,
+    /// How the k distances became the score.
+    pub reduce: Reduce,
+    /// recall@k: the mean over queries of |approx top-k ∩ exact top-k| / k
+    /// (by source row).
+    pub recall: f64,
+    /// Queries whose approximate top-k set equals the exact one.
+    pub exact_sets: usize,
+    /// Mean of |s_approx − s_exact| / s_exact over the queries (a query
+    /// whose exact score is 0 counts 0 if its approximate score is 0 too,
+    /// and +inf otherwise).
+    pub score_rel_err_mean: f64,
+    /// Median of the same.
+    pub score_rel_err_median: f64,
+    /// 99th percentile of the same (nearest rank).
+    pub score_rel_err_p99: f64,
+    /// Maximum of the same.
+    pub score_rel_err_max: f64,
+    /// Mean of (s_approx − s_exact) / s_exact: the bias (missed neighbours
+    /// make the score larger; a PCA-reduced dimension makes it smaller).
+    pub score_rel_bias: f64,
+}
+
+/// Compares approximate neighbours with exact ones for the same queries.
+///
+/// Both must have the same k and number of queries, and the same metric.
+pub fn compare(approx: &Neighbors, exact: &Neighbors, reduce: Reduce) -> Result<ApproxCheck> {
+    let k = exact.k;
+    if k == 0 || approx.k != k {
+        return Err(invalid(format!(
+            "cannot compare {} approximate with {k} exact neighbours per query",
+            approx.k
+        )));
+    }
+    let m = exact.n_queries();
+    if m == 0 || approx.n_queries() != m || approx.rows.len() != m * k {
+        return Err(invalid(format!(
+            "cannot compare {} approximate with {m} exact queries",
+            approx.n_queries()
+        )));
+    }
+    if approx.metric != exact.metric {
+        return Err(invalid("the approximate and exact metrics differ"));
+    }
+    let sa = approx.score(reduce);
+    let se = exact.score(reduce);
+    let mut hits = 0usize;
+    let mut exact_sets = 0usize;
+    let mut rel = Vec::with_capacity(m);
+    let mut bias = 0f64;
+    for i in 0..m {
+        let e = &exact.rows[i * k..(i + 1) * k];
+        let a = &approx.rows[i * k..(i + 1) * k];
+        let h = a.iter().filter(|r| e.contains(r)).count();
+        hits += h;
+        if h == k {
+            exact_sets += 1;
+        }
+        let signed = if se[i] == 0.0 {
+            if sa[i] == 0.0 { 0.0 } else { f64::INFINITY }
+        } else {
+            (sa[i] - se[i]) / se[i]
+        };
+        bias += signed;
+        rel.push(signed.abs());
+    }
+    let mean = rel.iter().sum::<f64>() / m as f64;
+    rel.sort_by(f64::total_cmp);
+    let rank = |p: f64| rel[((p * m as f64).ceil() as usize).clamp(1, m) - 1];
+    Ok(ApproxCheck {
+        queries: m,
+        k,
+        reduce,
+        recall: hits as f64 / (m * k) as f64,
+        exact_sets,
+        score_rel_err_mean: mean,
+        score_rel_err_median: rank(0.5),
+        score_rel_err_p99: rank(0.99),
+        score_rel_err_max: rel[m - 1],
+        score_rel_bias: bias / m as f64,
+    })
+}
+
+/// `count` distinct query rows out of `m`, seeded, sorted (all of them when
+/// `count >= m`).
+pub fn sample_queries(m: usize, count: usize, seed: u64) -> Vec<usize> {
+    if count >= m {
+        return (0..m).collect();
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_a11c_e5ca_1e00);
+    let mut v = rand::seq::index::sample(&mut rng, m, count).into_vec();
+    v.sort_unstable();
+    v
+}
+
+/// The exact k nearest neighbours of fixed queries over rows that arrive in
+/// chunks (shards): each chunk is indexed exactly and searched, and the
+/// per-chunk lists are merged. The union of the chunks' top-k lists holds
+/// the global top-k, so the result equals one exact search over all rows
+/// (ties broken by the lower global row, as [`KnnIndex`] does).
+pub struct ChunkedExact {
+    queries: Vec<f32>,
+    m: usize,
+    d: usize,
+    k: usize,
+    opts: BuildOptions,
+    rows_seen: usize,
+    /// Per query, its best (squared distance, global row) so far, sorted.
+    best: Vec<Vec<(f64, i64)>>,
+    stats: SearchStats,
+}
+
+impl ChunkedExact {
+    /// Reference search for `m` queries ((m, d) row-major). Only `metric`
+    /// and `normalize` of `opts` matter (no subsampling).
+    pub fn new(queries: &[f32], m: usize, d: usize, k: usize, opts: &BuildOptions) -> Result<Self> {
+        if m == 0 || d == 0 || k == 0 || m.checked_mul(d) != Some(queries.len()) {
+            return Err(invalid(format!(
+                "exact reference: {} query values are not {m} rows × {d}, or k = {k} is 0",
+                queries.len()
+            )));
+        }
+        Ok(Self {
+            queries: queries.to_vec(),
+            m,
+            d,
+            k,
+            opts: BuildOptions {
+                metric: opts.metric,
+                normalize: opts.normalize,
+                max_frames: None,
+                seed: opts.seed,
+                pruning: Pruning::Auto,
+            },
+            rows_seen: 0,
+            best: vec![Vec::new(); m],
+            stats: SearchStats::default(),
+        })
+    }
+
+    /// Adds the next `n` rows ((n, d) row-major); their global rows follow
+    /// those of the chunks before.
+    pub fn add_chunk(&mut self, rows: &[f32], n: usize) -> Result<()> {
+        let index = KnnIndex::build(rows, n, self.d, None, &self.opts)?;
+        let kk = self.k.min(n);
+        let nn = index.search(&self.queries, self.m, kk, None)?;
+        let first = self.rows_seen as i64;
+        for (i, best) in self.best.iter_mut().enumerate() {
+            for t in 0..kk {
+                best.push((nn.sq_dists[i * kk + t], first + nn.rows[i * kk + t]));
+            }
+            best.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            best.truncate(self.k);
+        }
+        self.stats.pruned_queries += nn.stats.pruned_queries;
+        self.stats.full_queries += nn.stats.full_queries;
+        self.stats.rescored += nn.stats.rescored;
+        self.rows_seen += n;
+        Ok(())
+    }
+
+    /// Rows added so far.
+    pub fn rows_seen(&self) -> usize {
+        self.rows_seen
+    }
+
+    /// The exact neighbours over every row added.
+    pub fn finish(self) -> Result<Neighbors> {
+        if self.rows_seen < self.k {
+            return Err(invalid(format!(
+                "k = {} exceeds the {} indexed rows",
+                self.k, self.rows_seen
+            )));
+        }
+        let mut rows = Vec::with_capacity(self.m * self.k);
+        let mut sq_dists = Vec::with_capacity(self.m * self.k);
+        for b in self.best {
+            for (s, r) in b {
+                sq_dists.push(s);
+                rows.push(r);
+            }
+        }
+        Ok(Neighbors {
+            k: self.k,
+            metric: self.opts.metric,
+            rows,
+            sq_dists,
+            stats: self.stats,
+        })
+    }
+}
+
+/// The metric an approximate index of these options searches in (cosine is
+/// L2 on normalised rows, reported as 1 − cos).
+pub fn normalized(metric: Metric, normalize: bool) -> bool {
+    normalize || metric == Metric::Cosine
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::knn::brute;
+
+    fn data(n: usize, d: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (0..n * d)
+            .map(|_| {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                ((s >> 40) as f32 / (1u64 << 24) as f32) - 0.5
+            })
+            .collect()
+    }
+
+    fn brute_neighbors(x: &[f32], q: &[f32], d: usize, k: usize) -> Neighbors {
+        let (rows, sq_dists) = brute::knn_f64(x, q, d, k, None);
+        Neighbors {
+            k,
+            metric: Metric::L2,
+            rows,
+            sq_dists,
+            stats: SearchStats::default(),
+        }
+    }
+
+    #[test]
+    fn chunked_exact_equals_brute_force() {
+        let (n, m, d, k) = (1000, 40, 12, 10);
+        let x = data(n, d, 1);
+        let q = data(m, d, 2);
+        let want = brute_neighbors(&x, &q, d, k);
+        for chunk in [7usize, 100, 333, 1000] {
+            let mut ex = ChunkedExact::new(&q, m, d, k, &BuildOptions::default()).unwrap();
+            for c in x.chunks(chunk * d) {
+                ex.add_chunk(c, c.len() / d).unwrap();
+            }
+            assert_eq!(ex.rows_seen(), n);
+            let got = ex.finish().unwrap();
+            assert_eq!(got.rows, want.rows, "chunk {chunk}");
+            assert_eq!(got.sq_dists, want.sq_dists, "chunk {chunk}");
+        }
+    }
+
+    #[test]
+    fn compare_of_exact_with_itself_is_perfect() {
+        let (n, m, d, k) = (300, 20, 8, 10);
+        let x = data(n, d, 3);
+        let q = data(m, d, 4);
+        let e = brute_neighbors(&x, &q, d, k);
+        let c = compare(&e, &e, Reduce::Mean).unwrap();
+        assert_eq!(c.recall, 1.0);
+        assert_eq!(c.exact_sets, m);
+        assert_eq!(c.score_rel_err_max, 0.0);
+        assert_eq!(c.score_rel_bias, 0.0);
+    }
+
+    /// An "approximate" answer made by hand from brute force: each query
+    /// loses its j-th nearest neighbour (j = query % 3, 0 = none lost) to
+    /// the (k+1)-th. Recall and score error are then known in closed form.
+    #[test]
+    fn compare_counts_recall_and_score_error_against_brute_force() {
+        let (n, m, d, k) = (500, 30, 6, 10);
+        let x = data(n, d, 5);
+        let q = data(m, d, 6);
+        let exact = brute_neighbors(&x, &q, d, k);
+        let wide = brute_neighbors(&x, &q, d, k + 1);
+        let mut approx = exact.clone();
+        let mut want_hits = 0usize;
+        let mut want_rel = Vec::new();
+        for i in 0..m {
+            let lose = i % 3;
+            let row = &mut approx.rows[i * k..(i + 1) * k];
+            let sq = &mut approx.sq_dists[i * k..(i + 1) * k];
+            let exact_mean: f64 = (0..k)
+                .map(|t| exact.sq_dists[i * k + t].sqrt())
+                .sum::<f64>()
+                / k as f64;
+            if lose == 0 {
+                want_hits += k;
+                want_rel.push(0.0);
+                continue;
+            }
+            // Drop neighbour k - lose, append the (k+1)-th.
+            let drop = k - lose;
+            let mut r: Vec<i64> = row.to_vec();
+            let mut s: Vec<f64> = sq.to_vec();
+            r.remove(drop);
+            s.remove(drop);
+            r.push(wide.rows[i * (k + 1) + k]);
+            s.push(wide.sq_dists[i * (k + 1) + k]);
+            row.copy_from_slice(&r);
+            sq.copy_from_slice(&s);
+            want_hits += k - 1;
+            let approx_mean: f64 = s.iter().map(|v| v.sqrt()).sum::<f64>() / k as f64;
+            want_rel.push((approx_mean - exact_mean) / exact_mean);
+        }
+        let c = compare(&approx, &exact, Reduce::Mean).unwrap();
+        assert_eq!(c.queries, m);
+        assert_eq!(c.exact_sets, m.div_ceil(3));
+        assert!((c.recall - want_hits as f64 / (m * k) as f64).abs() < 1e-15);
+        let mean = want_rel.iter().sum::<f64>() / m as f64;
+        assert!((c.score_rel_err_mean - mean).abs() < 1e-12);
+        // Missing a neighbour can only make the mean larger.
+        assert!((c.score_rel_bias - mean).abs() < 1e-12);
+        let max = want_rel.iter().cloned().fold(0.0, f64::max);
+        assert!((c.score_rel_err_max - max).abs() < 1e-15);
+        assert!(c.score_rel_err_max > 0.0);
+    }
+
+    #[test]
+    fn compare_refuses_mismatched_shapes() {
+        let x = data(100, 4, 7);
+        let q = data(5, 4, 8);
+        let a = brute_neighbors(&x, &q, 4, 10);
+        let b = brute_neighbors(&x, &q, 4, 5);
+        assert!(compare(&a, &b, Reduce::Mean).is_err());
+        let q2 = data(6, 4, 9);
+        let c = brute_neighbors(&x, &q2, 4, 10);
+        assert!(compare(&a, &c, Reduce::Mean).is_err());
+    }
+
+    #[test]
+    fn sample_is_distinct_sorted_and_seeded() {
+        let s = sample_queries(1000, 50, 3);
+        assert_eq!(s.len(), 50);
+        assert!(s.windows(2).all(|w| w[0] < w[1]));
+        assert_eq!(s, sample_queries(1000, 50, 3));
+        assert_eq!(sample_queries(10, 50, 3), (0..10).collect::<Vec<_>>());
+    }
+}
