@@ -339,3 +339,116 @@ pub fn read_i64_vector_2d(path: &Path) -> Result<Vec<i64>> {
     let npy = open(path)?;
     read_all::<i64>(path, npy)
 }
+
+/// A float32 (rows, dim) matrix read a chunk of rows at a time: a `.npy`
+/// file is streamed from disk; a `.safetensors` file (as `distal embed`
+/// writes it) is read whole on the first chunk. For building an index over
+/// shards that do not fit in memory together.
+pub struct F32Shard {
+    path: std::path::PathBuf,
+    what: String,
+    pub rows: usize,
+    pub cols: usize,
+    next_row: usize,
+    source: ShardSource,
+}
+
+enum ShardSource {
+    Npy(Box<npyz::NpyFile<BufReader<std::fs::File>>>),
+    Whole(Option<Vec<f32>>),
+}
+
+impl F32Shard {
+    /// Opens a shard and checks its header (dtype, rank, size); the data is
+    /// checked (finite values) as it is read.
+    pub fn open(path: &Path, what: &str) -> Result<Self> {
+        if path.extension().is_some_and(|e| e == "safetensors") {
+            let a = read_embeddings(path, what)?;
+            return Ok(Self {
+                path: path.to_path_buf(),
+                what: what.to_string(),
+                rows: a.shape[0],
+                cols: a.shape[1],
+                next_row: 0,
+                source: ShardSource::Whole(Some(a.data)),
+            });
+        }
+        let npy = open(path)?;
+        let (tc, size, descr) = type_of(path, &npy)?;
+        let shape = shape(&npy);
+        if tc != TypeChar::Float || size != 4 {
+            bail!(
+                "{} ({what}): dtype is {descr}, expected float32 (<f4); convert with a.astype(np.float32)",
+                path.display()
+            );
+        }
+        if shape.len() != 2 {
+            bail!(
+                "{} ({what}): shape is {shape:?}, expected 2-D (rows, dim)",
+                path.display()
+            );
+        }
+        if shape[0] == 0 || shape[1] == 0 {
+            bail!("{} ({what}): empty (shape {shape:?})", path.display());
+        }
+        Ok(Self {
+            path: path.to_path_buf(),
+            what: what.to_string(),
+            rows: shape[0],
+            cols: shape[1],
+            next_row: 0,
+            source: ShardSource::Npy(Box::new(npy)),
+        })
+    }
+
+    /// Calls `f(rows, n, first_row)` on successive chunks of at most
+    /// `chunk_rows` rows until the shard is read.
+    pub fn for_each_chunk(
+        mut self,
+        chunk_rows: usize,
+        mut f: impl FnMut(&[f32], usize, usize) -> Result<()>,
+    ) -> Result<()> {
+        let d = self.cols;
+        let chunk_rows = chunk_rows.max(1);
+        match std::mem::replace(&mut self.source, ShardSource::Whole(None)) {
+            ShardSource::Whole(data) => {
+                let data = data.unwrap_or_default();
+                for (c, part) in data.chunks(chunk_rows * d).enumerate() {
+                    f(part, part.len() / d, c * chunk_rows)?;
+                }
+            }
+            ShardSource::Npy(npy) => {
+                let mut it = npy
+                    .data::<f32>()
+                    .with_context(|| format!("{}: unreadable data", self.path.display()))?;
+                let mut buf = Vec::with_capacity(chunk_rows.min(self.rows) * d);
+                while self.next_row < self.rows {
+                    let n = chunk_rows.min(self.rows - self.next_row);
+                    buf.clear();
+                    for _ in 0..n * d {
+                        let v = it.next().transpose().with_context(|| {
+                            format!("{}: truncated or unreadable data", self.path.display())
+                        })?;
+                        let Some(v) = v else {
+                            bail!("{}: truncated data", self.path.display());
+                        };
+                        buf.push(v);
+                    }
+                    if let Some(i) = buf.iter().position(|v| !v.is_finite()) {
+                        bail!(
+                            "{} ({}): non-finite value ({}) at row {}, column {}",
+                            self.path.display(),
+                            self.what,
+                            buf[i],
+                            self.next_row + i / d,
+                            i % d
+                        );
+                    }
+                    f(&buf, n, self.next_row)?;
+                    self.next_row += n;
+                }
+            }
+        }
+        Ok(())
+    }
+}

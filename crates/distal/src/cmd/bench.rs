@@ -20,6 +20,109 @@ const FAISS_SCRIPT: &str = include_str!("../../../../tools/bench/knn_faiss.py");
 pub enum BenchCommand {
     /// Exact kNN queries/s against faiss-cpu IndexFlatL2 (same data, same threads).
     Knn(BenchKnnArgs),
+    /// Approximate kNN (`--approx`, the `ann` feature) at 10^6+ generated
+    /// frames: build time and memory, queries/s, recall@10 and score error.
+    KnnApprox(BenchKnnApproxArgs),
+}
+
+/// Measure the approximate kNN index on generated embedding-like frames.
+///
+/// Frames are generated in chunks (never all in memory at f32), added to
+/// the HNSW index, then regenerated for the exact reference search of the
+/// checked queries (chunked exact indexes, top-k merged). Needs distal built
+/// with `--features ann`.
+#[derive(Args, Debug)]
+#[command(after_help = "Examples:\n  \
+    distal bench knn-approx --n 1000000 --dim 1152\n  \
+    distal bench knn-approx --n 10000000 --dim 1152 --reduce-dim 64 --ef 64 --ef 128")]
+pub struct BenchKnnApproxArgs {
+    /// Indexed (generated) frames.
+    #[arg(long, default_value_t = 1_000_000)]
+    pub n: usize,
+    /// Embedding dimension.
+    #[arg(long, default_value_t = 1152)]
+    pub dim: usize,
+    /// Index the top-R principal components instead of all dimensions.
+    #[arg(long, value_name = "R")]
+    pub reduce_dim: Option<usize>,
+    /// Queries timed (new episodes, half drifting out of distribution).
+    #[arg(long, default_value_t = 4096)]
+    pub queries: usize,
+    /// Of them, checked against the exact search.
+    #[arg(long, default_value_t = 1000)]
+    pub check: usize,
+    /// Neighbours.
+    #[arg(long, default_value_t = 10)]
+    pub k: usize,
+    /// Search candidate lists to measure (repeat for several).
+    #[arg(long, default_values_t = [64usize])]
+    pub ef: Vec<usize>,
+    /// Build candidate list.
+    #[arg(long, default_value_t = 128)]
+    pub ef_construction: usize,
+    /// HNSW out-degree.
+    #[arg(long, default_value_t = 16)]
+    pub connectivity: usize,
+    /// Per-dimension noise of the embedding-like data.
+    #[arg(long, default_value_t = 0.3)]
+    pub noise: f32,
+    /// Seed of the generated data.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Threads.
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+    /// Build only the first this many frames of --n and report the build
+    /// rate (for an extrapolated estimate); skips search and check.
+    #[arg(long, value_name = "ROWS")]
+    pub build_only: Option<usize>,
+    /// Also write the results as JSON here.
+    #[arg(long, value_name = "FILE")]
+    pub json: Option<PathBuf>,
+}
+
+/// Rows generated per chunk (each chunk: 16 parallel pieces with their own seeds).
+pub const GEN_CHUNK: usize = 65_536;
+const GEN_PIECE: usize = GEN_CHUNK / 16;
+
+/// Generated embedding-like frames, reproducible chunk by chunk: the index
+/// rows `start..start + n` are the same whichever chunks they are read in,
+/// as long as `start` is a multiple of [`GEN_CHUNK`].
+pub struct ChunkedFrames {
+    generator: EmbeddingGen,
+    seed: u64,
+}
+
+impl ChunkedFrames {
+    pub fn new(d: usize, noise: f32, seed: u64) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        Self {
+            generator: EmbeddingGen::new(&mut rng, d, noise),
+            seed,
+        }
+    }
+
+    /// Rows `start..start + n` of the index, `start` a multiple of GEN_PIECE.
+    pub fn rows(&self, start: usize, n: usize) -> Vec<f32> {
+        use rayon::prelude::*;
+        let pieces: Vec<usize> = (start..start + n).step_by(GEN_PIECE).collect();
+        pieces
+            .par_iter()
+            .flat_map_iter(|&p| {
+                let mut rng = ChaCha8Rng::seed_from_u64(
+                    self.seed ^ (0xa24b_aed4_963e_e407u64.wrapping_mul(1 + (p / GEN_PIECE) as u64)),
+                );
+                self.generator
+                    .emit(&mut rng, GEN_PIECE.min(start + n - p), false)
+            })
+            .collect()
+    }
+
+    /// `m` query frames (new episodes, half drifting).
+    pub fn queries(&self, m: usize) -> Vec<f32> {
+        let mut rng = ChaCha8Rng::seed_from_u64(self.seed ^ 0x0123_4567_89ab_cdef);
+        self.generator.emit(&mut rng, m, true)
+    }
 }
 
 /// Benchmark data.
@@ -131,6 +234,7 @@ struct FaissRun {
 pub fn run(cmd: &BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Knn(a) => knn(a),
+        BenchCommand::KnnApprox(a) => knn_approx::run(a),
     }
 }
 
@@ -373,55 +477,234 @@ pub fn generate(
             (x, q)
         }
         BenchData::Embedding => {
-            const LATENT: usize = 32;
-            const TASKS: usize = 10;
-            const EPISODE: usize = 100;
-            // Linear map with a decaying spectrum, and a large common offset.
-            let scale: Vec<f32> = (0..LATENT).map(|l| 1.0 / ((1 + l) as f32).sqrt()).collect();
-            let a: Vec<f32> = (0..d * LATENT)
-                .map(|i| normal(&mut rng) * scale[i % LATENT] / (LATENT as f32).sqrt())
-                .collect();
-            let offset: Vec<f32> = (0..d).map(|_| 3.0 * normal(&mut rng)).collect();
-            let centers: Vec<Vec<f32>> = (0..TASKS)
-                .map(|_| (0..LATENT).map(|_| 2.0 * normal(&mut rng)).collect())
-                .collect();
-            let emit = |rng: &mut ChaCha8Rng, count: usize, drift: bool| -> Vec<f32> {
-                let mut out = Vec::with_capacity(count * d);
-                let mut z = [0f32; LATENT];
-                let mut v = [0f32; LATENT];
-                let mut dir = [0f32; LATENT];
-                let mut ood = false;
-                for i in 0..count {
-                    let t = i % EPISODE;
-                    if t == 0 {
-                        let c = &centers[rng.random_range(0..TASKS)];
-                        for l in 0..LATENT {
-                            z[l] = c[l] + normal(rng);
-                            v[l] = 0.0;
-                            dir[l] = normal(rng);
-                        }
-                        ood = drift && rng.random_bool(0.5);
-                    }
-                    for l in 0..LATENT {
-                        v[l] = 0.9 * v[l] + 0.05 * normal(rng);
-                        z[l] += v[l] + if ood { 0.01 * dir[l] } else { 0.0 };
-                    }
-                    for c in 0..d {
-                        let row = &a[c * LATENT..(c + 1) * LATENT];
-                        let s: f32 = row.iter().zip(&z).map(|(p, q)| p * q).sum();
-                        out.push(offset[c] + s + noise * normal(rng));
-                    }
-                }
-                out
-            };
-            let x = emit(&mut rng, n, false);
-            let q = emit(&mut rng, m, true);
+            let g = EmbeddingGen::new(&mut rng, d, noise);
+            let x = g.emit(&mut rng, n, false);
+            let q = g.emit(&mut rng, m, true);
             (x, q)
         }
+    }
+}
+
+const LATENT: usize = 32;
+const TASKS: usize = 10;
+const EPISODE: usize = 100;
+
+/// The embedding-like data's fixed parts (see [`BenchData::Embedding`]),
+/// drawn once; [`emit`](Self::emit) draws episodes from them.
+pub struct EmbeddingGen {
+    d: usize,
+    noise: f32,
+    a: Vec<f32>,
+    offset: Vec<f32>,
+    centers: Vec<Vec<f32>>,
+}
+
+impl EmbeddingGen {
+    pub fn new(rng: &mut ChaCha8Rng, d: usize, noise: f32) -> Self {
+        // Linear map with a decaying spectrum, and a large common offset.
+        let scale: Vec<f32> = (0..LATENT).map(|l| 1.0 / ((1 + l) as f32).sqrt()).collect();
+        let a: Vec<f32> = (0..d * LATENT)
+            .map(|i| normal(rng) * scale[i % LATENT] / (LATENT as f32).sqrt())
+            .collect();
+        let offset: Vec<f32> = (0..d).map(|_| 3.0 * normal(rng)).collect();
+        let centers: Vec<Vec<f32>> = (0..TASKS)
+            .map(|_| (0..LATENT).map(|_| 2.0 * normal(rng)).collect())
+            .collect();
+        Self {
+            d,
+            noise,
+            a,
+            offset,
+            centers,
+        }
+    }
+
+    /// `count` frames (episodes of 100); with `drift`, half the episodes
+    /// drift out of distribution.
+    pub fn emit(&self, rng: &mut ChaCha8Rng, count: usize, drift: bool) -> Vec<f32> {
+        let (d, noise, a, offset, centers) =
+            (self.d, self.noise, &self.a, &self.offset, &self.centers);
+        let mut out = Vec::with_capacity(count * d);
+        let mut z = [0f32; LATENT];
+        let mut v = [0f32; LATENT];
+        let mut dir = [0f32; LATENT];
+        let mut ood = false;
+        for i in 0..count {
+            let t = i % EPISODE;
+            if t == 0 {
+                let c = &centers[rng.random_range(0..TASKS)];
+                for l in 0..LATENT {
+                    z[l] = c[l] + normal(rng);
+                    v[l] = 0.0;
+                    dir[l] = normal(rng);
+                }
+                ood = drift && rng.random_bool(0.5);
+            }
+            for l in 0..LATENT {
+                v[l] = 0.9 * v[l] + 0.05 * normal(rng);
+                z[l] += v[l] + if ood { 0.01 * dir[l] } else { 0.0 };
+            }
+            for c in 0..d {
+                let row = &a[c * LATENT..(c + 1) * LATENT];
+                let s: f32 = row.iter().zip(&z).map(|(p, q)| p * q).sum();
+                out.push(offset[c] + s + noise * normal(rng));
+            }
+        }
+        out
     }
 }
 
 /// A standard normal sample.
 fn normal(rng: &mut ChaCha8Rng) -> f32 {
     rng.sample(rand_distr::StandardNormal)
+}
+
+#[cfg(not(feature = "ann"))]
+mod knn_approx {
+    use anyhow::{Result, bail};
+
+    pub fn run(_: &super::BenchKnnApproxArgs) -> Result<()> {
+        bail!(
+            "`bench knn-approx` needs distal built with the `ann` feature: \
+             cargo build --release --features ann (at the workspace root)"
+        )
+    }
+}
+
+#[cfg(feature = "ann")]
+mod knn_approx {
+    use std::time::Instant;
+
+    use anyhow::{Context, Result, bail};
+    use distal_core::knn::ann::{AnnBuilder, AnnOptions};
+    use distal_core::knn::approx::{ChunkedExact, compare, sample_queries};
+    use distal_core::knn::{BuildOptions, Reduce};
+    use serde_json::json;
+
+    use super::{BenchKnnApproxArgs, ChunkedFrames, GEN_CHUNK};
+    use crate::progress;
+
+    /// Peak resident memory of this process (VmHWM), in bytes.
+    fn peak_rss() -> Option<u64> {
+        let s = std::fs::read_to_string("/proc/self/status").ok()?;
+        let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+        let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+        Some(kb * 1024)
+    }
+
+    pub fn run(a: &BenchKnnApproxArgs) -> Result<()> {
+        if a.threads == 0 || a.k == 0 || a.n < a.k || a.queries == 0 || a.ef.is_empty() {
+            bail!("--threads, --k, --queries and --ef must be at least 1, and --n at least --k");
+        }
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(a.threads)
+            .build()
+            .context("cannot start the thread pool")?;
+        pool.install(|| run_in_pool(a))
+    }
+
+    fn run_in_pool(a: &BenchKnnApproxArgs) -> Result<()> {
+        let (n, d, k) = (a.n, a.dim, a.k);
+        let frames = ChunkedFrames::new(d, a.noise, a.seed);
+        let opts = AnnOptions {
+            connectivity: a.connectivity,
+            expansion_add: a.ef_construction,
+            expansion_search: a.ef[0],
+            reduce_dim: a.reduce_dim,
+            seed: a.seed,
+            ..AnnOptions::default()
+        };
+        let build_rows = a.build_only.unwrap_or(n).min(n);
+        let pb = progress::bar(build_rows as u64, "ANN build");
+        let mut gen_s = 0.0;
+        let t0 = Instant::now();
+        let first = frames.rows(0, GEN_CHUNK.min(build_rows));
+        let mut builder = AnnBuilder::new(d, n, &opts, &first, first.len() / d)?;
+        drop(first);
+        let mut start = 0;
+        while start < build_rows {
+            let c = GEN_CHUNK.min(build_rows - start);
+            let tg = Instant::now();
+            let rows = frames.rows(start, c);
+            gen_s += tg.elapsed().as_secs_f64();
+            builder.add_chunk(&rows, c)?;
+            start += c;
+            pb.set_position(start as u64);
+            if start % (16 * GEN_CHUNK) == 0 {
+                let el = t0.elapsed().as_secs_f64() - gen_s;
+                eprintln!(
+                    "built {start}/{build_rows} rows, {:.0} rows/s (generation excluded), peak RSS {:.2} GB",
+                    start as f64 / el,
+                    peak_rss().unwrap_or(0) as f64 / 1e9
+                );
+            }
+        }
+        pb.finish_and_clear();
+        let build_s = t0.elapsed().as_secs_f64() - gen_s;
+        let mut index = builder.finish()?;
+        let mem = index.memory_usage();
+        let rss = peak_rss();
+        let meta = index.meta().clone();
+        let mut out = json!({
+            "n": n, "dim": d, "index_dim": meta.index_dim, "pca_explained": meta.pca_explained,
+            "k": k, "threads": a.threads, "connectivity": a.connectivity,
+            "ef_construction": a.ef_construction, "noise": a.noise,
+            "built_rows": build_rows, "build_s": build_s, "generate_s": gen_s,
+            "build_rows_per_s": build_rows as f64 / build_s,
+            "index_memory_bytes": mem, "peak_rss_bytes": rss,
+        });
+        if build_rows < n {
+            out["partial"] = json!(true);
+            return finish(a, out);
+        }
+
+        let q = frames.queries(a.queries);
+        let m = a.queries;
+        let pick = sample_queries(m, a.check, a.seed);
+        let mut qc = Vec::with_capacity(pick.len() * d);
+        for &i in &pick {
+            qc.extend_from_slice(&q[i * d..(i + 1) * d]);
+        }
+        let mut runs = Vec::new();
+        let mut approx_checked = Vec::new();
+        for &ef in &a.ef {
+            index.set_expansion_search(ef);
+            let t = Instant::now();
+            let nn = index.search(&q, m, k, &|_| {})?;
+            let s = t.elapsed().as_secs_f64();
+            let sub = index.search(&qc, pick.len(), k, &|_| {})?;
+            approx_checked.push(sub);
+            runs.push(json!({"ef": ef, "search_s": s, "queries_per_s": m as f64 / s, "n_queries": nn.n_queries()}));
+        }
+        // The exact reference over regenerated chunks.
+        let t = Instant::now();
+        let mut exact = ChunkedExact::new(&qc, pick.len(), d, k, &BuildOptions::default())?;
+        let pb = progress::bar(n as u64, "exact check");
+        let mut start = 0;
+        while start < n {
+            let c = (2 * GEN_CHUNK).min(n - start);
+            let rows = frames.rows(start, c);
+            exact.add_chunk(&rows, c)?;
+            start += c;
+            pb.set_position(start as u64);
+        }
+        pb.finish_and_clear();
+        let exact = exact.finish()?;
+        out["exact_check_s"] = json!(t.elapsed().as_secs_f64());
+        for (r, sub) in runs.iter_mut().zip(&approx_checked) {
+            r["check"] = serde_json::to_value(compare(sub, &exact, Reduce::Mean)?)?;
+        }
+        out["runs"] = json!(runs);
+        out["peak_rss_bytes_end"] = json!(peak_rss());
+        finish(a, out)
+    }
+
+    fn finish(a: &BenchKnnApproxArgs, out: serde_json::Value) -> Result<()> {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+        if let Some(p) = &a.json {
+            crate::npy::create_parent(p)?;
+            distal_core::atomic::write(p, serde_json::to_string_pretty(&out)?.as_bytes())?;
+        }
+        Ok(())
+    }
 }

@@ -21,17 +21,22 @@ use crate::{npy, progress};
     distal knn --index-features train.npy --query deploy.npy --out dist.npy\n  \
     distal knn --index-features train.npy --query deploy.npy --k 10 --metric cosine --out dist.npy --out-indices nn.npy\n  \
     distal knn --index-features train.npy --max-frames 50000 --save-index train.index --query deploy.npy --out dist.npy\n  \
-    distal knn --index train.index --query deploy.npy --out dist.npy")]
+    distal knn --index train.index --query deploy.npy --out dist.npy\n\n\
+Approximate mode (10^6+ training frames; needs a build with `--features ann`):\n  \
+    distal knn --approx --index-features shard0.npy --index-features shard1.npy --save-index train.ann --query deploy.npy --out dist.npy\n  \
+    distal knn --approx --reduce-dim 128 --index-features train.npy --query deploy.npy --out dist.npy --check 1000\n  \
+    distal knn --approx --index train.ann --query deploy.npy --out dist.npy --ef 128")]
 pub struct KnnArgs {
     /// (N, d) float32 .npy, or the .safetensors of `distal embed`, of the
-    /// indexed (training) embeddings.
+    /// indexed (training) embeddings. With --approx, repeat it for shards
+    /// (indexed in order; rows are numbered across them).
     #[arg(
         long,
         value_name = "T.npy",
         required_unless_present = "index",
         conflicts_with = "index"
     )]
-    pub index_features: Option<PathBuf>,
+    pub index_features: Vec<PathBuf>,
     /// A saved index (from --save-index) to use instead of --index-features.
     /// Its stored tensors are checked against the checksum in its metadata.
     #[arg(long, value_name = "FILE")]
@@ -81,9 +86,43 @@ pub struct KnnArgs {
     /// Disable the PCA pruning bound (speed only; results are identical).
     #[arg(long)]
     pub no_pruning: bool,
+    /// Approximate search (HNSW over f16 vectors, through USearch) for
+    /// 10^6+ training frames: --index-features shards are streamed into the
+    /// index, and --index opens a saved approximate index memory-mapped.
+    /// Neighbours and scores are approximate: after building, the command
+    /// checks --check sampled queries against the exact search and reports
+    /// recall@k and the score's relative error (JSON on stdout). Needs distal
+    /// built with `cargo build --release --features ann`.
+    #[arg(long)]
+    pub approx: bool,
+    /// With --approx: index the top-R principal components (fitted on the
+    /// first 65536 rows) instead of all d dimensions: less memory and time,
+    /// some score error (reported by the check).
+    #[arg(long, value_name = "R", requires = "approx")]
+    pub reduce_dim: Option<usize>,
+    /// With --approx: HNSW search candidate list (ef; larger = closer to exact, slower).
+    #[arg(long, default_value_t = 64, requires = "approx")]
+    pub ef: usize,
+    /// With --approx: HNSW build candidate list (ef_construction).
+    #[arg(long, default_value_t = 128, requires = "approx")]
+    pub ef_construction: usize,
+    /// With --approx: HNSW out-degree (M).
+    #[arg(long, default_value_t = 16, requires = "approx")]
+    pub connectivity: usize,
+    /// With --approx: queries (sampled, seeded by --seed) to check against
+    /// the exact search after building; 0 skips the check (it re-reads the
+    /// index features once).
+    #[arg(long, default_value_t = 1000, requires = "approx")]
+    pub check: usize,
 }
 
 pub fn run(args: &KnnArgs) -> Result<()> {
+    if args.approx {
+        return approx::run(args);
+    }
+    if args.index_features.len() > 1 {
+        bail!("several --index-features shards need --approx (the exact index reads one file)");
+    }
     let metric: Metric = args.metric.parse()?;
     let reduce: Reduce = args.reduce.parse()?;
     if args.k == 0 {
@@ -107,7 +146,7 @@ pub fn run(args: &KnnArgs) -> Result<()> {
         None => None,
     };
 
-    let index = match (&args.index, &args.index_features) {
+    let index = match (&args.index, args.index_features.first()) {
         (Some(path), _) => {
             let index = if args.no_verify {
                 KnnIndex::load_unverified(path)?
@@ -130,7 +169,7 @@ pub fn run(args: &KnnArgs) -> Result<()> {
             }
             index
         }
-        (None, Some(path)) => {
+        (None, Some(path)) if args.index_features.len() == 1 => {
             let t = npy::read_embeddings(path, "the index embeddings")?;
             let (n, d) = (t.shape[0], t.shape[1]);
             if d != qd {
@@ -177,7 +216,7 @@ pub fn run(args: &KnnArgs) -> Result<()> {
             sp.finish_and_clear();
             index
         }
-        (None, None) => bail!("give --index-features T.npy or --index FILE"),
+        (None, _) => bail!("give --index-features T.npy or --index FILE"),
     };
     if index.dim() != qd {
         bail!(
@@ -221,4 +260,245 @@ pub fn run(args: &KnnArgs) -> Result<()> {
         args.out.display()
     );
     Ok(())
+}
+
+#[cfg(not(feature = "ann"))]
+mod approx {
+    use super::KnnArgs;
+    use anyhow::{Result, bail};
+
+    pub fn run(_: &KnnArgs) -> Result<()> {
+        bail!(
+            "--approx needs distal built with the `ann` feature: \
+             cargo build --release --features ann (at the workspace root)"
+        )
+    }
+}
+
+#[cfg(feature = "ann")]
+mod approx {
+    //! `distal knn --approx`: build (streamed from shards) or open an HNSW
+    //! index, search it, and check it against the exact search.
+
+    use std::path::PathBuf;
+
+    use anyhow::{Context, Result, bail};
+    use distal_core::knn::ann::{AnnBuilder, AnnIndex, AnnOptions};
+    use distal_core::knn::approx::{ChunkedExact, compare, sample_queries};
+    use distal_core::knn::{BuildOptions, Metric, Reduce};
+
+    use super::KnnArgs;
+    use crate::{npy, progress};
+
+    /// Rows per chunk added to the HNSW index (and the PCA fit sample).
+    const BUILD_CHUNK: usize = 65_536;
+    /// Rows per exact index of the check's reference search.
+    const CHECK_CHUNK: usize = 131_072;
+
+    pub fn run(args: &KnnArgs) -> Result<()> {
+        let metric: Metric = args.metric.parse()?;
+        let reduce: Reduce = args.reduce.parse()?;
+        if args.k == 0 {
+            bail!("--k must be at least 1");
+        }
+        if args.query_groups.is_some() || args.index_groups.is_some() {
+            bail!(
+                "--query-groups/--index-groups (episode exclusion) are not supported with --approx"
+            );
+        }
+        if args.max_frames.is_some() {
+            bail!(
+                "--max-frames is not supported with --approx (the approximate index keeps every row)"
+            );
+        }
+        if args.no_pruning {
+            bail!("--no-pruning applies to the exact index only, not with --approx");
+        }
+        let query = npy::read_embeddings(&args.query, "the query embeddings")?;
+        let (m, qd) = (query.shape[0], query.shape[1]);
+
+        let mut index = match &args.index {
+            Some(path) => {
+                let index = AnnIndex::load(path, !args.no_verify)?;
+                let meta = index.meta();
+                if meta.metric != metric || (args.normalize && !meta.normalized) {
+                    bail!(
+                        "{}: the approximate index was built with metric {:?}{}; rebuild it to use --metric {}{}",
+                        path.display(),
+                        meta.metric,
+                        if meta.normalized {
+                            " on normalised features"
+                        } else {
+                            ""
+                        },
+                        args.metric,
+                        if args.normalize { " --normalize" } else { "" }
+                    );
+                }
+                if meta.dim != qd {
+                    bail!(
+                        "dimension mismatch: {} has dimension {}, {} has {qd}",
+                        path.display(),
+                        meta.dim,
+                        args.query.display()
+                    );
+                }
+                index
+            }
+            None => build(args, metric, qd)?,
+        };
+        index.set_expansion_search(args.ef);
+        if args.k > index.len() {
+            bail!("--k {} exceeds the {} indexed rows", args.k, index.len());
+        }
+
+        let pb = progress::bar(m as u64, "ANN queries");
+        let t = std::time::Instant::now();
+        let nn = index
+            .search(&query.data, m, args.k, &|done| pb.set_position(done as u64))
+            .with_context(|| format!("scoring {}", args.query.display()))?;
+        let search_s = t.elapsed().as_secs_f64();
+        pb.finish_and_clear();
+
+        let check = if args.check > 0 && args.index.is_none() {
+            Some(check(args, metric, reduce, &query.data, m, qd, &nn)?)
+        } else {
+            None
+        };
+
+        let scores: Vec<f32> = nn.score(reduce).into_iter().map(|s| s as f32).collect();
+        let mut pending = vec![npy::write_pending(&args.out, &scores, &[m])?];
+        if let Some(p) = &args.out_indices {
+            pending.push(npy::write_pending(p, &nn.rows, &[m, args.k])?);
+        }
+        if let Some(p) = &args.save_index {
+            npy::create_parent(p)?;
+            index.save(p)?;
+        }
+        for p in pending {
+            p.commit()?;
+        }
+        let report = serde_json::json!({
+            "approx": true,
+            "indexed": index.len(),
+            "dim": index.meta().dim,
+            "index_dim": index.meta().index_dim,
+            "pca_explained": index.meta().pca_explained,
+            "ef": index.meta().expansion_search,
+            "queries": m,
+            "search_s": search_s,
+            "queries_per_s": m as f64 / search_s.max(1e-9),
+            "check": check,
+        });
+        println!("{report}");
+        tracing::info!(
+            queries = m,
+            indexed = index.len(),
+            "approximate kNN scores written to {}",
+            args.out.display()
+        );
+        Ok(())
+    }
+
+    fn shards(args: &KnnArgs, qd: usize) -> Result<Vec<npy::F32Shard>> {
+        let mut out = Vec::new();
+        for p in &args.index_features {
+            let s = npy::F32Shard::open(p, "the index embeddings")?;
+            if s.cols != qd {
+                bail!(
+                    "dimension mismatch: {} has dimension {}, {} has {qd}",
+                    p.display(),
+                    s.cols,
+                    args.query.display()
+                );
+            }
+            out.push(s);
+        }
+        Ok(out)
+    }
+
+    fn build(args: &KnnArgs, metric: Metric, d: usize) -> Result<AnnIndex> {
+        let opts = AnnOptions {
+            metric,
+            normalize: args.normalize,
+            connectivity: args.connectivity,
+            expansion_add: args.ef_construction,
+            expansion_search: args.ef,
+            reduce_dim: args.reduce_dim,
+            seed: args.seed,
+        };
+        // Every shard's header is checked before any work.
+        let shards = shards(args, d)?;
+        let total: usize = shards.iter().map(|s| s.rows).sum();
+        let pb = progress::bar(total as u64, "ANN build");
+        let mut builder: Option<AnnBuilder> = None;
+        let mut offset = 0usize;
+        for (shard, path) in shards.into_iter().zip(&args.index_features) {
+            let rows = shard.rows;
+            shard
+                .for_each_chunk(BUILD_CHUNK, |chunk, n, _| {
+                    let b = match &mut builder {
+                        Some(b) => b,
+                        None => builder.insert(AnnBuilder::new(d, total, &opts, chunk, n)?),
+                    };
+                    b.add_chunk(chunk, n)?;
+                    pb.set_position(b.len() as u64);
+                    Ok(())
+                })
+                .with_context(|| {
+                    format!("building the approximate index from {}", path.display())
+                })?;
+            offset += rows;
+        }
+        pb.finish_and_clear();
+        debug_assert_eq!(offset, total);
+        let b = builder.expect("shards are non-empty");
+        Ok(b.finish()?)
+    }
+
+    fn check(
+        args: &KnnArgs,
+        metric: Metric,
+        reduce: Reduce,
+        queries: &[f32],
+        m: usize,
+        d: usize,
+        nn: &distal_core::knn::Neighbors,
+    ) -> Result<distal_core::knn::approx::ApproxCheck> {
+        let pick = sample_queries(m, args.check, args.seed);
+        let k = args.k;
+        let mut q = Vec::with_capacity(pick.len() * d);
+        let mut approx = nn.clone();
+        approx.rows.clear();
+        approx.sq_dists.clear();
+        for &i in &pick {
+            q.extend_from_slice(&queries[i * d..(i + 1) * d]);
+            approx.rows.extend_from_slice(&nn.rows[i * k..(i + 1) * k]);
+            approx
+                .sq_dists
+                .extend_from_slice(&nn.sq_dists[i * k..(i + 1) * k]);
+        }
+        let opts = BuildOptions {
+            metric,
+            normalize: args.normalize,
+            ..BuildOptions::default()
+        };
+        let mut exact = ChunkedExact::new(&q, pick.len(), d, k, &opts)?;
+        let shards = shards(args, d)?;
+        let total: usize = shards.iter().map(|s| s.rows).sum();
+        let pb = progress::bar(total as u64, "exact check");
+        let paths: Vec<&PathBuf> = args.index_features.iter().collect();
+        for (shard, path) in shards.into_iter().zip(paths) {
+            shard
+                .for_each_chunk(CHECK_CHUNK, |chunk, n, _| {
+                    exact.add_chunk(chunk, n)?;
+                    pb.set_position(exact.rows_seen() as u64);
+                    Ok(())
+                })
+                .with_context(|| format!("exact check over {}", path.display()))?;
+        }
+        pb.finish_and_clear();
+        let exact = exact.finish()?;
+        Ok(compare(&approx, &exact, reduce)?)
+    }
 }
