@@ -344,6 +344,7 @@ pub fn read_i64_vector_2d(path: &Path) -> Result<Vec<i64>> {
 /// file is streamed from disk; a `.safetensors` file (as `distal embed`
 /// writes it) is read whole on the first chunk. For building an index over
 /// shards that do not fit in memory together.
+#[cfg_attr(not(feature = "ann"), allow(dead_code))] // used by the `ann` feature's paths
 pub struct F32Shard {
     path: std::path::PathBuf,
     what: String,
@@ -353,11 +354,13 @@ pub struct F32Shard {
     source: ShardSource,
 }
 
+#[cfg_attr(not(feature = "ann"), allow(dead_code))] // used by the `ann` feature's paths
 enum ShardSource {
     Npy(Box<npyz::NpyFile<BufReader<std::fs::File>>>),
     Whole(Option<Vec<f32>>),
 }
 
+#[cfg_attr(not(feature = "ann"), allow(dead_code))] // used by the `ann` feature's paths
 impl F32Shard {
     /// Opens a shard and checks its header (dtype, rank, size); the data is
     /// checked (finite values) as it is read.

@@ -82,17 +82,21 @@ pub struct BenchKnnApproxArgs {
 }
 
 /// Rows generated per chunk (each chunk: 16 parallel pieces with their own seeds).
+#[cfg_attr(not(feature = "ann"), allow(dead_code))] // used by the `ann` feature's paths
 pub const GEN_CHUNK: usize = 65_536;
+#[cfg_attr(not(feature = "ann"), allow(dead_code))] // used by the `ann` feature's paths
 const GEN_PIECE: usize = GEN_CHUNK / 16;
 
 /// Generated embedding-like frames, reproducible chunk by chunk: the index
 /// rows `start..start + n` are the same whichever chunks they are read in,
 /// as long as `start` is a multiple of [`GEN_CHUNK`].
+#[cfg_attr(not(feature = "ann"), allow(dead_code))] // used by the `ann` feature's paths
 pub struct ChunkedFrames {
     generator: EmbeddingGen,
     seed: u64,
 }
 
+#[cfg_attr(not(feature = "ann"), allow(dead_code))] // used by the `ann` feature's paths
 impl ChunkedFrames {
     pub fn new(d: usize, noise: f32, seed: u64) -> Self {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
