@@ -173,11 +173,15 @@ fn check_finite_matrix(path: &Path, what: &str, data: &[f32], cols: usize) -> Re
     Ok(())
 }
 
-/// A 2-D float32 matrix, e.g. (N, d) embeddings. `what` names it in errors.
-pub fn read_f32_matrix(path: &Path, what: &str) -> Result<Array<f32>> {
-    let npy = open(path)?;
-    let (tc, size, descr) = type_of(path, &npy)?;
-    let shape = shape(&npy);
+/// The shape of a `.npy` header that must hold a non-empty 2-D float32
+/// matrix; otherwise an error naming the file, `what`, and the fix.
+fn f32_matrix_shape(
+    path: &Path,
+    what: &str,
+    npy: &npyz::NpyFile<BufReader<std::fs::File>>,
+) -> Result<Vec<usize>> {
+    let (tc, size, descr) = type_of(path, npy)?;
+    let shape = shape(npy);
     if tc != TypeChar::Float || size != 4 {
         bail!(
             "{} ({what}): dtype is {descr}, expected float32 (<f4); convert with a.astype(np.float32)",
@@ -193,6 +197,13 @@ pub fn read_f32_matrix(path: &Path, what: &str) -> Result<Array<f32>> {
     if shape[0] == 0 || shape[1] == 0 {
         bail!("{} ({what}): empty (shape {shape:?})", path.display());
     }
+    Ok(shape)
+}
+
+/// A 2-D float32 matrix, e.g. (N, d) embeddings. `what` names it in errors.
+pub fn read_f32_matrix(path: &Path, what: &str) -> Result<Array<f32>> {
+    let npy = open(path)?;
+    let shape = f32_matrix_shape(path, what, &npy)?;
     let data = read_all::<f32>(path, npy)?;
     check_finite_matrix(path, what, &data, shape[1])?;
     Ok(Array { data, shape })
@@ -377,23 +388,7 @@ impl F32Shard {
             });
         }
         let npy = open(path)?;
-        let (tc, size, descr) = type_of(path, &npy)?;
-        let shape = shape(&npy);
-        if tc != TypeChar::Float || size != 4 {
-            bail!(
-                "{} ({what}): dtype is {descr}, expected float32 (<f4); convert with a.astype(np.float32)",
-                path.display()
-            );
-        }
-        if shape.len() != 2 {
-            bail!(
-                "{} ({what}): shape is {shape:?}, expected 2-D (rows, dim)",
-                path.display()
-            );
-        }
-        if shape[0] == 0 || shape[1] == 0 {
-            bail!("{} ({what}): empty (shape {shape:?})", path.display());
-        }
+        let shape = f32_matrix_shape(path, what, &npy)?;
         Ok(Self {
             path: path.to_path_buf(),
             what: what.to_string(),
