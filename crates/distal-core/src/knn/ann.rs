@@ -26,7 +26,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use super::{Metric, Neighbors, SearchStats, column_mean, normalize_rows, pca};
+use super::{Metric, Neighbors, SearchStats, column_mean, fmt_err, io_err, normalize_rows, pca};
 use crate::error::{Error, Result, check_finite, invalid};
 
 /// Format tag written into every approximate index file.
@@ -110,21 +110,6 @@ pub struct AnnMeta {
 
 fn usearch_err(what: &str, e: impl std::fmt::Display) -> Error {
     invalid(format!("{what}: {e}"))
-}
-
-fn fmt_err(path: &Path, field: &str, msg: impl Into<String>) -> Error {
-    Error::Format {
-        path: path.to_path_buf(),
-        field: field.to_string(),
-        msg: msg.into(),
-    }
-}
-
-fn io_err(path: &Path, source: std::io::Error) -> Error {
-    Error::Io {
-        path: path.to_path_buf(),
-        source,
-    }
 }
 
 fn new_usearch(dim: usize, opts: &AnnOptions) -> Result<usearch::Index> {

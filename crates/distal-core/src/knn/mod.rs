@@ -836,3 +836,24 @@ fn normalize_rows(
     }
     Ok(())
 }
+
+/// A format error in a saved index file, naming the file and the field.
+pub(crate) fn fmt_err(
+    path: &std::path::Path,
+    field: &str,
+    msg: impl Into<String>,
+) -> crate::error::Error {
+    crate::error::Error::Format {
+        path: path.to_path_buf(),
+        field: field.to_string(),
+        msg: msg.into(),
+    }
+}
+
+/// An I/O error on an index file, naming the file.
+pub(crate) fn io_err(path: &std::path::Path, source: std::io::Error) -> crate::error::Error {
+    crate::error::Error::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}

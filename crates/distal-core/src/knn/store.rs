@@ -14,6 +14,7 @@
 //! load, `features` is memory-mapped; the centred copy and the projections
 //! are recomputed.
 
+use super::{fmt_err, io_err};
 use std::collections::HashMap;
 use std::path::Path;
 
@@ -22,7 +23,7 @@ use safetensors::{Dtype, SafeTensors, tensor::TensorView};
 use sha2::{Digest, Sha256};
 
 use super::{IndexMeta, KnnIndex, Rows};
-use crate::error::{Error, Result};
+use crate::error::Result;
 
 /// Format tag written into every index file.
 pub const INDEX_FORMAT: &str = "distal-knn-index/1";
@@ -43,21 +44,6 @@ impl MappedF32 {
     pub(crate) fn as_slice(&self) -> &[f32] {
         // Alignment and length were checked when the mapping was created.
         bytemuck::cast_slice(&self.map[self.start..self.start + self.len * 4])
-    }
-}
-
-fn fmt_err(path: &Path, field: &str, msg: impl Into<String>) -> Error {
-    Error::Format {
-        path: path.to_path_buf(),
-        field: field.to_string(),
-        msg: msg.into(),
-    }
-}
-
-fn io_err(path: &Path, source: std::io::Error) -> Error {
-    Error::Io {
-        path: path.to_path_buf(),
-        source,
     }
 }
 
