@@ -1,7 +1,7 @@
 //! # distal-nn
 //!
-//! Models and training on candle for distal. Everything trains on CPU with
-//! candle's pure-Rust backend; candle 0.11's own fused softmax, norms and
+//! Models and training on candle for distal. Everything trains on the CPU with
+//! candle's pure-Rust backend, and on NVIDIA GPUs with the `cuda` feature; candle 0.11's own fused softmax, norms and
 //! `sdpa` have no backward, so the models use differentiable compositions
 //! or this crate's fused CPU kernels with hand-written backward passes
 //! ([`fused`]; see [`nn`]).
@@ -10,6 +10,8 @@
 //!   `Detector`), implemented by both tiers so the pipeline never cares
 //!   which one runs; [`obs`] (`ObsBatch`, the observation batch every model
 //!   reads).
+//! * **Devices:** [`device`] (`cpu`, `cuda`, `cuda:N`; GPUs in a build
+//!   with the `cuda` feature).
 //! * **Building blocks:** [`nn`] (linear, norms, adaRMS, attention, the
 //!   seeded initialiser), [`fused`] (the fused kernels), [`vit`] (a
 //!   SigLIP-style tower), [`cnn`] (a keypoint CNN), [`gemma`] (RMSNorm,
@@ -35,6 +37,7 @@
 #![warn(missing_docs)]
 
 pub mod cnn;
+pub mod device;
 pub mod flow;
 pub mod fused;
 pub mod gemma;

@@ -156,6 +156,19 @@ impl Module for Linear {
         let in_dim = *dims.last().expect("at least 1-D input");
         let lead: usize = dims[..dims.len() - 1].iter().product();
         let x2 = x.reshape((lead, in_dim))?;
+        if x.dtype() != self.weight.dtype() {
+            // Mixed precision: f32 (master) weights under bf16 activations
+            // compute in the activations' dtype, and their gradients flow
+            // back through the cast to the f32 weights.
+            let cast = Linear {
+                weight: self.weight.to_dtype(x.dtype())?,
+                bias: match &self.bias {
+                    Some(b) => Some(b.to_dtype(x.dtype())?),
+                    None => None,
+                },
+            };
+            return cast.forward(x);
+        }
         let y = match &self.bias {
             // A fused bias add whose backward is a plain column sum.
             Some(b) if crate::fused::fusable(&x2) => {
@@ -200,6 +213,18 @@ impl LayerNorm {
 
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if x.dtype() != DType::F32 {
+            // bf16/f16 models (pi0.5 on a GPU): the statistics and the
+            // affine part in f32, the result in x's dtype (as PyTorch's
+            // LayerNorm computes half-precision inputs).
+            let f32 = |t: &Tensor| t.to_dtype(DType::F32);
+            let ln = LayerNorm {
+                weight: f32(&self.weight)?,
+                bias: f32(&self.bias)?,
+                eps: self.eps,
+            };
+            return ln.forward(&f32(x)?)?.to_dtype(x.dtype());
+        }
         if crate::fused::fusable(x) {
             return crate::fused::layer_norm(x, &self.weight, &self.bias, self.eps);
         }
@@ -463,9 +488,13 @@ pub fn attention_scaled(
 ) -> Result<Tensor> {
     // Scaling the queries costs `Tq·Dh` per head rather than `Tq·Tk`.
     let q = (q * scale)?;
-    let scores = q.matmul(&k.transpose(2, 3)?)?;
+    let dtype = q.dtype();
+    // The softmax (and the mask it adds) in f32 whatever the model's dtype,
+    // as transformers' eager attention does for bf16 models; the
+    // probabilities go back to the model's dtype for the value product.
+    let scores = q.matmul(&k.transpose(2, 3)?)?.to_dtype(DType::F32)?;
     let scores = match mask {
-        Some(m) => scores.broadcast_add(m)?,
+        Some(m) => scores.broadcast_add(&m.to_dtype(DType::F32)?)?,
         None => scores,
     };
     let p = if crate::fused::fusable(&scores) {
@@ -473,7 +502,7 @@ pub fn attention_scaled(
     } else {
         candle_nn::ops::softmax(&scores, D::Minus1)?
     };
-    p.matmul(v)
+    p.to_dtype(dtype)?.matmul(v)
 }
 
 /// The `(B, n_img + L + 1)` f32 validity of a `[image tokens, prompt,

@@ -143,6 +143,7 @@ pub struct VlmValueNet {
     lm: Gemma3,
     state_proj: Linear,
     head: BinHead,
+    dtype: DType,
 }
 
 impl VlmValueNet {
@@ -165,7 +166,22 @@ impl VlmValueNet {
             state_proj: Linear::new(&vb.pp("state_proj"), cfg.state_dim, w, true)?,
             head: BinHead::new(&vb.pp("head"), w, cfg.head_hidden, cfg.num_bins)?,
             cfg: cfg.clone(),
+            dtype: DType::F32,
         })
+    }
+
+    /// The net computing in `dtype` (bf16 on a GPU): its parameters stay
+    /// as they are (f32 masters for the optimiser; [`crate::nn::Linear`]
+    /// casts them to the activations' dtype), the norms' statistics and the
+    /// attention softmax are f32, and the head and its logits are f32.
+    pub fn with_dtype(mut self, dtype: DType) -> Self {
+        self.dtype = dtype;
+        self
+    }
+
+    /// The compute dtype.
+    pub fn dtype(&self) -> DType {
+        self.dtype
     }
 
     /// The configuration.
@@ -209,7 +225,7 @@ impl VlmValueNet {
         }
         let x = self
             .vision
-            .forward(&images.to_dtype(DType::F32)?.reshape((b * c, ch, h, w))?)?;
+            .forward(&images.to_dtype(self.dtype)?.reshape((b * c, ch, h, w))?)?;
         let (_, p, d) = x.dims3()?;
         x.reshape((b, c * p, d))
     }
@@ -242,7 +258,7 @@ impl VlmValueNet {
                 if t.dims() != want {
                     bail!("image tokens must be {want:?}, got {:?}", t.dims());
                 }
-                t.to_dtype(DType::F32)?
+                t.to_dtype(self.dtype)?
             }
             (None, Some(images)) => {
                 if images.dim(0)? != b {
@@ -260,19 +276,20 @@ impl VlmValueNet {
         let n_img = img.dim(1)?;
         let mut parts = vec![self.projector.forward(&img)?];
         if cfg.max_prompt_len > 0 {
-            let e = self.lm.embed(&obs.tokens)?;
+            let e = self.lm.embed(&obs.tokens)?.to_dtype(self.dtype)?;
             parts.push(if cfg.freeze_embeddings { e.detach() } else { e });
         }
         parts.push(
             self.state_proj
-                .forward(&obs.state.to_dtype(DType::F32)?)?
+                .forward(&obs.state.to_dtype(self.dtype)?)?
                 .unsqueeze(1)?,
         );
         let x = Tensor::cat(&parts, 1)?;
         let valid = sequence_validity(b, n_img, &obs.token_mask, &dev)?;
         let positions = (valid.cumsum(1)? - 1.0)?.relu()?;
         let h = self.lm.forward_embeds(&x, Some(&valid), Some(&positions))?;
-        let h = crate::gemma3::last_position(&h)?;
+        // The head in f32.
+        let h = crate::gemma3::last_position(&h)?.to_dtype(DType::F32)?;
         Ok(match cfg.trainable {
             Trainable::HeadOnly => h.detach(),
             _ => h,

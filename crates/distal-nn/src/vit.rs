@@ -231,15 +231,19 @@ impl Vit {
             .permute((0, 2, 4, 1, 3, 5))?
             .contiguous()?
             .reshape((b * gh * gw, c * p * p))?;
+        // The images' dtype is the compute dtype (f32 weights under bf16
+        // images compute in bf16, see `nn::Linear`).
+        let dt = images.dtype();
         let wmat = self
             .patch_weight
+            .to_dtype(dt)?
             .reshape((self.cfg.hidden_size, c * p * p))?;
         let x = patches
             .matmul(&wmat.t()?)?
-            .broadcast_add(&self.patch_bias)?
+            .broadcast_add(&self.patch_bias.to_dtype(dt)?)?
             .reshape((b, gh * gw, self.cfg.hidden_size))?;
-        let mut x =
-            (x + expand_rows(&self.position, b)?.reshape((b, gh * gw, self.cfg.hidden_size))?)?;
+        let pos = expand_rows(&self.position.to_dtype(dt)?, b)?;
+        let mut x = (x + pos.reshape((b, gh * gw, self.cfg.hidden_size))?)?;
         for layer in &self.layers {
             x = layer.forward(&x, None)?;
         }

@@ -691,3 +691,80 @@ fn expert_fine_tuning_runs_through_the_trainer() {
         .unwrap();
     assert_eq!(rel(&frozen_after, &frozen_before), 0.0);
 }
+
+/// `--dtype bf16` (issue 19), on the CPU: the bf16 model (weights and
+/// compute, norms and softmax in f32) follows the f32 one to bf16's
+/// precision; the errors are printed (docs/PERFORMANCE.md states them).
+#[test]
+fn bf16_compute_follows_f32_to_bf16_precision() {
+    let w = Weights::read(&fixtures().join("lerobot/model.safetensors"), &Device::Cpu).unwrap();
+    let f = load::build(&w, &config(), DType::F32, &Device::Cpu).unwrap();
+    let h = load::build(&w, &config(), DType::BF16, &Device::Cpu).unwrap();
+    assert_eq!(h.dtype(), DType::BF16);
+    let inp = Inputs::load();
+    let obs = inp.obs("uncond");
+    for (name, a, b) in [
+        (
+            "post_lm_pooled",
+            h.post_lm_features(&obs).unwrap(),
+            f.post_lm_features(&obs).unwrap(),
+        ),
+        (
+            "velocity",
+            h.velocity(&h.prefix(&obs).unwrap(), &inp.get("x_t"), &inp.get("t"))
+                .unwrap(),
+            f.velocity(&f.prefix(&obs).unwrap(), &inp.get("x_t"), &inp.get("t"))
+                .unwrap(),
+        ),
+        (
+            "actions_cond",
+            h.sample_actions(
+                &inp.obs("cond"),
+                &inp.get("noise"),
+                &SampleOpts::conditional(10),
+            )
+            .unwrap(),
+            f.sample_actions(
+                &inp.obs("cond"),
+                &inp.get("noise"),
+                &SampleOpts::conditional(10),
+            )
+            .unwrap(),
+        ),
+    ] {
+        assert_eq!(a.dtype(), DType::F32, "{name}: the outputs are f32");
+        let r = rel(&a, &b);
+        eprintln!("{name}: bf16 against f32, relative error {r:.2e}");
+        assert!(r < 5e-2, "{name}: bf16 is off by {r:e}");
+        assert!(r > 1e-6, "{name}: no bf16 rounding at all ({r:e})");
+    }
+}
+
+/// Mixed precision for fine-tuning: f32 parameters (and AdamW state), bf16
+/// compute. The loss follows the f32 loss, every expert parameter gets an
+/// f32 gradient through the casts, and the frozen backbone none.
+#[test]
+fn mixed_precision_fine_tuning_trains_the_f32_expert() {
+    let (m, vm, cfg) = trainable(true);
+    let m = m.with_dtype(DType::BF16);
+    let inp = Inputs::load();
+    let loss = m
+        .loss(
+            &inp.obs("cond"),
+            &inp.get("actions"),
+            &inp.get("train_noise"),
+            &inp.get("train_time"),
+            Some(cfg.action_dim),
+        )
+        .unwrap();
+    let r = rel(&loss.reshape(1).unwrap(), &outputs()["loss"]);
+    eprintln!("loss: bf16 compute against LeRobot's f32, relative error {r:.2e}");
+    assert!(r < 5e-2, "bf16 loss off by {r:e}");
+    let freeze = pi05::train::freeze_prefixes(&cfg);
+    let report = distal_nn::train::gradient_report(&vm, &freeze, &loss).unwrap();
+    assert!(report.is_ok(), "{report:?}");
+    assert_eq!(report.trainable_ok.len(), 2 * 11 + 2 + 8);
+    for (name, var) in vm.data().lock().unwrap().iter() {
+        assert_eq!(var.dtype(), DType::F32, "{name} stays an f32 parameter");
+    }
+}

@@ -387,3 +387,48 @@ fn the_siglip_tower_matches_transformers() -> Result<()> {
     );
     Ok(())
 }
+
+/// `--dtype bf16` (issue 19): the net computes in bf16 over its f32
+/// parameters (mixed precision), with f32 norms, softmax and head. Its
+/// logits follow the f32 net's to bf16's precision, and every parameter
+/// still gets an f32 gradient through the casts.
+#[test]
+fn bf16_mixed_precision_follows_f32_and_trains_f32_parameters() -> Result<()> {
+    let cfg = config();
+    let vb = VarBuilder::from_tensors(load("value_model.safetensors"), DType::F32, &Device::Cpu);
+    let f32_net = VlmValueNet::from_vb(&vb, &cfg)?;
+    let bf16_net = VlmValueNet::from_vb(&vb, &cfg)?.with_dtype(DType::BF16);
+    assert_eq!(bf16_net.dtype(), DType::BF16);
+    let io = load("value_io.safetensors");
+    let obs = fixture_obs(&io);
+    let want = f32_net.logits(&obs)?;
+    let got = bf16_net.logits(&obs)?;
+    assert_eq!(got.dtype(), DType::F32, "the head's logits are f32");
+    let rel = |a: &Tensor, b: &Tensor| -> Result<f32> {
+        let d = (a - b)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        Ok(d / b.abs()?.max_all()?.to_scalar::<f32>()?)
+    };
+    let r = rel(&got, &want)?;
+    eprintln!("value logits, bf16 against f32: relative error {r:.2e}");
+    assert!(
+        r < 3e-2 && r > 1e-6,
+        "bf16 logits off by {r:e} (or not bf16 at all)"
+    );
+    let e32 = f32_net.expected_values(&obs)?;
+    let e16 = bf16_net.expected_values(&obs)?;
+    for (a, b) in e16.iter().zip(&e32) {
+        assert!((a - b).abs() < 1e-2, "expected values {a} against {b}");
+    }
+
+    let (varmap, net) = fresh(Trainable::All);
+    let net = net.with_dtype(DType::BF16);
+    let returns = io["returns"].to_vec1::<f64>()?;
+    let loss = net.loss(&obs, &net.targets(&returns, TargetKind::OneHot)?)?;
+    assert_eq!(loss.dtype(), DType::F32);
+    let report = gradient_report(&varmap, &[], &loss).unwrap();
+    assert!(report.is_ok(), "bf16 compute:\n{report}");
+    for (name, var) in varmap.data().lock().unwrap().iter() {
+        assert_eq!(var.dtype(), DType::F32, "{name} stays an f32 parameter");
+    }
+    Ok(())
+}

@@ -468,3 +468,84 @@ fn sim_commands_work_and_reject_bad_variants() {
     assert!(!o.status.success());
     assert!(demos.join("meta/info.json").exists());
 }
+
+/// Issue 19: `--device` on the heavy commands. A CPU-only build asked for a
+/// GPU says which feature is missing and how to build it (no panic), a bad
+/// device name is refused by the parser, and `--device cpu` is the default
+/// path.
+#[test]
+fn device_option_errors_are_clear() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let cfg = root.join("tools/bench/pi05_tiny/config.json");
+    let sizes = root.join("tools/bench/pi05_tiny/sizes.json");
+    let bench = |device: &str| {
+        distal(&[
+            "policy",
+            "bench",
+            "--config",
+            p(&cfg),
+            "--sizes",
+            p(&sizes),
+            "--runs",
+            "1",
+            "--steps",
+            "1",
+            "--device",
+            device,
+        ])
+    };
+    let o = bench("cpu");
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(json(&o)["device"], "cpu");
+    let o = bench("gpu");
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("expected cpu, cuda or cuda:N"),
+        "{}",
+        stderr(&o)
+    );
+    if !cfg!(feature = "cuda") {
+        let o = bench("cuda:0");
+        assert!(!o.status.success());
+        let e = stderr(&o);
+        assert!(
+            e.contains("without the `cuda` feature") && e.contains("tools/cuda/setup.sh"),
+            "{e}"
+        );
+        assert!(!e.contains("panicked"), "{e}");
+        let tmp = tempfile::tempdir().unwrap();
+        let o = distal(&[
+            "value",
+            "predict",
+            "--model",
+            p(tmp.path()),
+            "--dataset",
+            p(tmp.path()),
+            "--out",
+            p(&tmp.path().join("v.parquet")),
+            "--device",
+            "cuda",
+        ]);
+        assert!(!o.status.success());
+        assert!(
+            stderr(&o).contains("without the `cuda` feature"),
+            "{}",
+            stderr(&o)
+        );
+        let o = distal(&[
+            "serve",
+            "--policy",
+            "constant:2,3",
+            "--device",
+            "cuda",
+            "--port",
+            "0",
+        ]);
+        assert!(!o.status.success());
+        assert!(
+            stderr(&o).contains("only pi05:DIR policies run on a GPU"),
+            "{}",
+            stderr(&o)
+        );
+    }
+}

@@ -730,6 +730,7 @@ fn finetune_writes_the_checkpoint_in_the_layout_it_read() {
         let out = tmp.path().join(format!("out_{weights}"));
         let done = finetune(
             &library_checkpoint(&ckpt, None),
+            &Device::Cpu,
             &ds,
             None,
             &cfg,

@@ -375,7 +375,9 @@ pub fn build(weights: &Weights, cfg: &Pi05Config, dtype: DType, device: &Device)
 
 /// Turns the used tensors of `weights` into f32 variables in a new
 /// `VarMap` (under openpi-pytorch names) and builds the network over them,
-/// so that the trainer updates the network's parameters in place.
+/// so that the trainer updates the network's parameters in place. With
+/// `cfg.train_expert_only` the frozen backbone's variables are read
+/// through detached views, so no gradient graph is built through it.
 pub fn build_trainable(
     weights: &Weights,
     cfg: &Pi05Config,
@@ -395,7 +397,19 @@ pub fn build_trainable(
                 .map_err(|e| format_err(&weights.path, name, e.to_string()))?;
             let var =
                 Var::from_tensor(&t).map_err(|e| format_err(&weights.path, name, e.to_string()))?;
-            vars.insert(name.clone(), var.as_tensor().clone());
+            // With `train_expert_only` the network reads the frozen
+            // backbone through detached views of its variables (the same
+            // storage): the prefix's forward then records no autograd
+            // graph, so its activations are freed as it goes instead of
+            // being held for a backward pass that never reaches them (at
+            // full size and batch 32, tens of GB).
+            let frozen = cfg.train_expert_only && name.starts_with(super::model::BACKBONE_PREFIX);
+            let view = if frozen {
+                var.as_tensor().detach()
+            } else {
+                var.as_tensor().clone()
+            };
+            vars.insert(name.clone(), view);
             data.insert(name.clone(), var);
         }
     }

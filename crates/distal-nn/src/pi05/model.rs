@@ -105,8 +105,10 @@ impl Pi05Cache {
     /// Mean of the LM outputs over the valid prefix tokens `(B, width)`: the
     /// paper's "post-LM" features.
     pub fn pooled(&self) -> Result<Tensor> {
-        let m = self.pad.unsqueeze(D::Minus1)?;
+        // In f32 (the hidden states are bf16 in a bf16 model).
+        let m = self.pad.to_dtype(DType::F32)?.unsqueeze(D::Minus1)?;
         self.hidden
+            .to_dtype(DType::F32)?
             .broadcast_mul(&m)?
             .sum(1)?
             .broadcast_div(&m.sum(1)?)
@@ -252,6 +254,17 @@ impl Pi05 {
         &self.cfg
     }
 
+    /// The network computing in `dtype` over its parameters as they are:
+    /// bf16 compute over f32 (master) parameters is mixed-precision
+    /// training, as `torch.autocast` does it: the matmuls in bf16
+    /// ([`crate::nn::Linear`] casts the weights, and the casts pass the
+    /// gradients back to the f32 parameters), the norms, the softmax and
+    /// the output in f32.
+    pub fn with_dtype(mut self, dtype: DType) -> Self {
+        self.dtype = dtype;
+        self
+    }
+
     /// The compute dtype.
     pub fn dtype(&self) -> DType {
         self.dtype
@@ -305,7 +318,9 @@ impl Pi05 {
             .embed_tokens
             .index_select(&ids, 0)?
             .reshape((b, l, w))?;
-        e * (w as f64).sqrt()
+        // In the table's dtype, then the compute dtype (they differ only
+        // for f32 master weights under bf16 compute, see `with_dtype`).
+        (e * (w as f64).sqrt())?.to_dtype(self.dtype)
     }
 
     /// The prefix embeddings (image tokens of every slot, then the prompt)

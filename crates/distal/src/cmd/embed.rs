@@ -154,6 +154,11 @@ fn cache_key(a: &EmbedArgs, frames: &[usize]) -> Result<String> {
         )
         .as_bytes(),
     );
+    if a.model.device.is_gpu() {
+        // GPU kernels round differently from the CPU's (CPU keys are as
+        // before the `--device` option).
+        h.update(b"|cuda");
+    }
     for f in frames {
         h.update(f.to_le_bytes());
     }
@@ -165,6 +170,8 @@ pub fn run(a: &EmbedArgs) -> Result<()> {
     if a.batch == 0 {
         bail!("--batch must be positive");
     }
+    // A missing GPU fails here, before the hashing and the dataset.
+    let device = a.model.device()?;
     let ds = Dataset::open(&a.dataset)?;
     let n = ds.num_frames();
     let mut frames: Vec<usize> = (0..n).collect();
@@ -202,6 +209,7 @@ pub fn run(a: &EmbedArgs) -> Result<()> {
     let pb = progress::bar(frames.len() as u64, "embedding");
     let e = embed_frames(
         &a.model.checkpoint(),
+        &device,
         &ds,
         &frames,
         a.features.into(),
@@ -211,12 +219,12 @@ pub fn run(a: &EmbedArgs) -> Result<()> {
     pb.finish_and_clear();
     let (feats, dim, index, episodes) = (e.features, e.dim, e.index, e.episode_index);
 
-    let device = Device::Cpu;
+    let cpu = Device::Cpu;
     let rows = index.len();
     let tensors = [
-        ("features", Tensor::from_vec(feats, (rows, dim), &device)?),
-        ("index", Tensor::from_vec(index, rows, &device)?),
-        ("episode_index", Tensor::from_vec(episodes, rows, &device)?),
+        ("features", Tensor::from_vec(feats, (rows, dim), &cpu)?),
+        ("index", Tensor::from_vec(index, rows, &cpu)?),
+        ("episode_index", Tensor::from_vec(episodes, rows, &cpu)?),
     ];
     let pending = distal_core::atomic::PendingFile::new(&a.out)?;
     candle_core::safetensors::save(

@@ -14,6 +14,7 @@ use distal::pipeline::pi05_inputs::{
     FrameObservation, LoadedPi05, Pi05Checkpoint, frame_observation,
 };
 use distal_data::Dataset;
+use distal_nn::device::DeviceSpec;
 use distal_nn::flow::SampleOpts;
 use distal_nn::image::Padding;
 use distal_nn::pi05::normalize::Normalizer;
@@ -120,6 +121,10 @@ pub struct ModelArgs {
     /// Compute dtype: f32 or bf16 (norms always in f32).
     #[arg(long, default_value = "f32", value_parser = ["f32", "bf16"])]
     pub dtype: String,
+    /// Where the model runs: cpu, cuda (GPU 0) or cuda:N (a build with the
+    /// `cuda` feature).
+    #[arg(long, default_value = "cpu", value_name = "cpu|cuda[:N]")]
+    pub device: DeviceSpec,
     /// Dataset camera → image slot, e.g. `observation.images.image=observation.images.base_0_rgb`
     /// (repeatable). Cameras named like a slot map to it; slots left without
     /// a camera are empty (masked out).
@@ -141,6 +146,11 @@ impl ModelArgs {
         } else {
             DType::F32
         }
+    }
+
+    /// Opens `--device`.
+    pub fn device(&self) -> Result<Device> {
+        Ok(self.device.open()?)
     }
 
     /// The checkpoint these arguments name.
@@ -197,7 +207,7 @@ pub struct SampleArgs {
 }
 
 fn sample(a: &SampleArgs) -> Result<()> {
-    let device = Device::Cpu;
+    let device = a.model.device()?;
     let ckpt = a.model.checkpoint();
     let LoadedPi05 { model, padding, .. } = ckpt.load(&device)?;
     let cfg = model.config().clone();
@@ -277,6 +287,9 @@ pub struct BenchArgs {
     /// Compute dtype.
     #[arg(long, default_value = "f32", value_parser = ["f32", "bf16"])]
     pub dtype: String,
+    /// Where the model runs: cpu, cuda or cuda:N.
+    #[arg(long, default_value = "cpu", value_name = "cpu|cuda[:N]")]
+    pub device: DeviceSpec,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -285,7 +298,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 fn bench(a: &BenchArgs) -> Result<()> {
-    let device = Device::Cpu;
+    let device = a.device.open()?;
     let sizes = match &a.sizes {
         Some(p) => Some(
             serde_json::from_str::<pi05::Sizes>(
@@ -337,6 +350,7 @@ fn bench(a: &BenchArgs) -> Result<()> {
             "steps": a.steps,
             "runs": a.runs,
             "dtype": a.dtype,
+            "device": a.device.to_string(),
             "threads": threads,
             "prefix_len": cfg.prefix_len(),
             "chunk_size": cfg.chunk_size,
@@ -449,6 +463,7 @@ fn finetune(a: &FinetuneArgs) -> Result<()> {
     let log = |m: &str| eprintln!("{m}");
     let done = pi05_finetune::finetune(
         &a.model.checkpoint(),
+        &a.model.device()?,
         &a.dataset,
         a.labels.as_deref(),
         &cfg,

@@ -7,6 +7,7 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use distal::pipeline::pi05_inputs::Pi05Checkpoint;
 use distal::pipeline::policy_train::PolicyFiles;
+use distal_nn::device::DeviceSpec;
 use distal_serve::mapping::InputSpec;
 use distal_serve::policy::{ConstantPolicy, FlowServePolicy, Pi05ServePolicy, ServePolicy};
 use distal_serve::{ServeConfig, run_until_signal};
@@ -45,6 +46,13 @@ pub struct ServeArgs {
     /// openpi's -1 for openpi's naming).
     #[arg(long, value_enum, default_value = "auto")]
     pub image_padding: super::policy::PaddingArg,
+    /// pi0.5: where the model runs: cpu, cuda (GPU 0) or cuda:N (a build
+    /// with the `cuda` feature). The benchmark's policies run on the CPU.
+    #[arg(long, default_value = "cpu", value_name = "cpu|cuda[:N]")]
+    pub device: DeviceSpec,
+    /// pi0.5: compute dtype, f32 or bf16 (norms and softmax in f32).
+    #[arg(long, default_value = "f32", value_parser = distal_nn::device::parse_dtype)]
+    pub dtype: candle_core::DType,
     /// Address to bind [default: 127.0.0.1; 0.0.0.0 exposes the server].
     #[arg(long)]
     pub host: Option<String>,
@@ -151,6 +159,14 @@ pub fn config(a: &ServeArgs) -> Result<ServeConfig> {
 
 /// The policy named by `--policy`.
 pub fn load_policy(a: &ServeArgs, c: &ServeConfig) -> Result<Box<dyn ServePolicy>> {
+    if !a.policy.starts_with("pi05:") && (a.device.is_gpu() || a.dtype != candle_core::DType::F32) {
+        bail!(
+            "--device {} --dtype {:?}: only pi05:DIR policies run on a GPU or in bf16; \
+             the benchmark's policies and constant:H,D run in f32 on the CPU",
+            a.device,
+            a.dtype
+        );
+    }
     if a.policy.starts_with("constant:") {
         let mut p = ConstantPolicy::parse(&a.policy).map_err(anyhow::Error::msg)?;
         p.cost = millis(a.constant_cost_ms, "--constant-cost-ms")?;
@@ -201,11 +217,11 @@ fn load_pi05(a: &ServeArgs, c: &ServeConfig, dir: &Path) -> Result<Box<dyn Serve
         model: dir.to_path_buf(),
         tokenizer: a.tokenizer.clone(),
         prompt_format: a.prompt_format.into(),
-        dtype: candle_core::DType::F32,
+        dtype: a.dtype,
         cameras: Vec::new(),
         padding: a.image_padding.padding(),
     };
-    let loaded = m.load(&candle_core::Device::Cpu)?;
+    let loaded = m.load(&a.device.open()?)?;
     let (model, padding) = (loaded.model, loaded.padding);
     let cfg = model.config().clone();
     let prompts = m.prompts(&cfg)?;

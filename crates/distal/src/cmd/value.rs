@@ -6,7 +6,9 @@
 use std::path::PathBuf;
 
 use anyhow::Result;
+use candle_core::DType;
 use clap::{Args, Subcommand};
+use distal_nn::device::{Compute, DeviceSpec};
 
 use distal::pipeline::value_vlm;
 
@@ -44,6 +46,8 @@ pub struct TrainArgs {
     /// Continue from the newest checkpoint under DIR/checkpoints.
     #[arg(long)]
     pub resume: bool,
+    #[command(flatten)]
+    pub compute: ComputeArgs,
 }
 
 /// `distal value predict`.
@@ -64,6 +68,29 @@ pub struct PredictArgs {
     /// Continue an interrupted run from `<out>.partial.json`.
     #[arg(long)]
     pub resume: bool,
+    #[command(flatten)]
+    pub compute: ComputeArgs,
+}
+
+/// Where the value net runs (`--device`, `--dtype`).
+#[derive(Args, Debug)]
+pub struct ComputeArgs {
+    /// Where the net runs: cpu, cuda (GPU 0) or cuda:N (a build with the
+    /// `cuda` feature).
+    #[arg(long, default_value = "cpu", value_name = "cpu|cuda[:N]")]
+    pub device: DeviceSpec,
+    /// Compute dtype: f32, or bf16 (mixed precision: f32 weights and
+    /// optimiser state, bf16 matmuls; norms, softmax and the value head in
+    /// f32).
+    #[arg(long, default_value = "f32", value_parser = distal_nn::device::parse_dtype)]
+    pub dtype: DType,
+}
+
+impl ComputeArgs {
+    /// Opens the device.
+    pub fn open(&self) -> Result<Compute> {
+        Ok(Compute::open(self.device, self.dtype)?)
+    }
 }
 
 pub fn run(cmd: &ValueCommand) -> Result<()> {
@@ -71,7 +98,10 @@ pub fn run(cmd: &ValueCommand) -> Result<()> {
     match cmd {
         ValueCommand::Train(a) => {
             let cfg = value_vlm::read_config(a.config.as_deref())?;
-            let done = value_vlm::train(&a.dataset, &a.rewards, cfg, &a.out, a.resume, &log)?;
+            let compute = a.compute.open()?;
+            let done = value_vlm::train(
+                &a.dataset, &a.rewards, cfg, &a.out, a.resume, &compute, &log,
+            )?;
             eprintln!(
                 "trained {} steps on {} frames; wrote {}",
                 done.steps,
@@ -80,7 +110,10 @@ pub fn run(cmd: &ValueCommand) -> Result<()> {
             );
         }
         ValueCommand::Predict(a) => {
-            let n = value_vlm::predict(&a.model, &a.dataset, &a.out, a.batch, a.resume, &log)?;
+            let compute = a.compute.open()?;
+            let n = value_vlm::predict(
+                &a.model, &a.dataset, &a.out, a.batch, a.resume, &compute, &log,
+            )?;
             eprintln!("wrote {n} values to {}", a.out.display());
         }
     }

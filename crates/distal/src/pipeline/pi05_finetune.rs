@@ -262,11 +262,12 @@ pub fn refuse_overwriting_inputs(out: &Path, inputs: &[(&str, &Path)]) -> Result
 }
 
 /// Fine-tunes the checkpoint `ckpt` on `dataset` (with the per-frame
-/// advantage labels of the table `labels`, if given) and writes the
-/// fine-tuned checkpoint directory `out`. Messages go to `log`.
+/// advantage labels of the table `labels`, if given) on `device` and writes
+/// the fine-tuned checkpoint directory `out`. Messages go to `log`.
 /// `out` must not be, or lie inside, the checkpoint or the dataset.
 pub fn finetune(
     ckpt: &Pi05Checkpoint,
+    device: &Device,
     dataset: &Path,
     labels: Option<&Path>,
     cfg: &FinetuneConfig,
@@ -280,7 +281,7 @@ pub fn finetune(
         bail!("--batch and --steps must be at least 1");
     }
     refuse_overwriting_inputs(out, &[("checkpoint", &ckpt.model), ("dataset", dataset)])?;
-    let device = Device::Cpu;
+    let device = device.clone();
     let dir = &ckpt.model;
     let sizes = pi05::read_sizes(dir)?;
     let mut pcfg = pi05::read_config(dir, sizes.as_ref())?;
@@ -307,6 +308,8 @@ pub fn finetune(
 
     std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create", out.display()))?;
     let (model, varmap) = pi05::load::build_trainable(&weights, &pcfg, &device)?;
+    // f32 parameters and optimiser state; `--dtype bf16` computes in bf16.
+    let model = model.with_dtype(ckpt.dtype);
     // The output is written in the input's layout; the file's tensors the
     // network does not use (the expert's `lm_head`) pass through as read.
     let layout = weights.layout.clone();

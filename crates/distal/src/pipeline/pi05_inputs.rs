@@ -278,10 +278,11 @@ pub struct Embedding {
 }
 
 /// The `kind` features of `frames` (ascending positions in `ds`) under the
-/// checkpoint `ckpt`, read in contiguous runs of at most `batch` frames;
+/// checkpoint `ckpt` running on `device`, read in contiguous runs of at most `batch` frames;
 /// `progress` gets the number of frames done.
 pub fn embed_frames(
     ckpt: &Pi05Checkpoint,
+    device: &Device,
     ds: &Dataset,
     frames: &[usize],
     kind: Pi05Features,
@@ -291,7 +292,7 @@ pub fn embed_frames(
     if batch == 0 {
         bail!("embedding needs batches of at least one frame");
     }
-    let device = Device::Cpu;
+    let device = device.clone();
     let LoadedPi05 { model, padding, .. } = ckpt.load(&device)?;
     let cfg = model.config().clone();
     let slots = ckpt.slot_cameras(ds, &cfg)?;

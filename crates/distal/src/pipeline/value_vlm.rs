@@ -25,6 +25,7 @@ use distal_core::EpisodeLayout;
 use distal_core::bins::TargetKind;
 use distal_core::returns::{ReturnConfig, normalised_returns};
 use distal_data::{Dataset, TableColumn, write_frame_table};
+use distal_nn::device::Compute;
 use distal_nn::gguf::{GgufFile, SpmTokenizer};
 use distal_nn::image::{resize_rgb8, rgb8_to_chw, to_tensor};
 use distal_nn::obs::ObsBatch;
@@ -440,6 +441,7 @@ pub fn train(
     mut cfg: ValueTrainConfig,
     out: &Path,
     resume: bool,
+    compute: &Compute,
     log: &dyn Fn(&str),
 ) -> Result<TrainDone> {
     let ds = Dataset::open(dataset)?;
@@ -500,9 +502,9 @@ pub fn train(
     let returns = returns_for(rewards, &ds, &frames, &cfg.returns)?;
 
     std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create", out.display()))?;
-    let dev = Device::Cpu;
+    let dev = compute.device.clone();
     let varmap = VarMap::new();
-    let net = VlmValueNet::new(&varmap, &cfg.net, cfg.train.seed, &dev)?;
+    let net = VlmValueNet::new(&varmap, &cfg.net, cfg.train.seed, &dev)?.with_dtype(compute.dtype);
     let ck_root = out.join("checkpoints");
     let latest = latest_checkpoint(&ck_root)?;
     let n = frames.len();
@@ -610,14 +612,15 @@ struct PartialPredict {
 /// Predicts the value (expected return) of every frame of `dataset` with the
 /// model directory `model` (written by [`train`]), `batch` frames per
 /// forward pass, and writes the per-frame table `out`; `resume` continues an
-/// interrupted run from `<out>.partial.json`. Returns the frames scored.
-/// Messages go to `log`.
+/// interrupted run from `<out>.partial.json`; the net runs on `compute`.
+/// Returns the frames scored. Messages go to `log`.
 pub fn predict(
     model: &Path,
     dataset: &Path,
     out: &Path,
     batch: usize,
     resume: bool,
+    compute: &Compute,
     log: &dyn Fn(&str),
 ) -> Result<usize> {
     if batch == 0 {
@@ -643,13 +646,14 @@ pub fn predict(
         );
     }
     let prompts = Prompts::from_spec(&spec)?;
-    let dev = Device::Cpu;
+    let dev = compute.device.clone();
     let weights = model.join("model.safetensors");
     let tensors = candle_core::safetensors::load(&weights, &dev)
         .with_context(|| format!("{}: cannot load", weights.display()))?;
     let vb = VarBuilder::from_tensors(tensors, DType::F32, &dev);
-    let net =
-        VlmValueNet::from_vb(&vb, &spec.net).with_context(|| format!("{}", weights.display()))?;
+    let net = VlmValueNet::from_vb(&vb, &spec.net)
+        .with_context(|| format!("{}", weights.display()))?
+        .with_dtype(compute.dtype);
 
     let partial_path = PathBuf::from(format!("{}.partial.json", out.display()));
     let mut state = PartialPredict {
