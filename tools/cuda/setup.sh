@@ -29,8 +29,7 @@
 # Options (environment):
 #     DISTAL_CUDA_VENV   where to install [default: .venv/cuda]
 #     CUDA_COMPUTE_CAP   the GPU architecture the kernels are built for
-#                        [default: 90, the H100/H200; PTX, so later GPUs
-#                        JIT it]
+#                        [default: 90: sm_90a, the H100/H200]
 # Needs python3 (venv, pip) and a C compiler (cc); cargo needs neither.
 set -euo pipefail
 root="$(cd "$(dirname "$0")/../.." && pwd)"
@@ -108,4 +107,7 @@ echo "export CUDA_ROOT=\"$tk\""
 echo "export CUDA_PATH=\"$tk\""
 echo "export CUDA_COMPUTE_CAP=$cap"
 echo "export CUDARC_CUDA_VERSION=13000"
+# candle-kernels' build runs one nvcc per core this way (cudaforge's
+# default is half the cores); its GGUF/MoE kernels take about a minute each.
+echo "export CUDAFORGE_THREADS=$(nproc 2>/dev/null || echo 2)"
 log "ready: nvcc $("$cu/bin/nvcc" --version | sed -n 's/.*release \([0-9.]*\).*/\1/p'), kernels for sm_$cap"

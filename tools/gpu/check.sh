@@ -12,8 +12,8 @@
 #     .whl/               wheels for LeRobot's PI05Pytorch (lerobot,
 #                         transformers-openpi and the pins they need)
 #
-# Steps (about 6 minutes on an H100; each has its own timeout, so the whole
-# stays under 8 minutes):
+# Steps (not yet timed on a GPU; each has its own timeout, gpu_check 290 s
+# and LeRobot 150 s, so the whole stays under 8 minutes):
 #  1. gpu_check: parity (GPU against CPU and the PyTorch references, f32
 #     and bf16, tiny fixtures), full-size pi0.5 sampling latency (bf16,
 #     2 cameras at 224², 10 Euler steps, horizons 10 and 50, batch 1 and
@@ -133,7 +133,7 @@ now_ms() { date +%s%3N; }
 
 t0=$(now_ms)
 log "1/2 gpu_check"
-timeout 330 "$bin" --device cuda:0 --out "$out/gpu_figures.json" 2> >(tee -a "$out/gpu_check.log" >&2)
+timeout 290 "$bin" --device cuda:0 --out "$out/gpu_figures.json" 2> >(tee -a "$out/gpu_check.log" >&2)
 rc=$?
 log "gpu_check exit $rc after $(( ($(now_ms) - t0) / 1000 )) s"
 
@@ -142,7 +142,7 @@ log "2/2 LeRobot PI05Pytorch (torch eager, bf16)"
 if $py -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl/*.whl >"$out/pip.log" 2>&1; then
   export PYTHONPATH=/tmp/site
   echo "{\"section\": \"lerobot\", \"start_unix_ms\": $t1}" > "$out/lerobot_phase.json"
-  timeout 200 $py tools/bench/pi05_torch.py tools/bench/pi05_full --device cuda --dtype bfloat16 \
+  timeout 150 $py tools/bench/pi05_torch.py tools/bench/pi05_full --device cuda --dtype bfloat16 \
     --horizon 10,50 --runs 50 --warmup 3 --views 2 --detail > "$out/lerobot.jsonl" 2> "$out/lerobot.log"
   log "LeRobot exit $? after $(( ($(now_ms) - t1) / 1000 )) s"
   echo "{\"section\": \"lerobot\", \"start_unix_ms\": $t1, \"end_unix_ms\": $(now_ms)}" > "$out/lerobot_phase.json"

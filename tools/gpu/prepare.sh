@@ -23,7 +23,7 @@ mkdir -p gpu/bin .whl
 
 echo "== the cuda build of gpu_check"
 eval "$(tools/cuda/setup.sh)"
-cargo build --release -p distal-nn --features cuda --example gpu_check
+cargo build --release --workspace --features distal/cuda --example gpu_check
 strip -o gpu/bin/gpu_check.stripped target/release/examples/gpu_check
 xz -9 -T0 -c gpu/bin/gpu_check.stripped > gpu/bin/gpu_check.xz.tmp
 mv gpu/bin/gpu_check.xz.tmp gpu/bin/gpu_check.xz

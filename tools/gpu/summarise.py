@@ -48,7 +48,7 @@ def main():
     d = pathlib.Path(sys.argv[1] if len(sys.argv) > 1 else "gpu_out")
     figs = load_json(pathlib.Path(sys.argv[2]) if len(sys.argv) > 2 else d / "gpu_figures.json") or {}
     mem = memory(d)
-    out = {"device": None, "sections": {}, "goals": {}}
+    out = {"device": None, "quick": figs.get("quick"), "sections": {}, "goals": {}}
     gpu = (d / "nvidia-smi.txt").read_text() if (d / "nvidia-smi.txt").is_file() else ""
     for line in gpu.splitlines():
         if "NVIDIA" in line and ("H100" in line or "H200" in line or "GB" in line):
@@ -97,7 +97,8 @@ def main():
             row["speedup_vs_lerobot"] = lr["p50_ms"] / t["p50_ms"]
         lat.append(row)
     out["pi05_sampling"] = lat
-    h10 = distal.get((10, 1))
+    # The goals are for the full-size model on a GPU, not a --quick dry run.
+    h10 = None if figs.get("quick") else distal.get((10, 1))
     if h10:
         out["goals"]["h10_b1_bf16_p50_le_20ms"] = {"value_ms": h10["p50_ms"], "met": h10["p50_ms"] <= 20.0}
     if h10 and (10, 1) in lerobot:

@@ -1,10 +1,11 @@
 //! # distal-nn
 //!
-//! Models and training on candle for distal. Everything trains on the CPU with
-//! candle's pure-Rust backend, and on NVIDIA GPUs with the `cuda` feature; candle 0.11's own fused softmax, norms and
-//! `sdpa` have no backward, so the models use differentiable compositions
-//! or this crate's fused CPU kernels with hand-written backward passes
-//! ([`fused`]; see [`nn`]).
+//! Models and training on candle for distal. Everything trains on the CPU
+//! with candle's pure-Rust backend, and on NVIDIA GPUs with the `cuda`
+//! feature ([`device`]). candle 0.11's own fused softmax, norms and `sdpa`
+//! have no backward, so the models use differentiable compositions or this
+//! crate's fused CPU kernels with hand-written backward passes ([`fused`];
+//! see [`nn`]).
 //!
 //! * **Seams:** [`traits`] (`Encoder`, `FlowPolicy`, `ValueModel`,
 //!   `Detector`), implemented by both tiers so the pipeline never cares

@@ -528,6 +528,18 @@ fn normalisation_matches_lerobot_processors() {
     );
 }
 
+/// The flow-matching loss of the fixture's training batch.
+fn training_loss(m: &Pi05, cfg: &Pi05Config, inp: &Inputs) -> Tensor {
+    m.loss(
+        &inp.obs("cond"),
+        &inp.get("actions"),
+        &inp.get("train_noise"),
+        &inp.get("train_time"),
+        Some(cfg.action_dim),
+    )
+    .unwrap()
+}
+
 fn trainable(expert_only: bool) -> (Pi05, candle_nn::VarMap, Pi05Config) {
     let mut cfg = config();
     cfg.train_expert_only = expert_only;
@@ -540,16 +552,7 @@ fn trainable(expert_only: bool) -> (Pi05, candle_nn::VarMap, Pi05Config) {
 fn expert_only_gradients_reach_every_expert_parameter_and_no_frozen_one() {
     let (m, vm, cfg) = trainable(true);
     let inp = Inputs::load();
-    let c = inp.obs("cond");
-    let loss = m
-        .loss(
-            &c,
-            &inp.get("actions"),
-            &inp.get("train_noise"),
-            &inp.get("train_time"),
-            Some(cfg.action_dim),
-        )
-        .unwrap();
+    let loss = training_loss(&m, &cfg, &inp);
     // The trainable model computes the same loss as the reference.
     assert_close(
         "trainable loss",
@@ -587,15 +590,7 @@ fn expert_only_gradients_reach_every_expert_parameter_and_no_frozen_one() {
 fn full_fine_tuning_reaches_the_vision_tower_and_the_lm() {
     let (m, vm, cfg) = trainable(false);
     let inp = Inputs::load();
-    let loss = m
-        .loss(
-            &inp.obs("cond"),
-            &inp.get("actions"),
-            &inp.get("train_noise"),
-            &inp.get("train_time"),
-            Some(cfg.action_dim),
-        )
-        .unwrap();
+    let loss = training_loss(&m, &cfg, &inp);
     let report = distal_nn::train::gradient_report(&vm, &[], &loss).unwrap();
     assert!(report.non_finite.is_empty(), "{report:?}");
     let ok = |s: &str| report.trainable_ok.iter().any(|n| n.contains(s));
@@ -748,15 +743,7 @@ fn mixed_precision_fine_tuning_trains_the_f32_expert() {
     let (m, vm, cfg) = trainable(true);
     let m = m.with_dtype(DType::BF16);
     let inp = Inputs::load();
-    let loss = m
-        .loss(
-            &inp.obs("cond"),
-            &inp.get("actions"),
-            &inp.get("train_noise"),
-            &inp.get("train_time"),
-            Some(cfg.action_dim),
-        )
-        .unwrap();
+    let loss = training_loss(&m, &cfg, &inp);
     let r = rel(&loss.reshape(1).unwrap(), &outputs()["loss"]);
     eprintln!("loss: bf16 compute against LeRobot's f32, relative error {r:.2e}");
     assert!(r < 5e-2, "bf16 loss off by {r:e}");

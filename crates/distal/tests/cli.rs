@@ -494,45 +494,40 @@ fn device_option_errors_are_clear() {
             device,
         ])
     };
+    let refused = |o: Output, needle: &str| {
+        let e = stderr(&o);
+        assert!(!o.status.success(), "succeeded: {e}");
+        assert!(e.contains(needle) && !e.contains("panicked"), "{e}");
+        e
+    };
     let o = bench("cpu");
     assert!(o.status.success(), "{}", stderr(&o));
     assert_eq!(json(&o)["device"], "cpu");
-    let o = bench("gpu");
-    assert!(!o.status.success());
-    assert!(
-        stderr(&o).contains("expected cpu, cuda or cuda:N"),
-        "{}",
-        stderr(&o)
+    refused(bench("gpu"), "expected cpu, cuda or cuda:N");
+    if cfg!(feature = "cuda") {
+        return;
+    }
+    let e = refused(bench("cuda:0"), "without the `cuda` feature");
+    assert!(e.contains("tools/cuda/setup.sh"), "{e}");
+    let tmp = tempfile::tempdir().unwrap();
+    let t = p(tmp.path());
+    let out = tmp.path().join("v.parquet");
+    let predict = [
+        "value",
+        "predict",
+        "--model",
+        t,
+        "--dataset",
+        t,
+        "--out",
+        p(&out),
+    ];
+    refused(
+        distal(&[&predict[..], &["--device", "cuda"]].concat()),
+        "without the `cuda` feature",
     );
-    if !cfg!(feature = "cuda") {
-        let o = bench("cuda:0");
-        assert!(!o.status.success());
-        let e = stderr(&o);
-        assert!(
-            e.contains("without the `cuda` feature") && e.contains("tools/cuda/setup.sh"),
-            "{e}"
-        );
-        assert!(!e.contains("panicked"), "{e}");
-        let tmp = tempfile::tempdir().unwrap();
-        let o = distal(&[
-            "value",
-            "predict",
-            "--model",
-            p(tmp.path()),
-            "--dataset",
-            p(tmp.path()),
-            "--out",
-            p(&tmp.path().join("v.parquet")),
-            "--device",
-            "cuda",
-        ]);
-        assert!(!o.status.success());
-        assert!(
-            stderr(&o).contains("without the `cuda` feature"),
-            "{}",
-            stderr(&o)
-        );
-        let o = distal(&[
+    refused(
+        distal(&[
             "serve",
             "--policy",
             "constant:2,3",
@@ -540,12 +535,7 @@ fn device_option_errors_are_clear() {
             "cuda",
             "--port",
             "0",
-        ]);
-        assert!(!o.status.success());
-        assert!(
-            stderr(&o).contains("only pi05:DIR policies run on a GPU"),
-            "{}",
-            stderr(&o)
-        );
-    }
+        ]),
+        "only pi05:DIR policies run on a GPU",
+    );
 }
