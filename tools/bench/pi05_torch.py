@@ -17,7 +17,7 @@ batch 2 (the CFG batch; LeRobot has no CFG, so this is the same sampler on
 two observations), and on a GPU the peak memory torch allocated.
 
 Pinned: lerobot==0.4.4, transformers-openpi==4.53.3, torch==2.10.0 (the
-GPU machines' torch 2.11 also runs it).
+GPU machines have torch 2.11; the script has not run there yet).
 
 Run:  .venv/lerobot/bin/python tools/bench/pi05_torch.py tools/bench/pi05_medium --threads 2
 GPU:  python3 tools/bench/pi05_torch.py tools/bench/pi05_full --device cuda --dtype bfloat16 \\

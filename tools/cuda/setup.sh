@@ -16,9 +16,9 @@
 #                                    ptxas rejects the PTX version it writes
 #
 # cudarc (candle's CUDA binding) links the driver, cuBLAS, cuBLASLt, cuRAND
-# and NVRTC by name. The driver comes with the GPU, and the other four are
-# 800 MB of wheels that a build never executes, so, like the CUDA toolkit's
-# own `lib64/stubs`, this script compiles link stubs for them: shared
+# and NVRTC by name. The driver comes with the GPU, and the other four take
+# about 900 MB installed that a build never executes, so, like the CUDA
+# toolkit's own `lib64/stubs`, this script compiles link stubs for them: shared
 # libraries with the real sonames (libcuda.so.1, libcublas.so.13,
 # libcublasLt.so.13, libcurand.so.10, libnvrtc.so.13) that define every
 # symbol cudarc declares. At run time the real libraries are loaded: the

@@ -368,26 +368,6 @@ fn full_config(quick: bool, horizon: usize) -> Result<Pi05Config> {
     Ok(cfg)
 }
 
-/// A batch of `b` random observations with `views` present slots and a
-/// prompt of half the maximum length (as `distal policy bench`).
-fn random_obs(cfg: &Pi05Config, b: usize, views: usize, dev: &Device) -> Result<Pi05Obs> {
-    let s = cfg.image_keys.len();
-    let size = cfg.vision.image_size;
-    let images = Tensor::rand(-1f32, 1.0, (b, s, 3, size, size), dev)?;
-    let mask: Vec<u8> = (0..b * s).map(|i| u8::from(i % s < views)).collect();
-    let l = cfg.tokenizer_max_length;
-    let ids: Vec<u32> = (0..b * l)
-        .map(|i| ((i % l) as u32 * 7 + 2) % cfg.vocab_size as u32)
-        .collect();
-    let tm: Vec<u8> = (0..b * l).map(|i| u8::from(i % l < l / 2)).collect();
-    Ok(Pi05Obs {
-        images,
-        image_masks: Tensor::from_vec(mask, (b, s), dev)?,
-        tokens: Tensor::from_vec(ids, (b, l), dev)?,
-        token_mask: Tensor::from_vec(tm, (b, l), dev)?,
-    })
-}
-
 fn pi05_latency(a: &Args, dev: &Device) -> Result<Value> {
     let mut rows = Vec::new();
     let base = full_config(a.quick, 50)?;
@@ -396,7 +376,7 @@ fn pi05_latency(a: &Args, dev: &Device) -> Result<Value> {
     for horizon in [10, 50] {
         let mut cfg = base.clone();
         cfg.chunk_size = horizon;
-        let obs = random_obs(&cfg, 1, views, dev)?;
+        let obs = Pi05Obs::synthetic(&cfg, 1, views, dev)?;
         let noise = Tensor::randn(0f32, 1.0, (1, horizon, cfg.max_action_dim), dev)?;
         for guided in [false, true] {
             let opts = SampleOpts {
@@ -526,7 +506,7 @@ fn pi05_finetune_step(a: &Args, dev: &Device) -> Result<Value> {
     let mut opt = AdamW::new(trainable, AdamWParams::default()).map_err(train_err)?;
     let b = 32;
     let views_n = 2.min(cfg.image_keys.len());
-    let obs = random_obs(&cfg, b, views_n, dev)?;
+    let obs = Pi05Obs::synthetic(&cfg, b, views_n, dev)?;
     let actions = Tensor::randn(0f32, 1.0, (b, cfg.chunk_size, cfg.max_action_dim), dev)?;
     let noise = Tensor::randn(0f32, 1.0, (b, cfg.chunk_size, cfg.max_action_dim), dev)?;
     let tt = Tensor::rand(0.001f32, 1.0, b, dev)?;

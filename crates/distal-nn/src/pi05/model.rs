@@ -48,6 +48,28 @@ impl Pi05Obs {
     pub fn batch(&self) -> Result<usize> {
         self.tokens.dim(0)
     }
+
+    /// A synthetic batch for timing (`distal policy bench`, the GPU check):
+    /// `b` observations of random images in [-1, 1] with the first `views`
+    /// slots present, and a fixed prompt filling half of
+    /// `tokenizer_max_length`.
+    pub fn synthetic(cfg: &Pi05Config, b: usize, views: usize, dev: &Device) -> Result<Self> {
+        let s = cfg.image_keys.len();
+        let size = cfg.vision.image_size;
+        let images = Tensor::rand(-1f32, 1.0, (b, s, 3, size, size), dev)?;
+        let mask: Vec<u8> = (0..b * s).map(|i| u8::from(i % s < views)).collect();
+        let l = cfg.tokenizer_max_length;
+        let ids: Vec<u32> = (0..b * l)
+            .map(|i| ((i % l) as u32 * 7 + 2) % cfg.vocab_size as u32)
+            .collect();
+        let tm: Vec<u8> = (0..b * l).map(|i| u8::from(i % l < l / 2)).collect();
+        Ok(Self {
+            images,
+            image_masks: Tensor::from_vec(mask, (b, s), dev)?,
+            tokens: Tensor::from_vec(ids, (b, l), dev)?,
+            token_mask: Tensor::from_vec(tm, (b, l), dev)?,
+        })
+    }
 }
 
 /// The prefix embeddings and their validity, before the LM.

@@ -1,11 +1,11 @@
 //! `distal knn`: the DistAL distance score of query embeddings against an
 //! index of training embeddings, from and to `.npy` files.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use distal_core::knn::{BuildOptions, KnnIndex, Metric, Pruning, Reduce};
+use distal_core::knn::{BuildOptions, KnnIndex, Metric, Neighbors, Pruning, Reduce};
 
 use crate::{npy, progress};
 
@@ -237,19 +237,7 @@ pub fn run(args: &KnnArgs) -> Result<()> {
         .with_context(|| format!("scoring {}", args.query.display()))?;
     pb.finish_and_clear();
 
-    let scores: Vec<f32> = nn.score(reduce).into_iter().map(|s| s as f32).collect();
-    // Every output goes to a temporary file first; all are renamed at the end.
-    let mut pending = vec![npy::write_pending(&args.out, &scores, &[m])?];
-    if let Some(p) = &args.out_indices {
-        pending.push(npy::write_pending(p, &nn.rows, &[m, args.k])?);
-    }
-    if let Some(p) = &args.save_index {
-        npy::create_parent(p)?;
-        index.save(p)?;
-    }
-    for p in pending {
-        p.commit()?;
-    }
+    write_outputs(args, &nn, reduce, |p| Ok(index.save(p)?))?;
     tracing::info!(
         queries = m,
         indexed = index.len(),
@@ -273,6 +261,32 @@ mod approx {
              cargo build --release --features ann (at the workspace root)"
         )
     }
+}
+
+/// Writes the scores (`--out`) and, when asked, the neighbours' rows
+/// (`--out-indices`) and the index (`--save-index`, through `save`), for
+/// the exact and the approximate search alike: every output goes to a
+/// temporary file first, and all are renamed at the end.
+fn write_outputs(
+    args: &KnnArgs,
+    nn: &Neighbors,
+    reduce: Reduce,
+    save: impl FnOnce(&Path) -> Result<()>,
+) -> Result<()> {
+    let m = nn.n_queries();
+    let scores: Vec<f32> = nn.score(reduce).into_iter().map(|s| s as f32).collect();
+    let mut pending = vec![npy::write_pending(&args.out, &scores, &[m])?];
+    if let Some(p) = &args.out_indices {
+        pending.push(npy::write_pending(p, &nn.rows, &[m, args.k])?);
+    }
+    if let Some(p) = &args.save_index {
+        npy::create_parent(p)?;
+        save(p)?;
+    }
+    for p in pending {
+        p.commit()?;
+    }
+    Ok(())
 }
 
 #[cfg(feature = "ann")]
@@ -366,18 +380,7 @@ mod approx {
             None
         };
 
-        let scores: Vec<f32> = nn.score(reduce).into_iter().map(|s| s as f32).collect();
-        let mut pending = vec![npy::write_pending(&args.out, &scores, &[m])?];
-        if let Some(p) = &args.out_indices {
-            pending.push(npy::write_pending(p, &nn.rows, &[m, args.k])?);
-        }
-        if let Some(p) = &args.save_index {
-            npy::create_parent(p)?;
-            index.save(p)?;
-        }
-        for p in pending {
-            p.commit()?;
-        }
+        super::write_outputs(args, &nn, reduce, |p| Ok(index.save(p)?))?;
         let report = serde_json::json!({
             "approx": true,
             "indexed": index.len(),

@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Device};
 use clap::{Args, Subcommand, ValueEnum};
 use distal::pipeline::pi05_finetune::{self, FinetuneConfig};
 use distal::pipeline::pi05_inputs::{
@@ -317,7 +317,7 @@ fn bench(a: &BenchArgs) -> Result<()> {
     let varmap = candle_nn::VarMap::new();
     let vb = distal_nn::nn::seeded_var_builder(&varmap, 0, dtype, &device);
     let model = Pi05::new(&vb, &cfg)?;
-    let obs = random_obs(&cfg, a.views.unwrap_or(cfg.image_keys.len()), &device)?;
+    let obs = Pi05Obs::synthetic(&cfg, 1, a.views.unwrap_or(cfg.image_keys.len()), &device)?;
     let uncond = obs.clone();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     let noise =
@@ -357,26 +357,6 @@ fn bench(a: &BenchArgs) -> Result<()> {
         })
     );
     Ok(())
-}
-
-/// A random observation: `views` present slots, a prompt of half the
-/// maximum length.
-fn random_obs(cfg: &Pi05Config, views: usize, device: &Device) -> Result<Pi05Obs> {
-    let s = cfg.image_keys.len();
-    let size = cfg.vision.image_size;
-    let images = Tensor::rand(-1f32, 1.0, (1, s, 3, size, size), device)?;
-    let mask: Vec<u8> = (0..s).map(|i| u8::from(i < views)).collect();
-    let l = cfg.tokenizer_max_length;
-    let ids: Vec<u32> = (0..l)
-        .map(|i| (i as u32 * 7 + 2) % cfg.vocab_size as u32)
-        .collect();
-    let tm: Vec<u8> = (0..l).map(|i| u8::from(i < l / 2)).collect();
-    Ok(Pi05Obs {
-        images,
-        image_masks: Tensor::from_vec(mask, (1, s), device)?,
-        tokens: Tensor::from_vec(ids, (1, l), device)?,
-        token_mask: Tensor::from_vec(tm, (1, l), device)?,
-    })
 }
 
 /// Fine-tune a pi0.5 checkpoint on a LeRobot dataset (step 5 of DistAL;
