@@ -3,12 +3,20 @@
 //! bins) at small size.
 //!
 //! * **Inputs:** the same conditioning the policy sees. The image part is
-//!   the *frozen* vision tower's output, cached: patch tokens
-//!   `(B, cameras·patches, vision width)` (e.g. from
-//!   [`crate::mini_pi05::MiniPi05::image_tokens`], detached), or pooled features
-//!   `(B, vision width)` read as one token. The net has no vision tower of
-//!   its own, so an [`ObsBatch`] that only carries raw images is refused.
-//!   The tokens are detached: no gradient reaches the tower that made them.
+//!   either
+//!   - **its own vision tower** ([`ValueConfig::vision`] set, as the paper's
+//!     value net has its own SigLIP): raw images `(B, cameras, 3, H, W)` in
+//!     [-1, 1] go through a [`Vit`] (parameters `vision.*`, the same names
+//!     as the policy's tower, so a policy's tower can initialise it) camera
+//!     by camera, and the tower trains with the rest; or
+//!   - the *frozen* vision tower's output of another model, cached: patch
+//!     tokens `(B, cameras·patches, vision width)` (e.g. from
+//!     [`crate::mini_pi05::MiniPi05::image_tokens`]), or pooled features
+//!     `(B, vision width)` read as one token. These are detached: no
+//!     gradient reaches the tower that made them.
+//!
+//!   A batch of the other kind is refused with an error that says which
+//!   the net reads.
 //! * **Trunk:** a linear `projector` maps image tokens to the trunk width;
 //!   the prompt's word tokens (own `embed_tokens`, scaled by √width, as
 //!   Gemma) and one state token (`state_proj`) follow; learned positions are
@@ -21,7 +29,8 @@
 //!   `num_bins` logits; cross-entropy against soft targets; the expected
 //!   bin centre), through [`ValueModel`].
 //!
-//! Parameter names (under the builder's prefix): `projector.{weight,bias}`,
+//! Parameter names (under the builder's prefix): `vision.*` (own tower
+//! only; [`Vit`]'s names), `projector.{weight,bias}`,
 //! `trunk.embed_tokens.weight`, `trunk.state_proj.*`,
 //! `trunk.position_embedding.weight`, `trunk.layers.N.*` (the [`Block`]
 //! names), `trunk.norm.*`, `head.fc1.*`, `head.fc2.*`.
@@ -35,12 +44,21 @@ use crate::nn::{Block, LayerNorm, Linear, key_mask, sequence_validity};
 use crate::obs::ObsBatch;
 use crate::traits::ValueModel;
 use crate::value_head::BinHead;
+use crate::vit::{Vit, VitConfig};
 
 /// Sizes of the value net.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct ValueConfig {
-    /// Width of the cached image tokens (the frozen tower's hidden size).
+    /// The net's own vision tower; `None` reads cached tokens of a frozen
+    /// tower instead. With a tower, `image_dim` must be its hidden size and
+    /// `image_tokens` `cameras ·` its patch count ([`ValueConfig::with_tower`]
+    /// sets both).
+    pub vision: Option<VitConfig>,
+    /// Cameras per observation (the images the own tower embeds; with cached
+    /// tokens it only documents where they came from).
+    pub cameras: usize,
+    /// Width of the image tokens (the tower's hidden size).
     pub image_dim: usize,
     /// Image tokens per observation (`cameras · patches`; 1 for pooled
     /// features).
@@ -73,6 +91,8 @@ impl Default for ValueConfig {
     /// MLP 128, 201 bins.
     fn default() -> Self {
         Self {
+            vision: None,
+            cameras: 3,
             image_dim: 64,
             image_tokens: 48,
             width: 64,
@@ -94,12 +114,25 @@ impl ValueConfig {
     /// prompt length, state) of a policy whose frozen tower feeds it.
     pub fn for_policy(policy: &PolicyConfig) -> Self {
         Self {
+            cameras: policy.cameras,
             image_dim: policy.vision_width(),
             image_tokens: policy.cameras * policy.tokens_per_camera(),
             vocab_size: policy.vocab_size,
             max_prompt_len: policy.max_prompt_len,
             state_dim: policy.state_dim,
             ..Self::default()
+        }
+    }
+
+    /// The same net with its own vision tower `vision` over `cameras`
+    /// images per observation (`image_dim` and `image_tokens` follow).
+    pub fn with_tower(self, vision: VitConfig, cameras: usize) -> Self {
+        Self {
+            image_dim: vision.hidden_size,
+            image_tokens: cameras * vision.num_patches(),
+            cameras,
+            vision: Some(vision),
+            ..self
         }
     }
 
@@ -133,6 +166,22 @@ impl ValueConfig {
         if self.num_bins < 2 {
             bail!("value config: need at least 2 bins, got {}", self.num_bins);
         }
+        if let Some(v) = &self.vision {
+            if self.cameras == 0 {
+                bail!("value config: cameras must be positive");
+            }
+            let want = (v.hidden_size, self.cameras * v.num_patches());
+            if (self.image_dim, self.image_tokens) != want {
+                bail!(
+                    "value config: with its own tower the image tokens are {} × {} \
+                     (cameras · patches × tower width), not image_tokens {} × image_dim {}",
+                    want.1,
+                    want.0,
+                    self.image_tokens,
+                    self.image_dim
+                );
+            }
+        }
         Ok(())
     }
 }
@@ -140,6 +189,7 @@ impl ValueConfig {
 /// The value net (see the module docs).
 pub struct ValueNet {
     cfg: ValueConfig,
+    vision: Option<Vit>,
     projector: Linear,
     embed_tokens: Embedding,
     state_proj: Linear,
@@ -190,7 +240,13 @@ impl ValueNet {
                 )
             })
             .collect::<Result<Vec<_>>>()?;
+        let vision = cfg
+            .vision
+            .as_ref()
+            .map(|v| Vit::new(&vb.pp("vision"), v))
+            .transpose()?;
         Ok(Self {
+            vision,
             projector: Linear::new(&vb.pp("projector"), cfg.image_dim, w, true)?,
             embed_tokens: Embedding::new(embed, w),
             state_proj: Linear::new(&trunk.pp("state_proj"), cfg.state_dim, w, true)?,
@@ -207,17 +263,49 @@ impl ValueNet {
         &self.cfg
     }
 
+    /// Whether the net has its own vision tower (and so reads raw images).
+    pub fn has_tower(&self) -> bool {
+        self.vision.is_some()
+    }
+
+    /// The own tower's patch tokens of every camera: images `(B, cameras,
+    /// 3, H, W)` → `(B, cameras·patches, tower width)`, with gradients.
+    fn tower_tokens(&self, tower: &Vit, images: &Tensor) -> Result<Tensor> {
+        let (b, c, ch, h, w) = match images.dims() {
+            &[b, c, ch, h, w] => (b, c, ch, h, w),
+            dims => bail!("images must be (B, cameras, 3, H, W), got {dims:?}"),
+        };
+        if c != self.cfg.cameras {
+            bail!(
+                "the value net's tower expects {} cameras per observation, got {c}",
+                self.cfg.cameras
+            );
+        }
+        let tokens = tower.forward(&images.to_dtype(DType::F32)?.reshape((b * c, ch, h, w))?)?;
+        let (_, p, d) = tokens.dims3()?;
+        tokens.reshape((b, c * p, d))
+    }
+
     /// Checks an observation batch against the config; returns its image
     /// tokens as `(B, image_tokens, image_dim)` and the batch size.
     fn inputs(&self, obs: &ObsBatch) -> Result<(Tensor, usize)> {
         let cfg = &self.cfg;
-        let img = match (&obs.image_tokens, &obs.images) {
-            (Some(t), _) => t,
-            (None, Some(_)) => bail!(
+        let own;
+        let img = match (&self.vision, &obs.image_tokens, &obs.images) {
+            (Some(tower), _, Some(images)) => {
+                own = self.tower_tokens(tower, images)?;
+                &own
+            }
+            (Some(_), _, None) => bail!(
+                "this value net has its own vision tower and reads raw images; \
+                 fill `images` instead of cached `image_tokens`"
+            ),
+            (None, Some(t), _) => t,
+            (None, None, Some(_)) => bail!(
                 "the value net reads cached image tokens of the frozen vision tower; \
                  fill `image_tokens` (e.g. with MiniPi05::image_tokens) instead of raw images"
             ),
-            (None, None) => bail!("an observation batch needs image tokens"),
+            (None, None, None) => bail!("an observation batch needs image tokens"),
         };
         let img = match img.rank() {
             2 => img.unsqueeze(1)?,
@@ -269,7 +357,11 @@ impl ValueNet {
                 );
             }
         }
-        // The tower is frozen: no gradient flows back into whatever made them.
+        if self.vision.is_some() {
+            // The own tower trains with the net.
+            return Ok((img.clone(), b));
+        }
+        // A cached tower's tokens: no gradient flows back into whatever made them.
         Ok((img.to_dtype(DType::F32)?.detach(), b))
     }
 

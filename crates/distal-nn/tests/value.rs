@@ -392,3 +392,89 @@ fn pooled_features_and_config_serde() -> Result<()> {
     );
     Ok(())
 }
+
+/// The net with its own tower: a 16-px, patch-8 ViT of width 16 over two
+/// cameras (2 · 4 patches = 8 image tokens, as `small()`).
+fn with_tower() -> ValueConfig {
+    let vision = distal_nn::vit::VitConfig {
+        hidden_size: 16,
+        intermediate_size: 32,
+        num_hidden_layers: 1,
+        num_attention_heads: 2,
+        image_size: 16,
+        patch_size: 8,
+        ..distal_nn::vit::VitConfig::default()
+    };
+    small().with_tower(vision, 2)
+}
+
+/// `batch` with raw images `(B, 2, 3, 16, 16)` instead of tokens.
+fn image_batch(cfg: &ValueConfig, prompts: &[String], seed: u64) -> Result<ObsBatch> {
+    let mut obs = batch(&small(), prompts, seed)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed + 100);
+    let b = prompts.len();
+    let n = b * cfg.cameras * 3 * 16 * 16;
+    let px: Vec<f32> = randn(&mut rng, n).into_iter().map(|x| x.tanh()).collect();
+    obs.images = Some(Tensor::from_vec(
+        px,
+        (b, cfg.cameras, 3, 16, 16),
+        &Device::Cpu,
+    )?);
+    obs.image_tokens = None;
+    Ok(obs)
+}
+
+#[test]
+fn its_own_tower_trains_with_it_and_reads_raw_images_only() -> Result<()> {
+    let cfg = with_tower();
+    assert_eq!((cfg.image_dim, cfg.image_tokens), (16, 8));
+    let vm = VarMap::new();
+    let net = ValueNet::new(&vm, &cfg, 0, &Device::Cpu)?;
+    assert!(net.has_tower());
+    let prompts = vec![
+        "push the red block".to_string(),
+        "pick the cube".to_string(),
+    ];
+    let obs = image_batch(&cfg, &prompts, 3)?;
+    let targets = net.targets(&[-0.7, -0.1], TargetKind::OneHot)?;
+    let grads = net.loss(&obs, &targets)?.backward()?;
+    let data = vm.data().lock().unwrap();
+    let tower: Vec<&String> = data.keys().filter(|k| k.starts_with("vision.")).collect();
+    assert!(tower.len() > 10, "{tower:?}");
+    let mut dead = Vec::new();
+    for (name, var) in data.iter() {
+        let g = grads
+            .get(var.as_tensor())
+            .map(|g| g.abs()?.max_all()?.to_scalar::<f32>())
+            .transpose()?;
+        if g.is_none_or(|g| g == 0.0 || !g.is_finite()) {
+            dead.push(name.clone());
+        }
+    }
+    assert!(dead.is_empty(), "parameters without gradient: {dead:?}");
+    drop(data);
+    // The prediction depends on the pixels.
+    let v = net.expected_values(&obs)?;
+    let other = net.expected_values(&image_batch(&cfg, &prompts, 4)?)?;
+    assert_ne!(v, other);
+    // Cached tokens are refused, saying what the net reads.
+    let cached = batch(&small(), &prompts, 3)?;
+    let e = net.expected_values(&cached).unwrap_err().to_string();
+    assert!(
+        e.contains("its own vision tower and reads raw images"),
+        "{e}"
+    );
+    // A camera count other than the tower's is an error.
+    let mut one = with_tower();
+    one.cameras = 1;
+    let e = ValueNet::new(&VarMap::new(), &one, 0, &Device::Cpu)
+        .err()
+        .expect("inconsistent sizes")
+        .to_string();
+    assert!(e.contains("with its own tower the image tokens are"), "{e}");
+    // And the tokens-only net refuses raw images, as before.
+    let plain = ValueNet::new(&VarMap::new(), &small(), 0, &Device::Cpu)?;
+    let e = plain.expected_values(&obs).unwrap_err().to_string();
+    assert!(e.contains("reads cached image tokens"), "{e}");
+    Ok(())
+}

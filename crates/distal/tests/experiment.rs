@@ -46,7 +46,8 @@ fn kernel_class() -> String {
 
 /// `report.json` without what depends on the machine or the moment (the
 /// same list as tools/fixtures/gen_tiny_report.py): the version, the commit,
-/// the configuration, the timings and every `seconds` / `steps_per_second`.
+/// the configuration, the timings and every `seconds` / `steps_per_second`
+/// (a fine-tune's other training runs' too).
 fn strip(mut report: Value) -> Value {
     let o = report.as_object_mut().expect("report.json is an object");
     for k in [
@@ -59,12 +60,19 @@ fn strip(mut report: Value) -> Value {
     ] {
         o.remove(k);
     }
-    let timed = |mut t: Value| {
+    fn timed(mut t: Value) -> Value {
         let m = t.as_object_mut().unwrap();
         m.remove("seconds");
         m.remove("steps_per_second");
+        // A fine-tune's other training runs.
+        if let Some(Value::Array(runs)) = m.remove("seeds") {
+            m.insert(
+                "seeds".into(),
+                Value::Array(runs.into_iter().map(timed).collect()),
+            );
+        }
         t
-    };
+    }
     o.insert("base_training".into(), timed(o["base_training"].clone()));
     let finetunes: serde_json::Map<String, Value> = o["finetunes"]
         .as_object()
@@ -198,14 +206,45 @@ fn tiny_preset_runs_end_to_end_and_resumes_without_work() {
     assert_eq!(r.failure_prediction.len(), 5 * 3 * 3);
     assert_eq!(r.claims.len(), 8);
     assert!(r.claims[4..].iter().all(|c| c.holds.is_some()));
+    // Every fine-tune trains `finetune.seeds` runs (the tiny preset: 2),
+    // and every run of every policy plays the same test episodes.
+    assert_eq!(cfg.finetune.seeds, 2);
+    let runs = |p: &str| if p == "base" { 1 } else { cfg.finetune.seeds };
+    let test_episodes = |p: &str| {
+        let e = o.evals.iter().find(|e| e.policy == p).unwrap();
+        let mut by_run = vec![Vec::new(); runs(p)];
+        for x in e.episodes.iter().filter(|x| x.seed >= 1) {
+            by_run[x.train_seed].push((x.variant.clone(), x.episode_seed));
+        }
+        by_run.iter_mut().for_each(|r| r.sort());
+        by_run
+    };
+    let shared = test_episodes("base").remove(0);
     for p in experiment::POLICIES {
         let e = &r.evaluation[p];
         for t in &cfg.tasks {
             let s = &e.per_task[t];
             assert!((0.0..=1.0).contains(&s.mean));
-            assert_eq!(s.per_seed.len(), cfg.eval.seeds);
+            assert!(s.ci95[0] <= s.mean && s.mean <= s.ci95[1], "{p} {t}: {s:?}");
+            assert_eq!(s.per_seed.len(), runs(p), "{p}");
         }
         assert!(e.perturbed.is_some());
+        for (j, eps) in test_episodes(p).into_iter().enumerate() {
+            assert_eq!(eps, shared, "{p}: training run {j} played other episodes");
+        }
+        if p != "base" {
+            let t = &r.finetunes[p];
+            assert_eq!(t.seeds.len(), cfg.finetune.seeds - 1, "{p}");
+            assert!(
+                out.join(format!("finetune_{p}/seed_1/policy.safetensors"))
+                    .is_file()
+            );
+        }
+    }
+    // The value nets ran their own towers and report held-out errors.
+    for k in ["recap", "distal"] {
+        let v = r.labels[k].validation.as_ref().expect("a held-out split");
+        assert!(v.train_loss > 0.0 && v.val_loss > 0.0, "{k}: {v:?}");
     }
     for k in ["recap", "distal"] {
         assert_eq!(r.evaluation[k].sweep.len(), cfg.eval.guidance.len());

@@ -95,6 +95,11 @@ pub struct FinetuneConfig {
     /// compares each fine-tune's flow-matching loss with the base's (the
     /// authors hold out 10%); 0 trains on every episode.
     pub validation_fraction: f64,
+    /// Training runs of each fine-tune, with different training seeds
+    /// (run 0 uses the master seed). Every run plays the same evaluation
+    /// episodes, and Table III's CIs and the paired comparisons resample
+    /// both the runs and the episodes.
+    pub seeds: usize,
 }
 
 impl Default for FinetuneConfig {
@@ -110,6 +115,7 @@ impl Default for FinetuneConfig {
             label_dropout: 0.3,
             flow_samples: 1,
             validation_fraction: 0.1,
+            seeds: 1,
         }
     }
 }
@@ -312,6 +318,9 @@ impl ExperimentConfig {
         }
         c.deploy.episodes_per_task = 50;
         c.eval.episodes_per_task = 50;
+        // Three training runs of every fine-tune (issue 18: the CIs cover
+        // training seeds as well as episodes).
+        c.finetune.seeds = 3;
         // The held-out seed only picks the CFG weight: 16 episodes per task
         // (2 per variant) for each of the four weights, a third of a test
         // seed, instead of four more test seeds' worth of rollouts.
@@ -353,6 +362,9 @@ impl ExperimentConfig {
         c.detect.vae_train.steps = 200;
         c.value.train.steps = 200;
         c.finetune.train.steps = 200;
+        // One training run per fine-tune: the CIs then cover episodes only
+        // (the report says so); the paper preset runs three.
+        c.finetune.seeds = 1;
         c.eval.seeds = 3;
         c.eval.episodes_per_variant = 6;
         c.eval.guidance = vec![1.0, 2.0];
@@ -387,6 +399,7 @@ impl ExperimentConfig {
         c.value.train.steps = 5;
         c.value.train.warmup_steps = 1;
         c.finetune.train.steps = 5;
+        c.finetune.seeds = 2;
         c.finetune.train.batch_size = 8;
         c.finetune.train.warmup_steps = 1;
         c.eval.seeds = 2;
@@ -578,6 +591,7 @@ impl ExperimentConfig {
         }
         add("bc.flow_samples", self.bc.flow_samples, 1, 64);
         add("finetune.flow_samples", self.finetune.flow_samples, 1, 64);
+        add("finetune.seeds", self.finetune.seeds, 1, 32);
         for (name, r) in [
             ("deploy.rollout", &self.deploy.rollout),
             ("eval.rollout", &self.eval.rollout),

@@ -133,8 +133,14 @@ pub fn run(cfg: &ExperimentConfig, out: &Path, resume: bool, log: Log<'_>) -> Re
     // (fine-tunes of the action expert from the base policy on the same
     // deployment set): success-filtered SFT, RECAP's binary reward and
     // DistAL's kNN reward.
-    let (eval_base, _) =
-        stages::eval_stage(&mut ctx, "eval_base", "base", &base_dir, false, &k_base)?;
+    let (eval_base, _) = stages::eval_stage(
+        &mut ctx,
+        "eval_base",
+        "base",
+        std::slice::from_ref(&base_dir),
+        false,
+        &k_base,
+    )?;
     let mut deploy_cache: Option<TokenCache> = None;
     let mut arm = |name: &str, labels: Option<Labels>| {
         let arm = Arm {

@@ -61,6 +61,10 @@ pub struct TrainSummary {
     /// base policy's on the same frames and draws.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub validation: Option<HeldOutLoss>,
+    /// A fine-tune's other training runs (`finetune.seeds` > 1), run 1
+    /// onwards; this summary is run 0's.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub seeds: Vec<TrainSummary>,
 }
 
 /// A fine-tune's flow-matching loss on held-out deployment episodes and the
@@ -105,6 +109,7 @@ impl TrainSummary {
             loss_end,
             losses,
             validation: None,
+            seeds: Vec::new(),
         }
     }
 
@@ -112,6 +117,7 @@ impl TrainSummary {
     pub fn without_losses(&self) -> Self {
         Self {
             losses: Vec::new(),
+            seeds: self.seeds.iter().map(Self::without_losses).collect(),
             ..self.clone()
         }
     }
@@ -198,17 +204,19 @@ impl From<LabelRun> for LabelFile {
     }
 }
 
-/// Mean and 95% CI (Student t over seeds) of per-seed success rates (made
-/// by `SuccessStat::from_rates`, in the report's statistics).
+/// A policy's success on a set of test episodes, played by each of its
+/// training runs (made by `SuccessStat::of_outcomes`, in the report's
+/// statistics).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SuccessStat {
-    /// Mean over seeds.
+    /// Mean over training runs × episodes.
     pub mean: f64,
-    /// `mean ± t·s/√n`, clipped to [0, 1]; `[mean, mean]` with one seed.
+    /// The 95% percentile interval of the two-way bootstrap (training runs
+    /// and episodes resampled; with one training run, episodes only).
     pub ci95: [f64; 2],
-    /// Success rate of each test seed.
+    /// Success rate of each training run.
     pub per_seed: Vec<f64>,
-    /// Episodes behind the numbers.
+    /// Episodes behind the numbers (each played by every training run).
     pub episodes: usize,
 }
 

@@ -22,7 +22,7 @@ use super::outputs::{EvalFile, HeldOutLoss, LabelFile, StageTiming, TrainSummary
 use crate::json::{read_json, write_json};
 use crate::pipeline::eval::{EvalSetup, evaluate};
 use crate::pipeline::frames::FrameStore;
-use crate::pipeline::labels::{label_deployment, stratified_split};
+use crate::pipeline::labels::{ValueInputs, label_deployment, stratified_split};
 use crate::pipeline::perception::{PerceptionConfig, pretrain_tower, render_data};
 use crate::pipeline::policy_train::{
     Conditioning, PolicyFiles, PolicyTrainConfig, TokenCache, train_policy, validation_loss,
@@ -280,8 +280,8 @@ pub(super) fn tower_cache<'c>(
     Ok(slot.as_ref().expect("just built"))
 }
 
-/// A labels stage's body: rewards from `source` → returns → value net on
-/// the frozen tower's tokens → advantages → labels, written to `work` as
+/// A labels stage's body: rewards from `source` → returns → value net
+/// (`value.encoder`: its own tower by default) → advantages → labels, written to `work` as
 /// `labels.json` and `labels.parquet` (keyed by the dataset's `index`).
 fn label_stage(
     cfg: &ExperimentConfig,
@@ -304,9 +304,14 @@ fn label_stage(
     };
     vcfg.train.seed = cfg.seed;
     let pb = progress::bar(vcfg.train.steps as u64, &format!("value {what}"));
+    let inputs = ValueInputs {
+        policy: base.policy.config(),
+        varmap: base.varmap,
+        cache,
+    };
     let run = label_deployment(
         store,
-        cache,
+        inputs,
         base.tok,
         source,
         &vcfg,
@@ -335,9 +340,30 @@ fn label_stage(
     write_json(&work.join("labels.json"), &file)
 }
 
-/// A fine-tune stage's body: the action expert from the base policy on
-/// `store`, success-filtered without conditioning (`labels` = None, SFT) or
-/// on every frame with its advantage label (RECAP, DistAL).
+/// The training seed of a fine-tune's training run `j` (0 is the run's
+/// master seed, so one training run is what it always was).
+pub(super) fn finetune_seed(cfg: &ExperimentConfig, j: usize) -> u64 {
+    cfg.seed
+        .wrapping_add((j as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15))
+}
+
+/// The directories of a fine-tune stage's `n` training runs: run 0 is the
+/// stage directory itself, run `j ≥ 1` its `seed_<j>/`.
+pub(super) fn seed_dirs(stage_dir: &Path, n: usize) -> Vec<PathBuf> {
+    (0..n.max(1))
+        .map(|j| {
+            if j == 0 {
+                stage_dir.to_path_buf()
+            } else {
+                stage_dir.join(format!("seed_{j}"))
+            }
+        })
+        .collect()
+}
+
+/// A fine-tune stage's body: `finetune.seeds` training runs (see
+/// [`seed_dirs`]) of [`finetune_run`]; the stage's `train.json` is run 0's,
+/// with the others' summaries in its `seeds`.
 #[allow(clippy::too_many_arguments)]
 fn finetune_stage(
     cfg: &ExperimentConfig,
@@ -349,11 +375,51 @@ fn finetune_stage(
     base: Base<'_>,
     what: &str,
 ) -> Result<()> {
+    let n = cfg.finetune.seeds.max(1);
+    let dirs = seed_dirs(work, n);
+    for (j, dir) in dirs.iter().enumerate() {
+        let what = if n > 1 {
+            format!("{what} (training seed {}/{n})", j + 1)
+        } else {
+            what.to_string()
+        };
+        finetune_run(cfg, log, dir, j, store, cache, labels, base, &what)?;
+    }
+    if n > 1 {
+        let mut first: TrainSummary = read_json(&work.join("train.json"))?;
+        for dir in &dirs[1..] {
+            first.seeds.push(read_json(&dir.join("train.json"))?);
+        }
+        write_json(&work.join("train.json"), &first)?;
+    }
+    Ok(())
+}
+
+/// One training run `j` of a fine-tune, into `work`: the action expert
+/// from the base policy on `store`, success-filtered without conditioning
+/// (`labels` = None, SFT) or on every frame with its advantage label
+/// (RECAP, DistAL).
+#[allow(clippy::too_many_arguments)]
+fn finetune_run(
+    cfg: &ExperimentConfig,
+    log: Log<'_>,
+    work: &Path,
+    j: usize,
+    store: &FrameStore,
+    cache: &TokenCache,
+    labels: Option<&Vec<bool>>,
+    base: Base<'_>,
+    what: &str,
+) -> Result<()> {
     let train = PolicyTrainConfig {
-        train: seeded(cfg, &cfg.finetune.train),
+        train: TrainConfig {
+            seed: finetune_seed(cfg, j),
+            ..cfg.finetune.train.clone()
+        },
         expert_only: true,
         flow_samples: cfg.finetune.flow_samples,
     };
+    std::fs::create_dir_all(work).with_context(|| format!("creating {}", work.display()))?;
     // The held-out episodes: the same for every fine-tune of the run.
     let success: Vec<bool> = store.episodes.iter().map(|e| e.success).collect();
     let held = stratified_split(&success, cfg.finetune.validation_fraction, cfg.seed);
@@ -425,13 +491,14 @@ fn finetune_stage(
     write_json(&work.join("train.json"), &summary)
 }
 
-/// An evaluation stage of the policy in `src` (a stage directory), keyed
-/// on the evaluation settings and `upstream`; returns its file and key.
+/// An evaluation stage of the policy trained in `srcs` (its training runs'
+/// directories, see [`seed_dirs`]), keyed on the evaluation settings and
+/// `upstream`; returns its file and key.
 pub(super) fn eval_stage(
     ctx: &mut Ctx<'_>,
     stage: &str,
     name: &str,
-    src: &Path,
+    srcs: &[PathBuf],
     conditioned: bool,
     upstream: &StageKey,
 ) -> Result<(EvalFile, StageKey)> {
@@ -461,7 +528,7 @@ pub(super) fn eval_stage(
         };
         write_json(
             &work.join("eval.json"),
-            &evaluate(&setup, name, src, conditioned)?,
+            &evaluate(&setup, name, srcs, conditioned)?,
         )
     })?;
     Ok((read_json(&dir.join("eval.json"))?, key))
@@ -500,7 +567,7 @@ pub(super) struct ArmRun {
     pub labels: Option<LabelFile>,
     /// Its fine-tune's training.
     pub train: TrainSummary,
-    /// Its fine-tune's directory (the policy) and key.
+    /// Its fine-tune's directory (the policy of training run 0) and key.
     pub dir: PathBuf,
     /// The fine-tune's key.
     pub key: StageKey,
@@ -542,11 +609,12 @@ pub(super) fn run_arm(
     })?;
     let train: TrainSummary = read_json(&dir.join("train.json"))?;
     let conditioned = labels.is_some();
+    let dirs = seed_dirs(&dir, ctx.cfg.finetune.seeds);
     let (eval, eval_key) = eval_stage(
         ctx,
         &format!("eval_{}", arm.name),
         &arm.policy,
-        &dir,
+        &dirs,
         conditioned,
         &key,
     )?;

@@ -4,9 +4,9 @@
 //! seed and uses the best one on the test seeds.
 
 use std::collections::HashMap;
-use std::path::Path;
+use std::path::PathBuf;
 
-use anyhow::Result;
+use anyhow::{Result, bail};
 use distal_nn::mini_pi05::MiniPi05;
 use distal_nn::tokenizer::{AdvantageLabel, WordTokenizer};
 use distal_sim::{EnvConfig, Variant};
@@ -87,6 +87,10 @@ pub struct EvalSetup<'a> {
 pub struct EvalEpisode {
     /// Seed index (0 is the held-out seed that picks the CFG weight).
     pub seed: usize,
+    /// Which training run of the policy played it (0 for a policy trained
+    /// once; every training run plays the same episodes).
+    #[serde(default)]
+    pub train_seed: usize,
     /// CFG weight.
     pub guidance: f64,
     /// Variant name.
@@ -194,6 +198,7 @@ impl EvalSetup<'_> {
             .into_iter()
             .map(|s| EvalEpisode {
                 seed: seed_of[&s.seed],
+                train_seed: 0,
                 guidance,
                 variant: s.variant,
                 episode_seed: s.seed,
@@ -206,17 +211,27 @@ impl EvalSetup<'_> {
     }
 }
 
-/// Evaluates the policy saved in `dir` (see [`PolicyFiles`]) as `name`:
-/// a conditioned policy ("Advantage: positive") sweeps the CFG weights on
-/// the held-out seed 0 and uses the best on the test seeds 1..=seeds.
+/// Evaluates the policy trained in `dirs` (one directory per training
+/// run, see [`PolicyFiles`]) as `name`. Every training run plays the same
+/// episodes (a crossed design: runs × episodes). A conditioned policy
+/// ("Advantage: positive") sweeps the CFG weights on the held-out seed 0,
+/// pooling its training runs' successes, and uses the best weight on the
+/// test seeds 1..=seeds.
 pub fn evaluate(
     setup: &EvalSetup<'_>,
     name: &str,
-    dir: &Path,
+    dirs: &[PathBuf],
     conditioned: bool,
 ) -> Result<EvalFile> {
+    if dirs.is_empty() {
+        bail!("evaluating {name}: no trained policy");
+    }
     let cfg = setup.cfg;
-    let (_, policy, tok) = PolicyFiles::load(dir)?;
+    let policies = dirs
+        .iter()
+        .map(|d| PolicyFiles::load(d).map(|(_, p, t)| (p, t)))
+        .collect::<Result<Vec<_>>>()?;
+    let runs = policies.len();
     let per_seed = setup.episodes(1).len();
     let sweeps = if conditioned {
         cfg.guidance.len() * setup.episodes(0).len()
@@ -226,17 +241,28 @@ pub fn evaluate(
     let negative = conditioned && cfg.negative_prompt;
     let passes = if negative { 2 } else { 1 };
     let pb = progress::bar(
-        (sweeps + passes * cfg.seeds * per_seed) as u64,
+        (runs * (sweeps + passes * cfg.seeds * per_seed)) as u64,
         &format!("eval {name}"),
     );
     let label = conditioned.then_some(AdvantageLabel::Positive);
+    // `seeds` played by every training run, each episode tagged with its run.
+    let play =
+        |seeds: &[usize], w: f64, label: Option<AdvantageLabel>| -> Result<Vec<EvalEpisode>> {
+            let mut out = Vec::new();
+            for (j, (policy, tok)) in policies.iter().enumerate() {
+                let mut e = setup.run(policy, tok, seeds, w, label, &pb)?;
+                e.iter_mut().for_each(|e| e.train_seed = j);
+                out.extend(e);
+            }
+            Ok(out)
+        };
     let mut episodes = Vec::new();
     let mut sweep = Vec::new();
     let mut guidance = 1.0;
     if conditioned {
         let mut best = f64::NEG_INFINITY;
         for &w in &cfg.guidance {
-            let e = setup.run(&policy, &tok, &[0], w, label, &pb)?;
+            let e = play(&[0], w, label)?;
             let rate = e.iter().filter(|e| e.success).count() as f64 / e.len().max(1) as f64;
             sweep.push((w, rate));
             if rate > best {
@@ -247,10 +273,9 @@ pub fn evaluate(
         }
     }
     let test: Vec<usize> = (1..=cfg.seeds).collect();
-    episodes.extend(setup.run(&policy, &tok, &test, guidance, label, &pb)?);
+    episodes.extend(play(&test, guidance, label)?);
     let negative = if negative {
-        let neg = Some(AdvantageLabel::Negative);
-        setup.run(&policy, &tok, &test, guidance, neg, &pb)?
+        play(&test, guidance, Some(AdvantageLabel::Negative))?
     } else {
         Vec::new()
     };

@@ -42,6 +42,8 @@ pub struct ValueStageConfig {
     pub percentile: f64,
     /// The held-out split and early stopping (the authors' `train_value.py`).
     pub validation: ValidationConfig,
+    /// What the benchmark's value net (`net`) sees of the images.
+    pub encoder: ValueEncoder,
     /// The paper's value net (SigLIP → Gemma3 → MLP head, its own vision
     /// tower on the raw images) instead of the benchmark's `net`. Its model
     /// sizes come from here; `cameras`, `state_dim`, `max_prompt_len`,
@@ -65,9 +67,83 @@ impl Default for ValueStageConfig {
             advantage: AdvantageKind::MonteCarlo,
             percentile: 70.0,
             validation: ValidationConfig::default(),
+            encoder: ValueEncoder::default(),
             vlm: None,
         }
     }
+}
+
+/// What the benchmark's value net sees of the images.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ValueEncoder {
+    /// Its own vision tower, trainable with the rest of the net and
+    /// initialised from the base policy's tower: the paper's value net has
+    /// its own SigLIP, separate from the policy's, and both start from the
+    /// same pretrained weights. The policy's tower is not changed, and the
+    /// value net never reads the frozen features the DistAL reward is
+    /// computed from.
+    #[default]
+    OwnFromPolicy,
+    /// Its own vision tower, trainable, freshly initialised.
+    OwnFresh,
+    /// The base policy's frozen tower tokens, cached: cheaper, but these are
+    /// the features the DistAL reward is computed from, so the value net
+    /// then reads the reward's own input. A diagnostic, not the paper's
+    /// setup.
+    PolicyTokens,
+}
+
+impl ValueEncoder {
+    /// Whether the net runs a tower of its own on the images.
+    pub fn is_own(self) -> bool {
+        !matches!(self, ValueEncoder::PolicyTokens)
+    }
+}
+
+/// The base policy, as the value stage uses it: its tower's configuration
+/// and variables (to initialise the value net's own tower from) and the
+/// cached tokens of its frozen tower ([`ValueEncoder::PolicyTokens`]).
+#[derive(Clone, Copy)]
+pub struct ValueInputs<'a> {
+    /// The base policy's configuration.
+    pub policy: &'a distal_nn::mini_pi05::PolicyConfig,
+    /// The base policy's variables.
+    pub varmap: &'a VarMap,
+    /// The frozen tower's tokens of the deployment frames.
+    pub cache: &'a TokenCache,
+}
+
+/// Copies the base policy's tower variables (`vision.*`) into the value
+/// net's own tower (the same names); a variable missing on either side or
+/// of another shape is an error naming it.
+fn init_tower_from_policy(value: &VarMap, policy: &VarMap) -> Result<usize> {
+    let dst = value
+        .data()
+        .lock()
+        .expect("the varmap lock is not poisoned");
+    let src = policy
+        .data()
+        .lock()
+        .expect("the varmap lock is not poisoned");
+    let mut n = 0;
+    for (name, var) in dst.iter().filter(|(k, _)| k.starts_with("vision.")) {
+        let Some(from) = src.get(name) else {
+            bail!(
+                "value.encoder = own_from_policy: the base policy has no tower variable `{name}`"
+            );
+        };
+        if from.shape() != var.shape() {
+            bail!(
+                "value.encoder = own_from_policy: the base policy's `{name}` is {:?}, the value net's tower needs {:?}",
+                from.dims(),
+                var.dims()
+            );
+        }
+        var.set(&from.as_tensor().copy()?)?;
+        n += 1;
+    }
+    Ok(n)
 }
 
 /// The value net's held-out episodes and early stopping, as the authors'
@@ -121,6 +197,9 @@ pub struct ValidationRun {
     pub val_loss: f64,
     /// Training-episode MAE of the kept weights.
     pub train_mae: f64,
+    /// Training-episode cross-entropy of the kept weights.
+    #[serde(default)]
+    pub train_loss: f64,
     /// Validation MAE of the constant prediction by the mean training
     /// return (what a value net has to beat).
     pub mean_baseline_mae: f64,
@@ -189,7 +268,7 @@ pub fn episode_tasks(store: &FrameStore) -> Vec<usize> {
 /// [`advantage_labels`]).
 pub fn label_deployment(
     store: &FrameStore,
-    cache: &TokenCache,
+    inputs: ValueInputs<'_>,
     tok: &WordTokenizer,
     source: &RewardSource,
     cfg: &ValueStageConfig,
@@ -205,18 +284,34 @@ pub fn label_deployment(
         rewards, returns, ..
     } = frame_rewards(source, layout, &success, &tasks, &cfg.returns)?;
 
-    // The benchmark's value net reads the frozen policy tower's tokens, the
-    // instruction and the state; the paper's (VLM) net runs its own tower
-    // on the images.
+    // The benchmark's value net runs its own tower on the images (or, as a
+    // diagnostic, reads the frozen policy tower's tokens), the instruction
+    // and the state; the paper's (VLM) net runs its own tower on the images.
     let dev = Device::Cpu;
     let varmap = VarMap::new();
     let (net, freeze, cameras, cache): (Box<dyn ValueModel + Sync>, Vec<&str>, usize, _) =
         match &cfg.vlm {
+            None if cfg.encoder.is_own() => {
+                let p = inputs.policy;
+                if p.encoder != distal_nn::mini_pi05::EncoderKind::Vit {
+                    bail!(
+                        "value.encoder = {:?} gives the value net a ViT tower like the policy's; \
+                         this policy's encoder is not a ViT (set value.encoder = \"policy_tokens\")",
+                        cfg.encoder
+                    );
+                }
+                let net_cfg = cfg.net.clone().with_tower(p.vision.clone(), p.cameras);
+                let net = ValueNet::new(&varmap, &net_cfg, cfg.train.seed, &dev)?;
+                if cfg.encoder == ValueEncoder::OwnFromPolicy {
+                    init_tower_from_policy(&varmap, inputs.varmap)?;
+                }
+                (Box::new(net), Vec::new(), p.cameras, None)
+            }
             None => (
                 Box::new(ValueNet::new(&varmap, &cfg.net, cfg.train.seed, &dev)?),
                 Vec::new(),
                 1,
-                Some(cache),
+                Some(inputs.cache),
             ),
             Some(v) => {
                 let mut v = v.clone();
@@ -301,14 +396,15 @@ pub fn label_deployment(
         }
         None
     } else {
-        // The validation loss, in chunks of at most 256 frames.
-        let val_loss = || -> Result<f64> {
+        // The mean loss over `frames`, in chunks of at most 256 frames.
+        let mean_loss = |frames: &[usize]| -> Result<f64> {
             let mut sum = 0.0;
-            for c in val_frames.chunks(256) {
+            for c in frames.chunks(256) {
                 sum += f64::from(loss_of(c)?.to_scalar::<f32>()?) * c.len() as f64;
             }
-            Ok(sum / val_frames.len() as f64)
+            Ok(sum / frames.len().max(1) as f64)
         };
+        let val_loss = || mean_loss(&val_frames);
         let every = vcfg.every.max(1);
         let mut curve = Vec::new();
         // (validation MAE, step, validation loss, weights) of the best evaluation.
@@ -361,6 +457,7 @@ pub fn label_deployment(
             val_mae,
             val_loss,
             train_mae: mae(&train_frames, &predict(&train_frames)?),
+            train_loss: mean_loss(&train_frames)?,
             mean_baseline_mae: mae(&val_frames, &baseline),
             stopped_early,
         })
@@ -418,6 +515,64 @@ fn restore(varmap: &VarMap, weights: &[(String, Tensor)]) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_own_tower_starts_from_the_policy_tower_and_is_a_copy() {
+        use distal_nn::mini_pi05::{MiniPi05, PolicyConfig};
+        let dev = Device::Cpu;
+        let pcfg = PolicyConfig::default();
+        let pvm = VarMap::new();
+        MiniPi05::new(&pvm, &pcfg, 1, &dev).unwrap();
+        let vcfg = ValueConfig::for_policy(&pcfg).with_tower(pcfg.vision.clone(), pcfg.cameras);
+        let vvm = VarMap::new();
+        ValueNet::new(&vvm, &vcfg, 2, &dev).unwrap();
+        let n = init_tower_from_policy(&vvm, &pvm).unwrap();
+        let get = |vm: &VarMap, k: &str| {
+            vm.data().lock().unwrap()[k]
+                .as_tensor()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+        };
+        let names: Vec<String> = vvm
+            .data()
+            .lock()
+            .unwrap()
+            .keys()
+            .filter(|k| k.starts_with("vision."))
+            .cloned()
+            .collect();
+        assert_eq!(n, names.len());
+        assert!(n > 10);
+        for k in &names {
+            assert_eq!(get(&vvm, k), get(&pvm, k), "{k}");
+        }
+        // A copy: changing the value net's tower leaves the policy's alone.
+        let k = &names[0];
+        let v = vvm.data().lock().unwrap()[k].clone();
+        v.set(&(v.as_tensor().ones_like().unwrap() * 0.5).unwrap()).unwrap();
+        assert_ne!(get(&vvm, k), get(&pvm, k));
+        // A tower of another size is an error naming the variable.
+        let mut wide = pcfg.vision.clone();
+        wide.hidden_size *= 2;
+        wide.intermediate_size *= 2;
+        let other = VarMap::new();
+        ValueNet::new(
+            &other,
+            &ValueConfig::for_policy(&pcfg).with_tower(wide, pcfg.cameras),
+            2,
+            &dev,
+        )
+        .unwrap();
+        let e = init_tower_from_policy(&other, &pvm)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("value.encoder = own_from_policy") && e.contains("vision."),
+            "{e}"
+        );
+    }
 
     #[test]
     fn the_split_holds_out_a_fraction_of_each_outcome() {

@@ -156,7 +156,7 @@ pub fn figures(o: &RunOutputs, r: &Report) -> Result<()> {
         &groups,
         &POLICIES,
         &values,
-        "success rate (mean over test seeds, 95% CI)",
+        "success rate (mean over runs × test episodes, 95% CI)",
     )?;
     Ok(())
 }

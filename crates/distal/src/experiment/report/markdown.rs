@@ -67,7 +67,7 @@ pub fn report_markdown(r: &Report) -> String {
     );
     let _ = writeln!(
         md,
-        "* evaluation: {} test seeds × {}{}; the CFG weight of RECAP and DistAL is chosen from {:?} on a held-out seed ({} per weight)",
+        "* evaluation: {} test seeds × {}{}, played by each of the {} training run(s) of every fine-tune; the CFG weight of RECAP and DistAL is chosen from {:?} on a held-out seed ({} per weight, pooled over the training runs)",
         cfg.eval.seeds,
         count(
             cfg.eval.episodes_per_variant,
@@ -79,6 +79,7 @@ pub fn report_markdown(r: &Report) -> String {
         } else {
             " (clean tasks)"
         },
+        cfg.finetune.seeds,
         cfg.eval.guidance,
         if cfg.eval.sweep_episodes_per_task > 0 {
             count(0, cfg.eval.sweep_episodes_per_task, "episodes")
@@ -102,6 +103,19 @@ pub fn report_markdown(r: &Report) -> String {
             "* fine-tune {p}: {} steps on {} frames in {:.0} s, loss {:.3} → {:.3}",
             t.steps, t.frames, t.seconds, t.loss_start, t.loss_end
         );
+        for (j, other) in t.seeds.iter().enumerate() {
+            let _ = write!(
+                md,
+                " (training run {}: loss → {:.3}{})",
+                j + 1,
+                other.loss_end,
+                other
+                    .validation
+                    .as_ref()
+                    .map(|v| format!(", held out {:.4}", v.loss))
+                    .unwrap_or_default()
+            );
+        }
         match &t.validation {
             Some(v) => {
                 let _ = writeln!(
@@ -172,12 +186,43 @@ pub fn report_markdown(r: &Report) -> String {
             l.value_mae
         );
     }
+    if r.labels.values().any(|l| l.validation.is_some()) {
+        let _ = writeln!(
+            md,
+            "\nThe value nets ({}) on their training episodes and on the held-out episodes (stratified by outcome), with the weights kept by early stopping:\n\n| method | episodes train / held out | loss train / held out | MAE train / held out | MAE of the mean return (held out) | kept step |\n|---|---|---|---|---|---|",
+            value_net_words(cfg)
+        );
+        for (m, l) in &r.labels {
+            if let Some(v) = &l.validation {
+                let _ = writeln!(
+                    md,
+                    "| {m} | {} / {} | {:.3} / {:.3} | {:.3} / {:.3} | {:.3} | {} |",
+                    v.train_episodes,
+                    v.val_episodes,
+                    v.train_loss,
+                    v.val_loss,
+                    v.train_mae,
+                    v.val_mae,
+                    v.mean_baseline_mae,
+                    v.best_step
+                );
+            }
+        }
+    }
     let _ = writeln!(md, "\n![value function](values.png)\n");
     let _ = writeln!(md, "## Success rates (Table III)\n");
     let _ = writeln!(
         md,
-        "Mean over {} test seeds with a 95% Student-t CI, in %. Fine-tunes train the action expert only, from the base policy, on the same deployment set.\n",
-        cfg.eval.seeds
+        "Success over the episodes of {} test seeds, in %, with a 95% two-way bootstrap CI that resamples the training runs and the episodes. {}. Fine-tunes train the action expert only, from the base policy, on the same deployment set; every training run of every policy plays the same episodes.\n",
+        cfg.eval.seeds,
+        if cfg.finetune.seeds > 1 {
+            format!(
+                "Each fine-tune has {} training runs and the base policy one, so the fine-tunes' CIs cover training seeds as well as episodes",
+                cfg.finetune.seeds
+            )
+        } else {
+            "Each policy has one training run (`finetune.seeds` = 1), so the CIs cover episode-to-episode variation only, not what another training run would do".to_string()
+        }
     );
     md.push_str(&success_markdown(r));
     for p in ["recap", "distal"] {
@@ -251,8 +296,17 @@ pub fn comparisons_markdown(r: &Report) -> String {
         return String::new();
     }
     let mut md = String::from("### Paired comparisons\n\n");
-    md.push_str(
-        "Every policy runs the same test episodes (variant and environment seed), so differences are paired: the 95% CI resamples the shared episodes (one resample for both policies). Each policy here has one training run, so the CI covers episode-to-episode variation, not what another training run would do. MDE: the smallest true difference these counts detect at α = 0.05 with 80% power. Points are percentage points.\n\n",
+    let runs = if r.config.finetune.seeds > 1 {
+        format!(
+            "Each fine-tune has {} training runs, resampled in every replicate (each policy's independently), so their CIs cover training-seed variation too; the base policy has one",
+            r.config.finetune.seeds
+        )
+    } else {
+        "Each policy here has one training run, so the CI covers episode-to-episode variation, not what another training run would do".to_string()
+    };
+    let _ = writeln!(
+        md,
+        "Every policy runs the same test episodes (variant and environment seed), so differences are paired: the 95% CI resamples the shared episodes (one resample for both policies). {runs}. MDE: the smallest true difference these counts detect at α = 0.05 with 80% power. Points are percentage points.\n"
     );
     md.push_str("| A − B | episodes | A − B [95% CI] | p | MDE | shared episodes |\n|---|---|---|---|---|---|\n");
     for c in &r.comparisons {
@@ -519,8 +573,8 @@ pub fn terminal_summary(r: &Report) -> String {
     }
     let _ = writeln!(
         s,
-        "success rate over {} test seeds (mean [95% CI]):",
-        r.config.eval.seeds
+        "success rate over {} test seeds × {} training run(s) of each fine-tune (mean [95% CI]):",
+        r.config.eval.seeds, r.config.finetune.seeds
     );
     for p in POLICIES {
         if let Some(res) = r.evaluation.get(p) {
@@ -555,4 +609,23 @@ pub fn terminal_summary(r: &Report) -> String {
         "the paper's claims: {held} of {measurable} measurable ones hold in this run, {conclusive} conclusive (report.md lists each)"
     );
     s
+}
+
+/// What the value nets read, in words.
+fn value_net_words(cfg: &crate::experiment::ExperimentConfig) -> &'static str {
+    use crate::pipeline::labels::ValueEncoder;
+    if cfg.value.vlm.is_some() {
+        return "the paper's SigLIP → Gemma3 value net, its own tower on the images";
+    }
+    match cfg.value.encoder {
+        ValueEncoder::OwnFromPolicy => {
+            "their own vision tower on the images, trainable, initialised from the base policy's"
+        }
+        ValueEncoder::OwnFresh => {
+            "their own vision tower on the images, trainable, freshly initialised"
+        }
+        ValueEncoder::PolicyTokens => {
+            "the base policy's frozen tower tokens, the DistAL reward's own input: a diagnostic"
+        }
+    }
 }

@@ -2,7 +2,7 @@
 //! `report.md` (the paper's tables with this run's measurements) and the
 //! figures, built from a run's [`RunOutputs`]:
 //!
-//! * [`statistics`]: success rates over seeds with Student-t CIs, Table III
+//! * [`statistics`]: success rates over training runs × test episodes with two-way bootstrap CIs, Table III
 //!   rows, label summaries, mean AUROCs;
 //! * [`claims`]: the paper's claims beside this run's numbers;
 //! * [`markdown`]: `report.md` and the terminal summary;

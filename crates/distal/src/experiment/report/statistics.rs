@@ -1,5 +1,5 @@
-//! The report's statistics: Student-t intervals of success rates over
-//! seeds, each policy's Table III row, the paired comparisons of the
+//! The report's statistics: success rates over training runs × test
+//! episodes with two-way bootstrap intervals, each policy's Table III row, the paired comparisons of the
 //! claims, the labels' summaries and the mean AUROCs.
 
 use std::collections::BTreeMap;
@@ -19,67 +19,63 @@ use crate::pipeline::frames::FrameStore;
 use crate::pipeline::rollout::VariantRecord;
 
 impl SuccessStat {
-    /// From per-seed rates (and the episode count).
-    pub fn from_rates(rates: Vec<f64>, episodes: usize) -> Self {
-        let n = rates.len();
-        let mean = rates.iter().sum::<f64>() / n.max(1) as f64;
-        let half = if n >= 2 {
-            let var = rates.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
-            // n ≥ 2 and the level is in (0, 1): the quantile exists.
-            let t = compare::student_t_two_sided(0.95, (n - 1) as f64).unwrap_or(f64::NAN);
-            t * (var / n as f64).sqrt()
-        } else {
-            0.0
-        };
+    /// The success of a grid of training runs × episodes (`None` when it
+    /// has no episode): the grid mean with the two-way bootstrap's 95%
+    /// percentile interval (`distal_core::compare::success`: runs and
+    /// episodes resampled; episodes only with one training run).
+    pub fn of_outcomes<K>(o: &Outcomes<K>, spec: &BootstrapSpec) -> Option<Self> {
+        let e = compare::success(o, spec).ok()?;
+        Some(Self {
+            mean: e.mean,
+            ci95: e.ci,
+            per_seed: o.seed_means(),
+            episodes: o.n_episodes(),
+        })
+    }
+
+    /// The statistic of no episode at all.
+    fn empty() -> Self {
         Self {
-            mean,
-            ci95: [(mean - half).max(0.0), (mean + half).min(1.0)],
-            per_seed: rates,
-            episodes,
+            mean: 0.0,
+            ci95: [0.0, 0.0],
+            per_seed: Vec::new(),
+            episodes: 0,
         }
     }
 }
 
-/// Success of one policy over the test seeds for the episodes `keep` admits.
+/// The bootstrap of the report's success rates and comparisons.
+fn spec(cfg: &ExperimentConfig) -> BootstrapSpec {
+    BootstrapSpec {
+        seed: cfg.seed,
+        ..BootstrapSpec::default()
+    }
+}
+
+/// Success of one policy on the test episodes that `keep` admits, over its
+/// training runs × those episodes.
 pub fn success_of(
     eval: &EvalFile,
-    seeds: usize,
+    cfg: &ExperimentConfig,
     keep: impl Fn(&EvalEpisode) -> bool,
 ) -> SuccessStat {
-    let mut rates = Vec::new();
-    let mut total = 0;
-    for s in 1..=seeds {
-        let eps: Vec<_> = eval
-            .episodes
-            .iter()
-            .filter(|e| e.seed == s && keep(e))
-            .collect();
-        if eps.is_empty() {
-            continue;
-        }
-        total += eps.len();
-        rates.push(eps.iter().filter(|e| e.success).count() as f64 / eps.len() as f64);
-    }
-    SuccessStat::from_rates(rates, total)
+    test_outcomes(&eval.episodes, keep)
+        .ok()
+        .and_then(|o| SuccessStat::of_outcomes(&o, &spec(cfg)))
+        .unwrap_or_else(SuccessStat::empty)
 }
 
 /// One policy's row of Table III from its evaluation.
 pub fn policy_result(eval: &EvalFile, cfg: &ExperimentConfig) -> PolicyResult {
-    let seeds = cfg.eval.seeds;
     let per_task = cfg
         .tasks
         .iter()
-        .map(|t| (t.clone(), success_of(eval, seeds, |e| e.variant == *t)))
+        .map(|t| (t.clone(), success_of(eval, cfg, |e| e.variant == *t)))
         .collect();
     let per_perturbation = if cfg.eval.perturbed {
         cfg.perturbations
             .iter()
-            .map(|k| {
-                (
-                    k.clone(),
-                    success_of(eval, seeds, |e| e.is_perturbed_with(k)),
-                )
-            })
+            .map(|k| (k.clone(), success_of(eval, cfg, |e| e.is_perturbed_with(k))))
             .collect()
     } else {
         BTreeMap::new()
@@ -89,12 +85,12 @@ pub fn policy_result(eval: &EvalFile, cfg: &ExperimentConfig) -> PolicyResult {
         sweep: eval.sweep.clone(),
         per_task,
         per_perturbation,
-        clean: success_of(eval, seeds, |e| !e.is_perturbed()),
+        clean: success_of(eval, cfg, |e| !e.is_perturbed()),
         perturbed: cfg
             .eval
             .perturbed
-            .then(|| success_of(eval, seeds, |e| e.is_perturbed())),
-        all: success_of(eval, seeds, |_| true),
+            .then(|| success_of(eval, cfg, |e| e.is_perturbed())),
+        all: success_of(eval, cfg, |_| true),
     }
 }
 
@@ -197,19 +193,52 @@ fn mde_of(d: &PairedDifference) -> Option<f64> {
     }
 }
 
-/// The test-seed outcomes of `eval` whose episodes `keep` admits, keyed
-/// by (variant, episode seed): one row (the policy's one training run).
+/// The test-seed outcomes of `episodes` that `keep` admits, as a grid of
+/// training runs (`train_seed`) × episodes keyed by (variant, episode
+/// seed), the episodes in training run 0's order. Every run must have
+/// played the same episodes (an error names the first that one did not).
 fn test_outcomes(
     episodes: &[EvalEpisode],
     keep: impl Fn(&EvalEpisode) -> bool,
 ) -> distal_core::Result<Outcomes<(String, u64)>> {
     let eps: Vec<&EvalEpisode> = episodes.iter().filter(|e| e.seed >= 1 && keep(e)).collect();
-    let keys = eps
+    let runs = eps.iter().map(|e| e.train_seed + 1).max().unwrap_or(1);
+    let key = |e: &EvalEpisode| (e.variant.clone(), e.episode_seed);
+    let keys: Vec<(String, u64)> = eps
         .iter()
-        .map(|e| (e.variant.clone(), e.episode_seed))
+        .filter(|e| e.train_seed == 0)
+        .map(|e| key(e))
         .collect();
-    let row: Vec<bool> = eps.iter().map(|e| e.success).collect();
-    Outcomes::from_bools(keys, &[row])
+    let at: std::collections::HashMap<&(String, u64), usize> =
+        keys.iter().enumerate().map(|(i, k)| (k, i)).collect();
+    let mut rows = vec![vec![None; keys.len()]; runs];
+    for e in &eps {
+        let k = key(e);
+        let Some(&i) = at.get(&k) else {
+            return Err(distal_core::Error::Invalid(format!(
+                "training run {} played episode {k:?}, which run 0 did not",
+                e.train_seed
+            )));
+        };
+        rows[e.train_seed][i] = Some(e.success);
+    }
+    let rows = rows
+        .into_iter()
+        .enumerate()
+        .map(|(j, row)| {
+            row.into_iter()
+                .zip(&keys)
+                .map(|(v, k)| {
+                    v.ok_or_else(|| {
+                        distal_core::Error::Invalid(format!(
+                            "training run {j} did not play episode {k:?}"
+                        ))
+                    })
+                })
+                .collect::<distal_core::Result<Vec<bool>>>()
+        })
+        .collect::<distal_core::Result<Vec<_>>>()?;
+    Outcomes::from_bools(keys, &rows)
 }
 
 /// The paired comparison `A − B` of two evaluations' episodes: the test
@@ -248,10 +277,7 @@ type EpisodeFilter = fn(&EvalEpisode) -> bool;
 /// over all test episodes, the clean ones and (when evaluated) the
 /// perturbed ones.
 pub fn comparisons(evals: &[EvalFile], cfg: &ExperimentConfig) -> Vec<Comparison> {
-    let spec = BootstrapSpec {
-        seed: cfg.seed,
-        ..BootstrapSpec::default()
-    };
+    let spec = spec(cfg);
     let find = |name: &str| evals.iter().find(|e| e.policy == name);
     let mut scopes: Vec<(&str, EpisodeFilter)> = vec![
         ("all", |_| true),
@@ -283,10 +309,7 @@ pub fn comparisons(evals: &[EvalFile], cfg: &ExperimentConfig) -> Vec<Comparison
 /// prompted "Advantage: negative" (`a` = `NAME:positive`, `b` =
 /// `NAME:negative`, scope `all`).
 pub fn conditioning_gaps(evals: &[EvalFile], cfg: &ExperimentConfig) -> Vec<Comparison> {
-    let spec = BootstrapSpec {
-        seed: cfg.seed,
-        ..BootstrapSpec::default()
-    };
+    let spec = spec(cfg);
     evals
         .iter()
         .filter(|e| e.conditioned && !e.negative.is_empty())
@@ -306,15 +329,62 @@ pub fn conditioning_gaps(evals: &[EvalFile], cfg: &ExperimentConfig) -> Vec<Comp
 mod tests {
     use super::*;
 
+    fn ep(
+        seed: usize,
+        train_seed: usize,
+        variant: &str,
+        episode_seed: u64,
+        success: bool,
+    ) -> EvalEpisode {
+        EvalEpisode {
+            seed,
+            train_seed,
+            guidance: 1.0,
+            variant: variant.into(),
+            episode_seed,
+            success,
+        }
+    }
+
     #[test]
-    fn t_interval_matches_closed_form() {
-        let s = SuccessStat::from_rates(vec![0.2, 0.4, 0.6], 30);
-        assert!((s.mean - 0.4).abs() < 1e-12);
-        // sd = 0.2, half = t · 0.2 / √3 with t = scipy.stats.t.ppf(0.975, 2).
-        let half = 4.302_652_729_911_275 * 0.2 / 3f64.sqrt();
-        assert!((s.ci95[1] - (0.4 + half).min(1.0)).abs() < 1e-9);
-        assert_eq!(s.ci95[0], 0.0, "clipped at 0");
-        let one = SuccessStat::from_rates(vec![0.5], 10);
-        assert_eq!(one.ci95, [0.5, 0.5]);
+    fn outcomes_are_runs_by_shared_episodes() {
+        // Two runs, three test episodes (the held-out seed 0 is left out),
+        // listed out of order.
+        let eps = vec![
+            ep(0, 0, "a", 9, true),
+            ep(1, 1, "a", 2, true),
+            ep(1, 0, "a", 1, true),
+            ep(1, 0, "a", 2, false),
+            ep(2, 0, "b", 3, false),
+            ep(1, 1, "a", 1, false),
+            ep(2, 1, "b", 3, true),
+        ];
+        let o = test_outcomes(&eps, |_| true).unwrap();
+        assert_eq!(o.n_seeds(), 2);
+        assert_eq!(o.n_episodes(), 3);
+        assert_eq!(o.seed_means(), vec![1.0 / 3.0, 2.0 / 3.0]);
+        let o = test_outcomes(&eps, |e| e.variant == "b").unwrap();
+        assert_eq!(o.seed_means(), vec![0.0, 1.0]);
+        // A run that misses an episode is an error naming it.
+        let e = test_outcomes(&eps[..6], |_| true).unwrap_err().to_string();
+        assert!(e.contains("training run 1 did not play episode"), "{e}");
+        // The report's statistic: the grid mean with a bootstrap interval
+        // around it, per-run rates, the episode count.
+        let cfg = ExperimentConfig::tiny();
+        let file = EvalFile {
+            policy: "p".into(),
+            conditioned: false,
+            sweep: Vec::new(),
+            guidance: 1.0,
+            episodes: eps,
+            negative: Vec::new(),
+        };
+        let s = success_of(&file, &cfg, |_| true);
+        assert!((s.mean - 0.5).abs() < 1e-12);
+        assert!(s.ci95[0] <= 0.5 && 0.5 <= s.ci95[1] && s.ci95[1] <= 1.0);
+        assert_eq!(s.episodes, 3);
+        assert_eq!(s.per_seed.len(), 2);
+        let none = success_of(&file, &cfg, |e| e.variant == "c");
+        assert_eq!((none.episodes, none.per_seed.len()), (0, 0));
     }
 }
