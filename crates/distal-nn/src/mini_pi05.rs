@@ -209,6 +209,41 @@ impl PrefixCache {
         }
     }
 
+    /// The cache of the observations `idx` (u32 row indices).
+    pub fn select(&self, idx: &Tensor) -> Result<Self> {
+        Ok(Self {
+            kv: self.kv.select(idx)?,
+            expert_mask: self.expert_mask.index_select(idx, 0)?,
+            hidden: self.hidden.index_select(idx, 0)?,
+            valid: self.valid.index_select(idx, 0)?,
+        })
+    }
+
+    /// The caches `parts` stacked along the batch (in order).
+    pub fn cat(parts: &[&PrefixCache]) -> Result<Self> {
+        let all = |f: fn(&PrefixCache) -> &Tensor| -> Result<Tensor> {
+            Tensor::cat(&parts.iter().map(|p| f(p)).collect::<Vec<_>>(), 0)
+        };
+        let kvs: Vec<&LayerKv> = parts.iter().map(|p| &p.kv).collect();
+        Ok(Self {
+            kv: LayerKv::cat(&kvs)?,
+            expert_mask: all(|p| &p.expert_mask)?,
+            hidden: all(|p| &p.hidden)?,
+            valid: all(|p| &p.valid)?,
+        })
+    }
+
+    /// What the action expert reads of the cache (the keys, values and
+    /// masks), without the final prefix hidden states: `hidden` becomes
+    /// `(B, 0, width)`, so [`PrefixCache::pooled`] of the result is
+    /// meaningless. For caches held for many frames (expert-only training).
+    pub fn expert_only(&self) -> Result<Self> {
+        Ok(Self {
+            hidden: self.hidden.narrow(1, 0, 0)?.contiguous()?,
+            ..self.detach()
+        })
+    }
+
     /// The cache with its batch cut into `parts` equal blocks and each block
     /// repeated `times` times in place: for `parts = 2` (a guided cache,
     /// conditional rows then unconditional ones) the rows become

@@ -372,6 +372,30 @@ impl LayerKv {
         )
     }
 
+    /// The rows `idx` (u32, on the tensors' device) of every key and value.
+    pub fn select(&self, idx: &Tensor) -> Result<Self> {
+        let kv = self
+            .0
+            .iter()
+            .map(|(k, v)| Ok((k.index_select(idx, 0)?, v.index_select(idx, 0)?)));
+        Ok(Self(kv.collect::<Result<_>>()?))
+    }
+
+    /// The caches `parts` (same layers and shapes but the batch) stacked
+    /// along the batch.
+    pub fn cat(parts: &[&LayerKv]) -> Result<Self> {
+        let Some(first) = parts.first() else {
+            candle_core::bail!("no key/value caches to concatenate");
+        };
+        let mut out = Vec::with_capacity(first.0.len());
+        for l in 0..first.0.len() {
+            let ks: Vec<&Tensor> = parts.iter().map(|p| &p.0[l].0).collect();
+            let vs: Vec<&Tensor> = parts.iter().map(|p| &p.0[l].1).collect();
+            out.push((Tensor::cat(&ks, 0)?, Tensor::cat(&vs, 0)?));
+        }
+        Ok(Self(out))
+    }
+
     /// Every key and value with its batch repeated as [`repeat_blocks`].
     pub fn repeat_blocks(&self, parts: usize, times: usize) -> Result<Self> {
         let rep = |t: &Tensor| repeat_blocks(t, parts, times);

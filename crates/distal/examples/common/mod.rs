@@ -22,8 +22,7 @@ pub fn train_bc(
             warmup_steps: steps / 20,
             ..TrainConfig::default()
         },
-        expert_only: false,
-        flow_samples: 1,
+        ..PolicyTrainConfig::default()
     };
     let frames: Vec<usize> = (0..store.len()).collect();
     let t0 = std::time::Instant::now();

@@ -100,22 +100,33 @@ pub struct FinetuneConfig {
     /// episodes, and Table III's CIs and the paired comparisons resample
     /// both the runs and the episodes.
     pub seeds: usize,
+    /// Compute each training frame's frozen prefix once instead of every
+    /// step (see `PolicyTrainConfig::prefix_cache`; the same losses to
+    /// float rounding, several times faster, more memory).
+    pub prefix_cache: bool,
 }
 
 impl Default for FinetuneConfig {
+    /// The authors' recipe (`train_pi_star.py`): 5000 steps at batch 128,
+    /// lr 5e-5 after 1000 warmup steps, cosine decay to 5e-7, an EMA of the
+    /// weights with decay 0.999 (docs/EXPERIMENT.md has the measurements
+    /// against the earlier 200–500 steps at lr 1e-3).
     fn default() -> Self {
         Self {
             train: TrainConfig {
-                steps: 500,
-                batch_size: 64,
-                lr: 1e-3,
-                warmup_steps: 25,
+                steps: 5000,
+                batch_size: 128,
+                lr: 5e-5,
+                warmup_steps: 1000,
+                min_lr_ratio: 0.01,
+                ema_decay: Some(0.999),
                 ..TrainConfig::default()
             },
             label_dropout: 0.3,
             flow_samples: 1,
             validation_fraction: 0.1,
             seeds: 1,
+            prefix_cache: true,
         }
     }
 }
@@ -299,6 +310,7 @@ impl ExperimentConfig {
                 },
                 expert_only: false,
                 flow_samples: 1,
+                prefix_cache: true,
             },
             deploy: DeployConfig::default(),
             detect: DetectConfig::default(),
@@ -361,7 +373,20 @@ impl ExperimentConfig {
         c.detect.per_class = 10;
         c.detect.vae_train.steps = 200;
         c.value.train.steps = 200;
-        c.finetune.train.steps = 200;
+        // The 3-minute budget cannot hold the authors' fine-tune recipe
+        // (5000 steps: about 100 s per fine-tune here), and its schedule
+        // shortened to 1000 steps measured worse than either
+        // (docs/EXPERIMENT.md, "The fine-tune recipe"): the quick preset
+        // keeps the short recipe of the earlier presets, 200 steps at
+        // batch 64, lr 1e-3, no EMA.
+        c.finetune.train = TrainConfig {
+            steps: 200,
+            batch_size: 64,
+            lr: 1e-3,
+            warmup_steps: 25,
+            shards: 2,
+            ..TrainConfig::default()
+        };
         // One training run per fine-tune: the CIs then cover episodes only
         // (the report says so); the paper preset runs three.
         c.finetune.seeds = 1;

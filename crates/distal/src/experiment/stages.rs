@@ -183,8 +183,7 @@ pub(super) fn base(cfg: &ExperimentConfig, demos: &FrameStore, work: &Path) -> R
     let frames: Vec<usize> = (0..demos.len()).collect();
     let train = PolicyTrainConfig {
         train: seeded(cfg, &cfg.bc.train),
-        expert_only: cfg.bc.expert_only,
-        flow_samples: cfg.bc.flow_samples,
+        ..cfg.bc.clone()
     };
     // The tower's perception pretraining (SigLIP's stand-in), if any.
     let init = if cfg.policy.perception_dim > 0 {
@@ -418,6 +417,7 @@ fn finetune_run(
         },
         expert_only: true,
         flow_samples: cfg.finetune.flow_samples,
+        prefix_cache: cfg.finetune.prefix_cache,
     };
     std::fs::create_dir_all(work).with_context(|| format!("creating {}", work.display()))?;
     // The held-out episodes: the same for every fine-tune of the run.

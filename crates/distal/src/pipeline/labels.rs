@@ -551,7 +551,8 @@ mod tests {
         // A copy: changing the value net's tower leaves the policy's alone.
         let k = &names[0];
         let v = vvm.data().lock().unwrap()[k].clone();
-        v.set(&(v.as_tensor().ones_like().unwrap() * 0.5).unwrap()).unwrap();
+        v.set(&(v.as_tensor().ones_like().unwrap() * 0.5).unwrap())
+            .unwrap();
         assert_ne!(get(&vvm, k), get(&pvm, k));
         // A tower of another size is an error naming the variable.
         let mut wide = pcfg.vision.clone();

@@ -76,6 +76,14 @@ pub struct PolicyTrainConfig {
     /// Flow-matching draws of (noise, t) per frame and step, all from one
     /// prefix pass (1 = one draw, the plain objective; 0 counts as 1).
     pub flow_samples: usize,
+    /// Expert-only training: compute the frozen prefix (its keys, values
+    /// and masks) of every training frame once, for each prompt the frame
+    /// can get (with its label and, for label dropout, without), and
+    /// gather it per step, so that only the action expert runs. The same
+    /// losses as recomputing it (to float rounding), several times faster;
+    /// it holds `2 · layers · prefix tokens · width` floats per frame and
+    /// prompt. `false` recomputes the prefix every step.
+    pub prefix_cache: bool,
 }
 
 impl Default for PolicyTrainConfig {
@@ -84,7 +92,87 @@ impl Default for PolicyTrainConfig {
             train: TrainConfig::default(),
             expert_only: false,
             flow_samples: 1,
+            prefix_cache: true,
         }
+    }
+}
+
+/// The frozen prefix of every training frame under each prompt it can be
+/// trained with (see [`PolicyTrainConfig::prefix_cache`]): row `v · n + i`
+/// is training frame `i` (of `n`) with prompt variant `v` (0: the frame's
+/// prompt with its label, or the plain instruction; 1: the instruction
+/// with the label dropped).
+struct PrefixTable {
+    cache: distal_nn::mini_pi05::PrefixCache,
+    n: usize,
+}
+
+impl PrefixTable {
+    /// Builds the table of `frames` of `store` (their tower tokens from
+    /// `cache`) with `policy`'s frozen prefix.
+    fn build(
+        policy: &MiniPi05,
+        store: &FrameStore,
+        frames: &[usize],
+        tok: &WordTokenizer,
+        conditioning: &Conditioning,
+        cache: &TokenCache,
+    ) -> Result<Self> {
+        let ep = store.layout.episode_of_frames();
+        let task = |f: usize| store.episodes[ep[f]].instruction.as_str();
+        let mut variants: Vec<Box<dyn Fn(usize) -> String + Sync + '_>> = Vec::new();
+        match conditioning {
+            Conditioning::None => variants.push(Box::new(|f| prompt(task(f), None))),
+            Conditioning::Advantage { labels, .. } => {
+                variants.push(Box::new(move |f| {
+                    let label = if labels[f] {
+                        AdvantageLabel::Positive
+                    } else {
+                        AdvantageLabel::Negative
+                    };
+                    prompt(task(f), Some(label))
+                }));
+                variants.push(Box::new(|f| prompt(task(f), None)));
+            }
+        }
+        let cams = policy.config().cameras;
+        let mut parts = Vec::new();
+        for v in &variants {
+            let chunks = super::par::map_chunks(
+                frames.len(),
+                256,
+                |r| {
+                    let idx: Vec<usize> = r.map(|i| frames[i]).collect();
+                    let prompts: Vec<String> = idx.iter().map(|&f| v(f)).collect();
+                    let obs = frame_batch(store, &idx, cams, &prompts, tok, Some(cache))?;
+                    Ok(policy.prefix(&obs)?.expert_only()?)
+                },
+                &|_| {},
+            )?;
+            let refs: Vec<&distal_nn::mini_pi05::PrefixCache> = chunks.iter().collect();
+            parts.push(distal_nn::mini_pi05::PrefixCache::cat(&refs)?);
+        }
+        let refs: Vec<&distal_nn::mini_pi05::PrefixCache> = parts.iter().collect();
+        Ok(Self {
+            cache: distal_nn::mini_pi05::PrefixCache::cat(&refs)?,
+            n: frames.len(),
+        })
+    }
+
+    /// The prefix of training frames `batch` (positions in the frame
+    /// list), each with prompt variant `dropped[k]` (1) or 0.
+    fn get(
+        &self,
+        batch: &[usize],
+        dropped: &[bool],
+    ) -> candle_core::Result<distal_nn::mini_pi05::PrefixCache> {
+        let rows: Vec<u32> = batch
+            .iter()
+            .zip(dropped)
+            .map(|(&i, &d)| (if d { self.n + i } else { i }) as u32)
+            .collect();
+        let idx = Tensor::from_vec(rows, batch.len(), &Device::Cpu)?;
+        self.cache.select(&idx)
     }
 }
 
@@ -244,9 +332,41 @@ pub fn train_policy(
     let h = policy_cfg.action_horizon;
     let a = policy_cfg.action_dim;
     let task_of: Vec<usize> = store.layout.episode_of_frames();
+    let table = match cache {
+        Some(c) if cfg.expert_only && cfg.prefix_cache => Some(PrefixTable::build(
+            &policy,
+            store,
+            frames,
+            tok,
+            conditioning,
+            c,
+        )?),
+        _ => None,
+    };
     let loss_fn =
         |batch: &[usize], rng: &mut rand_chacha::ChaCha8Rng| -> candle_core::Result<Tensor> {
             let idx: Vec<usize> = batch.iter().map(|&i| frames[i]).collect();
+            let err = |e: anyhow::Error| candle_core::Error::Msg(format!("{e:#}"));
+            if let Some(table) = &table {
+                // The same draws, in the same order, as the uncached path
+                // below: the label dropout per frame, then (noise, t).
+                let dropped: Vec<bool> = match conditioning {
+                    Conditioning::None => vec![false; idx.len()],
+                    Conditioning::Advantage { dropout, .. } => {
+                        idx.iter().map(|_| rng.random::<f64>() < *dropout).collect()
+                    }
+                };
+                let prefix = table.get(batch, &dropped)?;
+                let actions = store.chunk_tensor(&idx, h, &dev).map_err(err)?;
+                let k = cfg.flow_samples.max(1);
+                let (noise, t) = flow_inputs(rng, k * idx.len(), h, a, &dev)?;
+                return if k > 1 {
+                    let reps = Tensor::cat(&vec![&actions; k], 0)?;
+                    policy.loss_with_cache(&prefix.repeat(1, k)?, &reps, &noise, &t)
+                } else {
+                    policy.loss_with_cache(&prefix, &actions, &noise, &t)
+                };
+            }
             let prompts: Vec<String> = idx
                 .iter()
                 .map(|&f| {
@@ -259,7 +379,6 @@ pub fn train_policy(
                     }
                 })
                 .collect();
-            let err = |e: anyhow::Error| candle_core::Error::Msg(format!("{e:#}"));
             let obs = frame_batch(
                 store,
                 &idx,
