@@ -458,3 +458,98 @@ fn the_paper_value_net_tier_runs_the_labels_stages() {
         assert!(l.summary.n_frames > 0);
     }
 }
+
+#[test]
+fn a_pretrained_base_is_loaded_when_it_matches_and_refused_when_not() {
+    use distal::experiment::pretrained;
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = ExperimentConfig::tiny();
+    // `distal experiment pretrain`: the base stage as an artifact.
+    let art = tmp.path().join("base_tiny");
+    let m = experiment::pretrain(&cfg, &tmp.path().join("pre"), &art, false, &|_| {}).unwrap();
+    assert_eq!(m.stage_key, experiment::base_stage_key(&cfg).unwrap());
+    assert_eq!(m.steps, cfg.bc.train.steps);
+    assert_eq!(pretrained::read(&art).unwrap(), m);
+    for f in pretrained::FILES {
+        assert!(art.join(f).is_file(), "{f}");
+    }
+    assert!(!tmp.path().join("base_tiny.partial").exists());
+
+    // A run naming it loads it: the same weights as training, and the log
+    // says so.
+    let mut with = cfg.clone();
+    with.base_artifact = art.display().to_string();
+    let lines = std::sync::Mutex::new(Vec::<String>::new());
+    let log = |m: &str| lines.lock().unwrap().push(m.to_string());
+    let o = experiment::run(&with, &tmp.path().join("loaded"), false, &log).unwrap();
+    drop(o);
+    let lines = lines.into_inner().unwrap();
+    assert!(
+        lines
+            .iter()
+            .any(|l| l.contains("the pretrained base policy")),
+        "{lines:?}"
+    );
+    let weights = |d: &std::path::Path| std::fs::read(d.join("policy.safetensors")).unwrap();
+    assert_eq!(
+        weights(&tmp.path().join("loaded/base")),
+        weights(&tmp.path().join("pre/base"))
+    );
+
+    // Other settings: an error that names the key and what differs.
+    let mut other = with.clone();
+    other.bc.train.steps += 1;
+    let e = experiment::run(&other, &tmp.path().join("other"), false, &|_| {})
+        .err()
+        .unwrap();
+    let e = format!("{e:#}");
+    assert!(
+        e.contains("base_artifact") && e.contains("other settings"),
+        "{e}"
+    );
+    // Other demonstrations: refused too.
+    let e = pretrained::mismatch(&m, &m.stage_key, "0123").unwrap();
+    assert!(e.contains("other demonstrations"), "{e}");
+    // A broken artifact: an error naming the missing file.
+    std::fs::remove_file(art.join("tokenizer.json")).unwrap();
+    let e = pretrained::read(&art).unwrap_err().to_string();
+    assert!(e.contains("tokenizer.json"), "{e}");
+}
+
+#[test]
+fn every_shipped_pretrained_base_loads_and_matches_its_preset() {
+    use distal::experiment::pretrained;
+    use distal::pipeline::policy_train::PolicyFiles;
+    let root = pretrained::assets_dir();
+    let Ok(entries) = std::fs::read_dir(&root) else {
+        return;
+    };
+    for e in entries {
+        let dir = e.unwrap().path();
+        if !dir.is_dir() {
+            continue;
+        }
+        let m = pretrained::read(&dir).unwrap_or_else(|e| panic!("{}: {e:#}", dir.display()));
+        let cfg = ExperimentConfig::preset(&m.preset).unwrap();
+        assert_eq!(
+            m.stage_key,
+            experiment::base_stage_key(&cfg).unwrap(),
+            "{}: made with other settings than the `{}` preset has now; regenerate it with `distal experiment pretrain --preset {} --out {}`",
+            dir.display(),
+            m.preset,
+            m.preset,
+            dir.display()
+        );
+        let (_, policy, tok) = PolicyFiles::load(&dir).unwrap();
+        assert_eq!(
+            policy.config(),
+            &cfg.policy_config(tok.len(), tok.max_len),
+            "{}",
+            dir.display()
+        );
+        let size = std::fs::metadata(dir.join("policy.safetensors"))
+            .unwrap()
+            .len();
+        assert!(size <= 25 << 20, "{}: {size} bytes", dir.display());
+    }
+}

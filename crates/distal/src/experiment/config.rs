@@ -198,6 +198,13 @@ pub struct ExperimentConfig {
     pub perception: PerceptionConfig,
     /// Behaviour cloning of the base policy.
     pub bc: PolicyTrainConfig,
+    /// The pretrained base policy: `"auto"` loads the artifact shipped
+    /// under the crate's `assets/base/` (or `$DISTAL_ASSETS/base/`) that was
+    /// made from this configuration's base settings and demonstrations, and
+    /// trains when none was; `"none"` always trains; a directory loads that
+    /// artifact (an error if it was made otherwise). `distal experiment
+    /// pretrain` makes one.
+    pub base_artifact: String,
     /// Stage 2.
     pub deploy: DeployConfig,
     /// Stage 3: the failure detectors and their AUROC.
@@ -312,6 +319,7 @@ impl ExperimentConfig {
                 flow_samples: 1,
                 prefix_cache: true,
             },
+            base_artifact: "auto".into(),
             deploy: DeployConfig::default(),
             detect: DetectConfig::default(),
             reward: DistalRewardConfig::default(),
@@ -719,6 +727,11 @@ impl ExperimentConfig {
         }
         if self.tasks.is_empty() {
             bail!("config `tasks`: at least one task is needed");
+        }
+        if self.base_artifact.is_empty() {
+            bail!(
+                "config `base_artifact`: give \"auto\", \"none\" or the directory of a pretrained base"
+            );
         }
         self.task_kinds()?;
         self.perturb_kinds()?;

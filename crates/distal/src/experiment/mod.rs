@@ -23,6 +23,7 @@ pub mod ablation;
 pub mod config;
 pub mod manifest;
 pub mod outputs;
+pub mod pretrained;
 pub mod report;
 mod stages;
 mod studies;
@@ -57,31 +58,13 @@ pub fn run(cfg: &ExperimentConfig, out: &Path, resume: bool, log: Log<'_>) -> Re
     write_json(&out.join("config.json"), cfg)?;
     distal_core::atomic::write(&out.join("config.toml"), cfg.to_toml().as_bytes())?;
 
-    // 1. Demonstrations.
-    let k_demos = StageKey::new(
-        "demos",
-        &(&cfg.seed, &cfg.tasks, &cfg.image_size, &cfg.demos),
-        &[],
-    );
-    let demos_dir = ctx.stage("demos", &k_demos, |c, work| {
-        stages::demos(c.cfg, &work.join("data"))
-    })?;
-    let demos = stages::load_demos(cfg, &demos_dir.join("data"))?;
-
-    // 2a. Base policy.
-    let perception = (cfg.policy.perception_dim > 0).then_some(&cfg.perception);
-    let k_base = StageKey::new(
-        "base",
-        &(
-            &cfg.policy,
-            cfg.prompt_len()?,
-            &cfg.bc,
-            perception,
-            cfg.privileged_layout,
-        ),
-        &[&k_demos],
-    );
-    let base_dir = ctx.stage("base", &k_base, |c, work| stages::base(c.cfg, &demos, work))?;
+    // 1–2a. Demonstrations and the base policy.
+    let Front {
+        demos,
+        k_base,
+        base_dir,
+        ..
+    } = demos_and_base(&mut ctx, &cfg.base_artifact)?;
     let base_train: TrainSummary = read_json(&base_dir.join("train.json"))?;
 
     // 2b. Deployment set.
@@ -223,6 +206,132 @@ pub fn run(cfg: &ExperimentConfig, out: &Path, resume: bool, log: Log<'_>) -> Re
     };
     outputs.sweep = run_sweep(cfg, out, &outputs, resume, log)?;
     Ok(outputs)
+}
+
+/// What the first two stages leave: the demonstrations and the base policy.
+struct Front {
+    demos: crate::pipeline::frames::FrameStore,
+    demos_dir: std::path::PathBuf,
+    k_base: StageKey,
+    base_dir: std::path::PathBuf,
+}
+
+/// The key of the `demos` stage of `cfg`.
+fn demos_key(cfg: &ExperimentConfig) -> StageKey {
+    StageKey::new(
+        "demos",
+        &(&cfg.seed, &cfg.tasks, &cfg.image_size, &cfg.demos),
+        &[],
+    )
+}
+
+/// The key of the `base` stage of `cfg`: what a pretrained base's manifest
+/// must hold to stand for it.
+pub fn base_stage_key(cfg: &ExperimentConfig) -> Result<StageKey> {
+    Ok(StageKey::new(
+        "base",
+        &base_settings(cfg)?,
+        &[&demos_key(cfg)],
+    ))
+}
+
+/// The settings the base stage's key hashes (besides the demonstrations').
+fn base_settings(cfg: &ExperimentConfig) -> Result<serde_json::Value> {
+    let perception = (cfg.policy.perception_dim > 0).then_some(&cfg.perception);
+    Ok(serde_json::to_value((
+        &cfg.policy,
+        cfg.prompt_len()?,
+        &cfg.bc,
+        perception,
+        cfg.privileged_layout,
+    ))?)
+}
+
+/// Stages `demos` and `base`: the base policy is the pretrained artifact
+/// that `base_artifact` selects when one matches (see [`pretrained`]), and
+/// is trained otherwise.
+fn demos_and_base(ctx: &mut stages::Ctx<'_>, base_artifact: &str) -> Result<Front> {
+    let cfg = ctx.cfg;
+    let k_demos = demos_key(cfg);
+    let demos_dir = ctx.stage("demos", &k_demos, |c, work| {
+        stages::demos(c.cfg, &work.join("data"))
+    })?;
+    let demos = stages::load_demos(cfg, &demos_dir.join("data"))?;
+    let k_base = base_stage_key(cfg)?;
+    let base_dir = ctx.stage("base", &k_base, |c, work| {
+        let demo_hash = pretrained::demo_set_hash(&demos_dir.join("data"))?;
+        let (found, why) = pretrained::select(base_artifact, &k_base, &demo_hash)?;
+        match found {
+            Some((dir, m)) => {
+                (c.log)(&format!(
+                    "base: the pretrained base policy {} ({} steps of behaviour cloning, {:.0} s on {}, commit {})",
+                    dir.display(),
+                    m.steps,
+                    m.seconds,
+                    m.machine,
+                    m.git_commit.as_deref().unwrap_or("unknown")
+                ));
+                pretrained::install(&dir, work)
+            }
+            None => {
+                (c.log)(&format!(
+                    "base: training the base policy, {} steps at batch {} ({why}; the progress bar shows the time left)",
+                    c.cfg.bc.train.steps, c.cfg.bc.train.batch_size
+                ));
+                stages::base(c.cfg, &demos, work)
+            }
+        }
+    })?;
+    Ok(Front {
+        demos,
+        demos_dir,
+        k_base,
+        base_dir,
+    })
+}
+
+/// `distal experiment pretrain`: stages `demos` and `base` of `cfg` in the
+/// run directory `run_dir` (always training; `resume` reuses finished
+/// stages), then the base policy as an artifact in `out` (see
+/// [`pretrained`]); returns its manifest.
+pub fn pretrain(
+    cfg: &ExperimentConfig,
+    run_dir: &Path,
+    out: &Path,
+    resume: bool,
+    log: Log<'_>,
+) -> Result<pretrained::BaseManifest> {
+    cfg.validate()?;
+    let mut ctx = stages::Ctx {
+        cfg,
+        run: RunDir::open(run_dir, resume)?,
+        timings: Vec::new(),
+        log,
+    };
+    write_json(&run_dir.join("config.json"), cfg)?;
+    let front = demos_and_base(&mut ctx, "none")?;
+    let seconds = ctx
+        .timings
+        .iter()
+        .find(|t| t.stage == "base")
+        .map_or(0.0, |t| t.seconds);
+    let demo_hash = pretrained::demo_set_hash(&front.demos_dir.join("data"))?;
+    let mut settings = serde_json::Map::new();
+    settings.insert("base".into(), base_settings(cfg)?);
+    settings.insert(
+        "demos".into(),
+        serde_json::to_value((&cfg.seed, &cfg.tasks, &cfg.image_size, &cfg.demos))?,
+    );
+    let m = pretrained::manifest_of(
+        &front.base_dir,
+        &front.k_base,
+        &demo_hash,
+        &cfg.preset,
+        serde_json::Value::Object(settings),
+        seconds,
+    )?;
+    pretrained::export(&front.base_dir, &m, out)?;
+    Ok(m)
 }
 
 /// The demonstration-count sweep: the paper's protocol (no studies) once

@@ -105,7 +105,7 @@ pub struct Report {
     pub sweep: Vec<SweepPoint>,
 }
 
-fn git_commit() -> Option<String> {
+pub(crate) fn git_commit() -> Option<String> {
     let out = std::process::Command::new("git")
         .args(["rev-parse", "HEAD"])
         .output()
