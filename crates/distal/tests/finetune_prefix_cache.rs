@@ -10,7 +10,9 @@ use candle_core::Device;
 use candle_nn::VarMap;
 use distal::experiment::ExperimentConfig;
 use distal::pipeline::frames::FrameStore;
-use distal::pipeline::policy_train::{Conditioning, PolicyTrainConfig, TokenCache, train_policy};
+use distal::pipeline::policy_train::{
+    Conditioning, PolicyTrainConfig, PrefixCacheMode, TokenCache, train_policy,
+};
 use distal::pipeline::recording::record_demos;
 use distal_data::Dataset;
 use distal_nn::mini_pi05::MiniPi05;
@@ -81,7 +83,7 @@ fn the_cached_prefix_trains_the_same_expert() {
             3,
         ),
     ] {
-        let run = |prefix_cache: bool| {
+        let run = |prefix_cache: PrefixCacheMode| {
             let tcfg = PolicyTrainConfig {
                 train: TrainConfig {
                     steps: 6,
@@ -110,8 +112,8 @@ fn the_cached_prefix_trains_the_same_expert() {
             .unwrap();
             (weights(&vm), losses)
         };
-        let (cached, lc) = run(true);
-        let (fresh, lf) = run(false);
+        let (cached, lc) = run(PrefixCacheMode::Always);
+        let (fresh, lf) = run(PrefixCacheMode::Never);
         for (a, b) in lc.iter().zip(&lf) {
             assert!(
                 (a - b).abs() <= 1e-5 * b.abs().max(1e-3),

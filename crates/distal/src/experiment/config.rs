@@ -37,7 +37,7 @@ use crate::pipeline::detect::DetectorId;
 pub use crate::pipeline::eval::EvalConfig;
 use crate::pipeline::labels::ValueStageConfig;
 use crate::pipeline::perception::PerceptionConfig;
-use crate::pipeline::policy_train::PolicyTrainConfig;
+use crate::pipeline::policy_train::{PolicyTrainConfig, PrefixCacheMode};
 use crate::pipeline::rollout::RolloutConfig;
 
 /// Stage 1: scripted demonstrations.
@@ -101,9 +101,10 @@ pub struct FinetuneConfig {
     /// both the runs and the episodes.
     pub seeds: usize,
     /// Compute each training frame's frozen prefix once instead of every
-    /// step (see `PolicyTrainConfig::prefix_cache`; the same losses to
-    /// float rounding, several times faster, more memory).
-    pub prefix_cache: bool,
+    /// step: `auto` (where it pays), `always` or `never` (see
+    /// `PolicyTrainConfig::prefix_cache`; the same losses to float
+    /// rounding).
+    pub prefix_cache: PrefixCacheMode,
 }
 
 impl Default for FinetuneConfig {
@@ -126,7 +127,7 @@ impl Default for FinetuneConfig {
             flow_samples: 1,
             validation_fraction: 0.1,
             seeds: 1,
-            prefix_cache: true,
+            prefix_cache: PrefixCacheMode::Auto,
         }
     }
 }
@@ -317,7 +318,7 @@ impl ExperimentConfig {
                 },
                 expert_only: false,
                 flow_samples: 1,
-                prefix_cache: true,
+                prefix_cache: PrefixCacheMode::Auto,
             },
             base_artifact: "auto".into(),
             deploy: DeployConfig::default(),

@@ -76,14 +76,12 @@ pub struct PolicyTrainConfig {
     /// Flow-matching draws of (noise, t) per frame and step, all from one
     /// prefix pass (1 = one draw, the plain objective; 0 counts as 1).
     pub flow_samples: usize,
-    /// Expert-only training: compute the frozen prefix (its keys, values
-    /// and masks) of every training frame once, for each prompt the frame
-    /// can get (with its label and, for label dropout, without), and
-    /// gather it per step, so that only the action expert runs. The same
-    /// losses as recomputing it (to float rounding), several times faster;
-    /// it holds `2 · layers · prefix tokens · width` floats per frame and
-    /// prompt. `false` recomputes the prefix every step.
-    pub prefix_cache: bool,
+    /// Expert-only training: whether to compute the frozen prefix (its
+    /// keys, values and masks) of every training frame once, for each prompt
+    /// the frame can get (with its label and, for label dropout, without),
+    /// and gather it per step, so that only the action expert runs
+    /// ([`PrefixCacheMode`]).
+    pub prefix_cache: PrefixCacheMode,
 }
 
 impl Default for PolicyTrainConfig {
@@ -92,10 +90,36 @@ impl Default for PolicyTrainConfig {
             train: TrainConfig::default(),
             expert_only: false,
             flow_samples: 1,
-            prefix_cache: true,
+            prefix_cache: PrefixCacheMode::Auto,
         }
     }
 }
+
+/// Whether expert-only training caches the frozen prefix of every training
+/// frame and prompt ([`PolicyTrainConfig::prefix_cache`]). Cached or not,
+/// the losses are the same to float rounding; the table holds
+/// `2 · layers · prefix tokens · width` floats per frame and prompt.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PrefixCacheMode {
+    /// Cache where it pays: when the run draws at least
+    /// [`PREFIX_CACHE_MIN_REUSE`] times as many (frame, prompt) rows as the
+    /// table holds (building a row costs about one prefix pass).
+    #[default]
+    Auto,
+    /// Always cache.
+    Always,
+    /// Recompute the prefix every step.
+    Never,
+}
+
+/// How many times over a run must draw the prefix table's rows for
+/// [`PolicyTrainConfig::prefix_cache`] to build it. Measured on the quick
+/// preset (2 cores): a table of 13k rows took 3–12 s to build, against
+/// 3.3 s for a whole 200 × 64 run without it (12.8k rows drawn), and the
+/// cached steps ran 1.85× faster; 5000 × 128 steps (640k rows drawn) took
+/// about 100 s with it.
+pub const PREFIX_CACHE_MIN_REUSE: usize = 4;
 
 /// The frozen prefix of every training frame under each prompt it can be
 /// trained with (see [`PolicyTrainConfig::prefix_cache`]): row `v · n + i`
@@ -332,15 +356,30 @@ pub fn train_policy(
     let h = policy_cfg.action_horizon;
     let a = policy_cfg.action_dim;
     let task_of: Vec<usize> = store.layout.episode_of_frames();
+    let variants = match conditioning {
+        Conditioning::None => 1,
+        Conditioning::Advantage { .. } => 2,
+    };
+    let drawn = cfg.train.steps * cfg.train.batch_size * cfg.train.grad_accum.max(1);
+    let pays = drawn >= PREFIX_CACHE_MIN_REUSE * variants * frames.len();
     let table = match cache {
-        Some(c) if cfg.expert_only && cfg.prefix_cache => Some(PrefixTable::build(
-            &policy,
-            store,
-            frames,
-            tok,
-            conditioning,
-            c,
-        )?),
+        Some(c)
+            if cfg.expert_only
+                && match cfg.prefix_cache {
+                    PrefixCacheMode::Auto => pays,
+                    PrefixCacheMode::Always => true,
+                    PrefixCacheMode::Never => false,
+                } =>
+        {
+            Some(PrefixTable::build(
+                &policy,
+                store,
+                frames,
+                tok,
+                conditioning,
+                c,
+            )?)
+        }
         _ => None,
     };
     let loss_fn =
