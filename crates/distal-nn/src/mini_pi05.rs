@@ -233,6 +233,44 @@ impl PrefixCache {
         })
     }
 
+    /// Observations in the cache (its batch).
+    pub fn rows(&self) -> Result<usize> {
+        self.valid.dim(0)
+    }
+
+    /// A zero-filled table of `rows` observations shaped like this cache's
+    /// expert-only view ([`PrefixCache::expert_only`]), to fill with
+    /// [`PrefixCache::set_rows`]: building a large table chunk by chunk
+    /// holds the table and one chunk, not every chunk and their
+    /// concatenation.
+    pub fn alloc_rows(&self, rows: usize) -> Result<Self> {
+        let z = |t: &Tensor| {
+            let mut dims = t.dims().to_vec();
+            dims[0] = rows;
+            Tensor::zeros(dims, t.dtype(), t.device())
+        };
+        let mut hidden = self.hidden.dims().to_vec();
+        hidden[0] = rows;
+        hidden[1] = 0;
+        Ok(Self {
+            kv: self.kv.alloc_rows(rows)?,
+            expert_mask: z(&self.expert_mask)?,
+            hidden: Tensor::zeros(hidden, self.hidden.dtype(), self.hidden.device())?,
+            valid: z(&self.valid)?,
+        })
+    }
+
+    /// Copies `src`'s observations (keys, values, masks) into rows
+    /// `offset..` of this table (from [`PrefixCache::alloc_rows`]), in
+    /// place.
+    pub fn set_rows(&self, offset: usize, src: &PrefixCache) -> Result<()> {
+        self.kv.set_rows(offset, &src.kv)?;
+        self.expert_mask
+            .slice_set(&src.expert_mask.contiguous()?, 0, offset)?;
+        self.valid.slice_set(&src.valid.contiguous()?, 0, offset)?;
+        Ok(())
+    }
+
     /// What the action expert reads of the cache (the keys, values and
     /// masks), without the final prefix hidden states: `hidden` becomes
     /// `(B, 0, width)`, so [`PrefixCache::pooled`] of the result is

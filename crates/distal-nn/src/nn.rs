@@ -396,6 +396,29 @@ impl LayerKv {
         Ok(Self(out))
     }
 
+    /// Zero-filled contiguous keys and values of `rows` observations,
+    /// shaped like these but for the batch (to fill with
+    /// [`LayerKv::set_rows`]).
+    pub fn alloc_rows(&self, rows: usize) -> Result<Self> {
+        let z = |t: &Tensor| {
+            let mut dims = t.dims().to_vec();
+            dims[0] = rows;
+            Tensor::zeros(dims, t.dtype(), t.device())
+        };
+        let kv = self.0.iter().map(|(k, v)| Ok((z(k)?, z(v)?)));
+        Ok(Self(kv.collect::<Result<_>>()?))
+    }
+
+    /// Copies `src`'s observations into rows `offset..` of these (from
+    /// [`LayerKv::alloc_rows`]), in place.
+    pub fn set_rows(&self, offset: usize, src: &LayerKv) -> Result<()> {
+        for ((k, v), (sk, sv)) in self.0.iter().zip(&src.0) {
+            k.slice_set(&sk.contiguous()?, 0, offset)?;
+            v.slice_set(&sv.contiguous()?, 0, offset)?;
+        }
+        Ok(())
+    }
+
     /// Every key and value with its batch repeated as [`repeat_blocks`].
     pub fn repeat_blocks(&self, parts: usize, times: usize) -> Result<Self> {
         let rep = |t: &Tensor| repeat_blocks(t, parts, times);

@@ -482,6 +482,12 @@ fn a_pretrained_base_is_loaded_when_it_matches_and_refused_when_not() {
     let lines = std::sync::Mutex::new(Vec::<String>::new());
     let log = |m: &str| lines.lock().unwrap().push(m.to_string());
     let o = experiment::run(&with, &tmp.path().join("loaded"), false, &log).unwrap();
+    assert_eq!(o.base_pretrained.as_ref(), Some(&m));
+    let r = report::build(&o);
+    assert_eq!(r.base_pretrained.as_ref(), Some(&m));
+    assert!(
+        report::markdown::report_markdown(&r).contains("(the pretrained base, loaded: trained on"),
+    );
     drop(o);
     let lines = lines.into_inner().unwrap();
     assert!(

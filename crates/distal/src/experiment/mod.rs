@@ -66,6 +66,7 @@ pub fn run(cfg: &ExperimentConfig, out: &Path, resume: bool, log: Log<'_>) -> Re
         ..
     } = demos_and_base(&mut ctx, &cfg.base_artifact)?;
     let base_train: TrainSummary = read_json(&base_dir.join("train.json"))?;
+    let base_pretrained = pretrained::loaded(&base_dir)?;
 
     // 2b. Deployment set.
     let k_deploy = StageKey::new(
@@ -187,6 +188,7 @@ pub fn run(cfg: &ExperimentConfig, out: &Path, resume: bool, log: Log<'_>) -> Re
         lock: ctx.run.lock(),
         timings: ctx.timings,
         base_train,
+        base_pretrained,
         demo_frames: demos.len(),
         deploy_counts,
         deploy,

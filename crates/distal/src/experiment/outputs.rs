@@ -327,6 +327,9 @@ pub struct RunOutputs {
     pub timings: Vec<StageTiming>,
     /// Base training.
     pub base_train: TrainSummary,
+    /// The pretrained artifact the base was loaded from (None: trained in
+    /// this run).
+    pub base_pretrained: Option<super::pretrained::BaseManifest>,
     /// Demonstration dataset (frames, episodes).
     pub demo_frames: usize,
     /// Deployment success per variant.

@@ -198,8 +198,32 @@ pub fn select(
     }
 }
 
-/// Copies the artifact `dir`'s files into the base stage's directory.
+/// The file a base stage loaded from an artifact keeps its manifest in.
+pub const LOADED: &str = "pretrained.json";
+
+/// Copies the artifact `dir`'s files into the base stage's directory, and
+/// its manifest as [`LOADED`] (the report names the artifact).
 pub fn install(dir: &Path, work: &Path) -> Result<()> {
+    copy_files(dir, work)?;
+    let m = dir.join("manifest.json");
+    std::fs::copy(&m, work.join(LOADED))
+        .with_context(|| format!("copying {} into {}", m.display(), work.display()))?;
+    Ok(())
+}
+
+/// The manifest of the artifact a finished base stage `base_dir` was
+/// loaded from, or None when it was trained.
+pub fn loaded(base_dir: &Path) -> Result<Option<BaseManifest>> {
+    let p = base_dir.join(LOADED);
+    if p.is_file() {
+        Ok(Some(read_json(&p)?))
+    } else {
+        Ok(None)
+    }
+}
+
+/// Copies [`FILES`] from `dir` into `work`.
+fn copy_files(dir: &Path, work: &Path) -> Result<()> {
     for f in FILES {
         std::fs::copy(dir.join(f), work.join(f)).with_context(|| {
             format!("copying {} into {}", dir.join(f).display(), work.display())
@@ -220,7 +244,7 @@ pub fn export(base_dir: &Path, manifest: &BaseManifest, out: &Path) -> Result<()
             .with_context(|| format!("removing {}", partial.display()))?;
     }
     std::fs::create_dir_all(&partial).with_context(|| format!("creating {}", partial.display()))?;
-    install(base_dir, &partial)?;
+    copy_files(base_dir, &partial)?;
     write_json(&partial.join("manifest.json"), manifest)?;
     if out.exists() {
         std::fs::remove_dir_all(out).with_context(|| format!("replacing {}", out.display()))?;

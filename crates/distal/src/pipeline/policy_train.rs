@@ -160,27 +160,43 @@ impl PrefixTable {
             }
         }
         let cams = policy.config().cameras;
-        let mut parts = Vec::new();
-        for v in &variants {
-            let chunks = super::par::map_chunks(
-                frames.len(),
-                256,
-                |r| {
-                    let idx: Vec<usize> = r.map(|i| frames[i]).collect();
-                    let prompts: Vec<String> = idx.iter().map(|&f| v(f)).collect();
-                    let obs = frame_batch(store, &idx, cams, &prompts, tok, Some(cache))?;
-                    Ok(policy.prefix(&obs)?.expert_only()?)
-                },
-                &|_| {},
-            )?;
-            let refs: Vec<&distal_nn::mini_pi05::PrefixCache> = chunks.iter().collect();
-            parts.push(distal_nn::mini_pi05::PrefixCache::cat(&refs)?);
+        let n = frames.len();
+        let rows = variants.len() * n;
+        // Chunk by chunk into one preallocated table, a few chunks in
+        // flight (one per thread), so that memory peaks at the table plus
+        // those chunks.
+        const CHUNK: usize = 256;
+        let block = CHUNK * rayon::current_num_threads().max(1);
+        let mut table: Option<distal_nn::mini_pi05::PrefixCache> = None;
+        for (vi, v) in variants.iter().enumerate() {
+            for start in (0..n).step_by(block) {
+                let len = block.min(n - start);
+                let parts = super::par::map_chunks(
+                    len,
+                    CHUNK,
+                    |r| {
+                        let idx: Vec<usize> = r.map(|i| frames[start + i]).collect();
+                        let prompts: Vec<String> = idx.iter().map(|&f| v(f)).collect();
+                        let obs = frame_batch(store, &idx, cams, &prompts, tok, Some(cache))?;
+                        Ok(policy.prefix(&obs)?.expert_only()?)
+                    },
+                    &|_| {},
+                )?;
+                let mut at = vi * n + start;
+                for p in &parts {
+                    let t = match &table {
+                        Some(t) => t,
+                        None => table.insert(p.alloc_rows(rows)?),
+                    };
+                    t.set_rows(at, p)?;
+                    at += p.rows()?;
+                }
+            }
         }
-        let refs: Vec<&distal_nn::mini_pi05::PrefixCache> = parts.iter().collect();
-        Ok(Self {
-            cache: distal_nn::mini_pi05::PrefixCache::cat(&refs)?,
-            n: frames.len(),
-        })
+        let Some(cache) = table else {
+            bail!("no frames to build the prefix table of");
+        };
+        Ok(Self { cache, n })
     }
 
     /// The prefix of training frames `batch` (positions in the frame

@@ -42,9 +42,19 @@ pub fn report_markdown(r: &Report) -> String {
         cfg.demos.per_task, r.demo_frames
     );
     let b = &r.base_training;
+    let origin = match &r.base_pretrained {
+        Some(m) => format!(
+            " (the pretrained base, loaded: trained on {}, commit {})",
+            m.machine,
+            m.git_commit
+                .as_deref()
+                .map_or("unknown", |c| &c[..c.len().min(7)])
+        ),
+        None => " (trained in this run)".to_string(),
+    };
     let _ = writeln!(
         md,
-        "* base policy: behaviour cloning, {} steps × batch {} in {:.0} s ({:.1} steps/s), loss {:.3} → {:.3}",
+        "* base policy: behaviour cloning, {} steps × batch {} in {:.0} s ({:.1} steps/s), loss {:.3} → {:.3}{origin}",
         b.steps, cfg.bc.train.batch_size, b.seconds, b.steps_per_second, b.loss_start, b.loss_end
     );
     let count = |per_variant: usize, per_task: usize, what: &str| {

@@ -55,6 +55,10 @@ pub struct Report {
     pub demo_frames: usize,
     /// Base behaviour cloning.
     pub base_training: TrainSummary,
+    /// The pretrained artifact the base was loaded from, if it was (its
+    /// manifest: key, demonstrations' hash, machine, commit).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub base_pretrained: Option<crate::experiment::pretrained::BaseManifest>,
     /// Base success per deployment variant.
     pub deployment: Vec<VariantCount>,
     /// Base success on each clean task in deployment, and whether it lies in
@@ -150,6 +154,7 @@ pub fn build(o: &RunOutputs) -> Report {
             .fold(0.0, |a, t| a + t.seconds),
         demo_frames: o.demo_frames,
         base_training: o.base_train.without_losses(),
+        base_pretrained: o.base_pretrained.clone(),
         deployment: o.deploy_counts.clone(),
         base_success_clean,
         failure_prediction: o.auroc.clone(),
