@@ -532,7 +532,9 @@ fn every_shipped_pretrained_base_loads_and_matches_its_preset() {
     };
     for e in entries {
         let dir = e.unwrap().path();
-        if !dir.is_dir() {
+        // An artifact has a manifest (`distal experiment pretrain`'s own
+        // run directory, `<out>.run/`, has none).
+        if !dir.join("manifest.json").is_file() {
             continue;
         }
         let m = pretrained::read(&dir).unwrap_or_else(|e| panic!("{}: {e:#}", dir.display()));
