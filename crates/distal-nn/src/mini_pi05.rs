@@ -219,20 +219,6 @@ impl PrefixCache {
         })
     }
 
-    /// The caches `parts` stacked along the batch (in order).
-    pub fn cat(parts: &[&PrefixCache]) -> Result<Self> {
-        let all = |f: fn(&PrefixCache) -> &Tensor| -> Result<Tensor> {
-            Tensor::cat(&parts.iter().map(|p| f(p)).collect::<Vec<_>>(), 0)
-        };
-        let kvs: Vec<&LayerKv> = parts.iter().map(|p| &p.kv).collect();
-        Ok(Self {
-            kv: LayerKv::cat(&kvs)?,
-            expert_mask: all(|p| &p.expert_mask)?,
-            hidden: all(|p| &p.hidden)?,
-            valid: all(|p| &p.valid)?,
-        })
-    }
-
     /// Observations in the cache (its batch).
     pub fn rows(&self) -> Result<usize> {
         self.valid.dim(0)

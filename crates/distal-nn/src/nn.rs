@@ -381,21 +381,6 @@ impl LayerKv {
         Ok(Self(kv.collect::<Result<_>>()?))
     }
 
-    /// The caches `parts` (same layers and shapes but the batch) stacked
-    /// along the batch.
-    pub fn cat(parts: &[&LayerKv]) -> Result<Self> {
-        let Some(first) = parts.first() else {
-            candle_core::bail!("no key/value caches to concatenate");
-        };
-        let mut out = Vec::with_capacity(first.0.len());
-        for l in 0..first.0.len() {
-            let ks: Vec<&Tensor> = parts.iter().map(|p| &p.0[l].0).collect();
-            let vs: Vec<&Tensor> = parts.iter().map(|p| &p.0[l].1).collect();
-            out.push((Tensor::cat(&ks, 0)?, Tensor::cat(&vs, 0)?));
-        }
-        Ok(Self(out))
-    }
-
     /// Zero-filled contiguous keys and values of `rows` observations,
     /// shaped like these but for the batch (to fill with
     /// [`LayerKv::set_rows`]).
