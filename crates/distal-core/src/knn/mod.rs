@@ -34,10 +34,12 @@ pub mod approx;
 pub mod brute;
 mod kernel;
 mod pca;
+pub mod simd;
 mod store;
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::time::{Duration, Instant};
 
 use rand::SeedableRng;
 use rayon::prelude::*;
@@ -47,7 +49,9 @@ use sha2::{Digest, Sha256};
 use crate::error::{Result, check_finite, invalid};
 use kernel::{Exclusion, Refined};
 use pca::Pca;
+use simd::Arch;
 
+pub use simd::{KERNEL_ENV, Kernel, KernelInfo, cpu_flags, kernel_info};
 pub use store::INDEX_FORMAT;
 
 /// Distance between embeddings.
@@ -234,6 +238,111 @@ pub struct SearchStats {
     pub full_queries: usize,
     /// Rows rescored exactly, over all queries.
     pub rescored: usize,
+}
+
+/// How to run one search (speed and diagnostics only: the result is the
+/// same whatever is chosen here).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct SearchOptions {
+    /// The SIMD kernels of distal's own loops; `None` takes the process-wide
+    /// choice ([`Kernel::from_env`]: `DISTAL_KNN_KERNEL`, else the best this
+    /// CPU has). A kernel the CPU lacks is an error.
+    pub kernel: Option<Kernel>,
+    /// Time the phases of the search ([`SearchProfile`]). Off, no clock is
+    /// read.
+    pub profile: bool,
+}
+
+/// Where one search's time went, in seconds summed over the worker threads
+/// (so the phases add up to about `threads × wall`). Rescoring is timed
+/// row by row, which adds two clock reads per rescored row.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct SearchProfile {
+    /// The kernel that ran.
+    pub kernel: Option<Kernel>,
+    /// Wall time of the search.
+    pub wall_s: f64,
+    /// Centring the queries and, where the PCA bound is tried, projecting
+    /// them onto its basis.
+    pub prepare_s: f64,
+    /// The PCA path: the reduced GEMM (queries × indexed rows, r dims).
+    pub pca_gemm_s: f64,
+    /// The PCA path: dot products into lower bounds.
+    pub pca_bounds_s: f64,
+    /// The PCA path: the filter scans and top-k selection of `refine`.
+    pub pca_select_s: f64,
+    /// The PCA path: exact f64 rescoring of the surviving rows.
+    pub pca_rescore_s: f64,
+    /// The full path: the f32 GEMM (queries × indexed rows, d dims).
+    pub full_gemm_s: f64,
+    /// The full path: dot products into lower bounds.
+    pub full_bounds_s: f64,
+    /// The full path: the filter scans and top-k selection of `refine`.
+    pub full_select_s: f64,
+    /// The full path: exact f64 rescoring.
+    pub full_rescore_s: f64,
+    /// Everything else inside the blocks (gathering, result assembly).
+    pub other_s: f64,
+}
+
+impl SearchProfile {
+    fn add(&mut self, o: &SearchProfile) {
+        self.prepare_s += o.prepare_s;
+        self.pca_gemm_s += o.pca_gemm_s;
+        self.pca_bounds_s += o.pca_bounds_s;
+        self.pca_select_s += o.pca_select_s;
+        self.pca_rescore_s += o.pca_rescore_s;
+        self.full_gemm_s += o.full_gemm_s;
+        self.full_bounds_s += o.full_bounds_s;
+        self.full_select_s += o.full_select_s;
+        self.full_rescore_s += o.full_rescore_s;
+        self.other_s += o.other_s;
+    }
+
+    /// The phases as (name, seconds), in the order of the fields.
+    pub fn phases(&self) -> [(&'static str, f64); 10] {
+        [
+            ("prepare queries", self.prepare_s),
+            ("PCA GEMM", self.pca_gemm_s),
+            ("PCA bounds", self.pca_bounds_s),
+            ("PCA select/filter", self.pca_select_s),
+            ("PCA rescoring", self.pca_rescore_s),
+            ("full GEMM", self.full_gemm_s),
+            ("full bounds", self.full_bounds_s),
+            ("full select/filter", self.full_select_s),
+            ("full rescoring", self.full_rescore_s),
+            ("other", self.other_s),
+        ]
+    }
+
+    /// Sum of the phases (thread-seconds).
+    pub fn total_s(&self) -> f64 {
+        self.phases().iter().map(|p| p.1).sum()
+    }
+}
+
+/// The phase clock of one block: reads the time only when profiling.
+struct Laps(Option<Instant>);
+
+impl Laps {
+    fn new(on: bool) -> Self {
+        Self(on.then(Instant::now))
+    }
+
+    /// Adds the time since the previous lap to `slot`.
+    #[inline]
+    fn lap(&mut self, slot: &mut f64) {
+        if let Some(t) = self.0 {
+            let now = Instant::now();
+            *slot += (now - t).as_secs_f64();
+            self.0 = Some(now);
+        }
+    }
+
+    /// The rescoring timer handed to `refine`, when profiling.
+    fn rescore_timer<'a>(&self, d: &'a mut Duration) -> Option<&'a mut Duration> {
+        self.0.map(|_| d)
+    }
 }
 
 impl Neighbors {
@@ -483,6 +592,46 @@ impl KnnIndex {
         query_groups: Option<&[i64]>,
         progress: &(dyn Fn(usize) + Sync),
     ) -> Result<Neighbors> {
+        let (nn, _) = self.search_with(
+            queries,
+            m,
+            k,
+            query_groups,
+            &SearchOptions::default(),
+            progress,
+        )?;
+        Ok(nn)
+    }
+
+    /// [`search_with_progress`](Self::search_with_progress) with a choice of
+    /// kernel and an optional profile of where the time went (returned when
+    /// `opts.profile` is set). The neighbours and distances are the same for
+    /// every kernel.
+    pub fn search_with(
+        &self,
+        queries: &[f32],
+        m: usize,
+        k: usize,
+        query_groups: Option<&[i64]>,
+        opts: &SearchOptions,
+        progress: &(dyn Fn(usize) + Sync),
+    ) -> Result<(Neighbors, Option<SearchProfile>)> {
+        let t_start = Instant::now();
+        let kernel = match opts.kernel {
+            Some(k) => k,
+            None => Kernel::from_env()?,
+        };
+        let arch = Arch::new(kernel).ok_or_else(|| {
+            invalid(format!(
+                "the {kernel} kNN kernel cannot run on this CPU (it needs {}); this CPU supports: {}",
+                kernel.requires(),
+                Kernel::supported()
+                    .iter()
+                    .map(|k| k.name())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ))
+        })?;
         let (n, d) = (self.meta.count, self.meta.dim);
         if m == 0 {
             return Err(invalid("no queries"));
@@ -534,14 +683,15 @@ impl KnnIndex {
         let mb = ((1usize << 23) / n).clamp(8, 256).min(m);
         let done = AtomicUsize::new(0);
         let tracker = PruneTracker::default();
-        let blocks: Vec<(Vec<(f64, u32)>, SearchStats)> = q
+        let blocks: Vec<(Vec<(f64, u32)>, SearchStats, Option<SearchProfile>)> = q
             .par_chunks(mb * d)
             .enumerate()
             .map_init(Vec::new, |buf, (b, block)| {
                 let first = b * mb;
                 let rows_in = block.len() / d;
                 let groups = exclusion_groups.map(|(qg, g)| (&qg[first..first + rows_in], g));
-                let out = self.search_block(block, rows_in, k, groups, buf, &tracker);
+                let out =
+                    self.search_block(arch, block, rows_in, k, groups, buf, &tracker, opts.profile);
                 progress(done.fetch_add(rows_in, Ordering::Relaxed) + rows_in);
                 out
             })
@@ -550,7 +700,11 @@ impl KnnIndex {
         let mut rows = Vec::with_capacity(m * k);
         let mut sq_dists = Vec::with_capacity(m * k);
         let mut stats = SearchStats::default();
-        for (items, s) in blocks {
+        let mut profile = opts.profile.then(|| SearchProfile {
+            kernel: Some(kernel),
+            ..SearchProfile::default()
+        });
+        for (items, s, p) in blocks {
             for (dist, j) in items {
                 rows.push(self.source_rows[j as usize]);
                 sq_dists.push(dist);
@@ -558,26 +712,39 @@ impl KnnIndex {
             stats.pruned_queries += s.pruned_queries;
             stats.full_queries += s.full_queries;
             stats.rescored += s.rescored;
+            if let (Some(total), Some(p)) = (&mut profile, p) {
+                total.add(&p);
+            }
         }
-        Ok(Neighbors {
+        if let Some(p) = &mut profile {
+            p.wall_s = t_start.elapsed().as_secs_f64();
+        }
+        let nn = Neighbors {
             k,
             metric: self.meta.metric,
             rows,
             sq_dists,
             stats,
-        })
+        };
+        Ok((nn, profile))
     }
 
-    /// Answers one block of `mb` (already normalised) queries.
+    /// Answers one block of `mb` (already normalised) queries with the
+    /// kernel of `arch`, timing its phases when `profile` is set.
+    #[allow(clippy::too_many_arguments)]
     fn search_block(
         &self,
+        arch: Arch,
         q: &[f32],
         mb: usize,
         k: usize,
         groups: Option<(&[i64], &[i64])>,
         buf: &mut Vec<f32>,
         tracker: &PruneTracker,
-    ) -> (Vec<(f64, u32)>, SearchStats) {
+        profile: bool,
+    ) -> (Vec<(f64, u32)>, SearchStats, Option<SearchProfile>) {
+        let mut prof = SearchProfile::default();
+        let mut laps = Laps::new(profile);
         let (n, d) = (self.meta.count, self.meta.dim);
         let rows = self.rows.as_slice();
         let excl = |i: usize| {
@@ -595,13 +762,18 @@ impl KnnIndex {
         let mut q_norm2 = vec![0f32; mb];
         let mut q_scale = vec![0f32; mb];
         center_rows(q, &self.mean, d, &mut qc, &mut q_norm2, &mut q_scale);
+        laps.lap(&mut prof.prepare_s);
+        let mut rescore = Duration::ZERO;
 
         let mut hard: Vec<usize> = (0..mb).collect();
         if let Some(p) = self.pca.as_ref().filter(|_| tracker.worth_trying()) {
             let (yq, yq_norm2, q_resid) = pca::project(q, &self.mean, mb, d, &p.basis, p.r);
+            laps.lap(&mut prof.prepare_s);
             let lb = &mut buf[..mb * n];
             kernel::gemm_abt(lb, &yq, &p.proj, mb, n, p.r);
+            laps.lap(&mut prof.pca_gemm_s);
             kernel::dots_to_lower_bounds(
+                arch,
                 lb,
                 n,
                 &yq_norm2,
@@ -611,6 +783,7 @@ impl KnnIndex {
                 kernel::pca_bound_coeff(p.r),
                 Some((&q_resid, &p.resid)),
             );
+            laps.lap(&mut prof.pca_bounds_s);
             // Rescoring a survivor gathers a whole row (~0.5 µs at d = 1152) where
             // the full GEMM spends ~2d/37 GFLOP/s ≈ 60 ns per row: past ~N/8
             // survivors the full path is cheaper.
@@ -618,6 +791,7 @@ impl KnnIndex {
             hard.clear();
             for i in 0..mb {
                 match kernel::refine(
+                    arch,
                     &lb[i * n..(i + 1) * n],
                     &q[i * d..(i + 1) * d],
                     rows,
@@ -625,6 +799,7 @@ impl KnnIndex {
                     k,
                     excl(i),
                     Some(limit),
+                    laps.rescore_timer(&mut rescore),
                 ) {
                     Refined::Done(items, rescored) => {
                         results[i] = Some(items);
@@ -635,6 +810,10 @@ impl KnnIndex {
                 }
             }
             tracker.record(mb, hard.len());
+            laps.lap(&mut prof.pca_select_s);
+            prof.pca_select_s -= rescore.as_secs_f64();
+            prof.pca_rescore_s = rescore.as_secs_f64();
+            rescore = Duration::ZERO;
         }
 
         if !hard.is_empty() {
@@ -646,9 +825,12 @@ impl KnnIndex {
                 hn.push(q_norm2[i]);
                 hs.push(q_scale[i]);
             }
+            laps.lap(&mut prof.other_s);
             let lb = &mut buf[..h * n];
             kernel::gemm_abt(lb, &hq, &self.centered, h, n, d);
+            laps.lap(&mut prof.full_gemm_s);
             kernel::dots_to_lower_bounds(
+                arch,
                 lb,
                 n,
                 &hn,
@@ -658,8 +840,10 @@ impl KnnIndex {
                 kernel::full_bound_coeff(d),
                 None,
             );
+            laps.lap(&mut prof.full_bounds_s);
             for (t, &i) in hard.iter().enumerate() {
                 match kernel::refine(
+                    arch,
                     &lb[t * n..(t + 1) * n],
                     &q[i * d..(i + 1) * d],
                     rows,
@@ -667,6 +851,7 @@ impl KnnIndex {
                     k,
                     excl(i),
                     None,
+                    laps.rescore_timer(&mut rescore),
                 ) {
                     Refined::Done(items, rescored) => {
                         results[i] = Some(items);
@@ -678,12 +863,16 @@ impl KnnIndex {
                     }
                 }
             }
+            laps.lap(&mut prof.full_select_s);
+            prof.full_select_s -= rescore.as_secs_f64();
+            prof.full_rescore_s = rescore.as_secs_f64();
         }
         let items = results
             .into_iter()
             .flat_map(|r| r.expect("every query of the block is answered"))
             .collect();
-        (items, stats)
+        laps.lap(&mut prof.other_s);
+        (items, stats, profile.then_some(prof))
     }
 
     /// Writes the index to a safetensors file (atomically: a temporary file
