@@ -391,6 +391,141 @@ fn bench_knn_small_run_is_exact() {
     );
 }
 
+/// `distal` with `DISTAL_KNN_KERNEL` set to `kernel` (or removed).
+fn distal_kernel(kernel: Option<&str>, args: &[&str]) -> Output {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_distal"));
+    c.args(args);
+    match kernel {
+        Some(k) => c.env("DISTAL_KNN_KERNEL", k),
+        None => c.env_remove("DISTAL_KNN_KERNEL"),
+    };
+    c.output().expect("the distal binary runs")
+}
+
+#[test]
+fn bench_knn_reports_forces_and_profiles_the_kernel() {
+    use distal_core::knn::Kernel;
+    let tmp = tempfile::tempdir().unwrap();
+    let json = tmp.path().join("bench.json");
+    // Large enough for the PCA bound (d ≥ 256, N ≥ 8192), so both the
+    // profile's pruned phases and the kernel matter.
+    let args = [
+        "bench",
+        "knn",
+        "--n",
+        "8192",
+        "--dim",
+        "256",
+        "--queries",
+        "64",
+        "--repeat",
+        "1",
+        "--no-faiss",
+        "--verify",
+        "8",
+        "--data",
+        "embedding",
+    ];
+    let mut with = args.to_vec();
+    with.extend(["--profile", "--json", p(&json)]);
+    let o = distal_kernel(None, &with);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out = String::from_utf8_lossy(&o.stdout);
+    let best = Kernel::best().name();
+    assert!(
+        out.contains(&format!("kNN kernel {best} (DISTAL_KNN_KERNEL=auto")),
+        "{out}"
+    );
+    assert!(out.contains(&format!("| {best} |")), "{out}");
+    assert!(out.contains("| PCA rescoring |"), "{out}");
+    let runs: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let run = &runs[0];
+    assert_eq!(run["kernel"], best);
+    assert!(
+        run["kernels_supported"]
+            .as_array()
+            .unwrap()
+            .contains(&"scalar".into())
+    );
+    assert!(run["cpu_flags"].is_array());
+    assert!(
+        run["profile"]["pca_rescore_s"].as_f64().unwrap() > 0.0,
+        "{run}"
+    );
+    assert_eq!(run["profile"]["kernel"], best);
+
+    // Forced: the scalar reference, and every kernel the CPU has.
+    for k in Kernel::supported() {
+        let o = distal_kernel(Some(k.name()), &args);
+        assert!(o.status.success(), "{k}: {}", stderr(&o));
+        assert!(
+            String::from_utf8_lossy(&o.stdout).contains(&format!("| {k} |")),
+            "{k}"
+        );
+    }
+    // Unknown, or not on this CPU: a clear error before any work, no panic.
+    let mut refused = vec!["avx9000".to_string()];
+    refused.extend(
+        Kernel::ALL
+            .iter()
+            .filter(|k| !k.is_supported())
+            .map(|k| k.name().to_string()),
+    );
+    for bad in &refused {
+        let o = distal_kernel(Some(bad), &args);
+        assert!(!o.status.success(), "{bad} was accepted");
+        let e = stderr(&o);
+        assert!(
+            e.contains("DISTAL_KNN_KERNEL")
+                && e.contains("supports: scalar")
+                && !e.contains("panicked"),
+            "{bad}: {e}"
+        );
+    }
+}
+
+#[test]
+fn knn_logs_the_kernel_and_refuses_a_bad_one() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (t, q, d) = (
+        tmp.path().join("t.npy"),
+        tmp.path().join("q.npy"),
+        tmp.path().join("d.npy"),
+    );
+    let x: Vec<f32> = (0..40 * 3).map(|i| ((i * 7) % 11) as f32).collect();
+    write(&t, &x, &[40, 3]);
+    write(&q, &x[..5 * 3], &[5, 3]);
+    let args = [
+        "--log",
+        "info",
+        "knn",
+        "--index-features",
+        p(&t),
+        "--query",
+        p(&q),
+        "--k",
+        "3",
+        "--out",
+        p(&d),
+    ];
+    let o = distal_kernel(Some("scalar"), &args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("kNN kernel scalar (DISTAL_KNN_KERNEL=scalar"),
+        "{}",
+        stderr(&o)
+    );
+    let scalar: Vec<f32> = read(&d);
+    let o = distal_kernel(None, &args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(read::<f32>(&d), scalar, "auto and scalar disagree");
+    std::fs::remove_file(&d).unwrap();
+    let o = distal_kernel(Some("sse9"), &args);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("DISTAL_KNN_KERNEL"), "{}", stderr(&o));
+    assert!(!d.exists(), "no output on a refused kernel");
+}
+
 #[test]
 fn sim_commands_work_and_reject_bad_variants() {
     let dir = tempfile::tempdir().unwrap();

@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
-use distal_core::knn::{BuildOptions, KnnIndex, brute};
+use distal_core::knn::{BuildOptions, KnnIndex, SearchOptions, SearchProfile, brute};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
@@ -200,10 +200,22 @@ pub struct BenchKnnArgs {
     /// Also write the results as JSON here.
     #[arg(long, value_name = "FILE")]
     pub json: Option<PathBuf>,
+    /// After the timed searches, run one more with phase timers (projection,
+    /// GEMM, bounds, selection, rescoring) and print where the time went.
+    /// Off by default: the timed searches never read the phase clock.
+    #[arg(long)]
+    pub profile: bool,
 }
 
 #[derive(Serialize)]
 struct KnnRun {
+    /// distal's kNN kernel (`DISTAL_KNN_KERNEL`, else the best supported).
+    kernel: String,
+    /// The kernels this CPU can run.
+    kernels_supported: Vec<String>,
+    /// The CPU's model name (/proc/cpuinfo) and the SIMD features detected.
+    cpu_model: Option<String>,
+    cpu_flags: Vec<&'static str>,
     data: String,
     n: usize,
     dim: usize,
@@ -221,6 +233,17 @@ struct KnnRun {
     verified_queries: usize,
     verified_exact: bool,
     faiss: Option<FaissRun>,
+    /// Phase times of one extra profiled search (`--profile`).
+    profile: Option<SearchProfile>,
+}
+
+/// The CPU's model name (Linux: /proc/cpuinfo), if it can be read.
+fn cpu_model() -> Option<String> {
+    let s = std::fs::read_to_string("/proc/cpuinfo").ok()?;
+    s.lines()
+        .find(|l| l.starts_with("model name"))
+        .and_then(|l| l.split_once(':'))
+        .map(|(_, v)| v.trim().to_string())
 }
 
 #[derive(Serialize)]
@@ -246,6 +269,10 @@ fn knn(a: &BenchKnnArgs) -> Result<()> {
     if a.threads == 0 || a.repeat == 0 || a.k == 0 {
         bail!("--threads, --repeat and --k must be at least 1");
     }
+    let info = distal_core::knn::kernel_info()?;
+    let model = cpu_model();
+    println!("CPU: {}", model.as_deref().unwrap_or("unknown model"));
+    println!("{info}");
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(a.threads)
         .build()
@@ -277,9 +304,9 @@ fn knn(a: &BenchKnnArgs) -> Result<()> {
         }
     }
     println!(
-        "| data | N | d | M | k | threads | distal q/s | faiss q/s | ratio | identical top-k | PCA-64 var. | pruned | build s |"
+        "| data | N | d | M | k | threads | kernel | distal q/s | faiss q/s | ratio | identical top-k | PCA-64 var. | pruned | build s |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     for r in &runs {
         let (fq, ratio, same) = match &r.faiss {
             Some(f) => (
@@ -290,13 +317,14 @@ fn knn(a: &BenchKnnArgs) -> Result<()> {
             None => ("-".into(), "-".into(), "-".into()),
         };
         println!(
-            "| {} | {} | {} | {} | {} | {} | {:.0} | {fq} | {ratio} | {same} | {} | {}/{} | {:.2} |",
+            "| {} | {} | {} | {} | {} | {} | {} | {:.0} | {fq} | {ratio} | {same} | {} | {}/{} | {:.2} |",
             r.data,
             r.n,
             r.dim,
             r.queries,
             r.k,
             r.threads,
+            r.kernel,
             r.distal_qps,
             r.pca_explained
                 .map_or("-".to_string(), |e| format!("{:.0}%", 100.0 * e)),
@@ -304,6 +332,11 @@ fn knn(a: &BenchKnnArgs) -> Result<()> {
             r.queries,
             r.distal_build_s
         );
+    }
+    for r in &runs {
+        if let Some(p) = &r.profile {
+            print_profile(r, p);
+        }
     }
     for r in &runs {
         if !r.verified_exact {
@@ -317,6 +350,27 @@ fn knn(a: &BenchKnnArgs) -> Result<()> {
         distal_core::atomic::write(p, &serde_json::to_vec_pretty(&runs)?)?;
     }
     Ok(())
+}
+
+/// The `--profile` split of one run, as a markdown table.
+fn print_profile(r: &KnnRun, p: &SearchProfile) {
+    let total = p.total_s();
+    println!();
+    println!(
+        "Profile, {} data (kernel {}; one extra search with phase timers: {:.2} s wall, \
+         {:.2} thread-s in the phases; the timed best was {:.2} s):",
+        r.data, r.kernel, p.wall_s, total, r.distal_search_s
+    );
+    println!("| phase | thread-s | share |");
+    println!("|---|---|---|");
+    for (name, s) in p.phases() {
+        if s > 0.0 {
+            println!(
+                "| {name} | {s:.3} | {:.1}% |",
+                100.0 * s / total.max(f64::MIN_POSITIVE)
+            );
+        }
+    }
 }
 
 fn knn_one(a: &BenchKnnArgs, data: &str, x: &[f32], q: &[f32], d: usize) -> Result<KnnRun> {
@@ -340,6 +394,20 @@ fn knn_one(a: &BenchKnnArgs, data: &str, x: &[f32], q: &[f32], d: usize) -> Resu
     }
     pb.finish_and_clear();
     let nn = nn.expect("repeat ≥ 1");
+    let info = distal_core::knn::kernel_info()?;
+    let profile = if a.profile {
+        let opts = SearchOptions {
+            kernel: None,
+            profile: true,
+        };
+        let (prof_nn, p) = index.search_with(q, m, k, None, &opts, &|_| {})?;
+        if prof_nn.rows != nn.rows {
+            bail!("the profiled search returned different neighbours (a bug)");
+        }
+        p
+    } else {
+        None
+    };
 
     // Exactness against the float64 brute force on a spread of queries.
     let step = (m / a.verify.max(1)).max(1);
@@ -358,6 +426,10 @@ fn knn_one(a: &BenchKnnArgs, data: &str, x: &[f32], q: &[f32], d: usize) -> Resu
         Some(run_faiss(a, x, q, n, m, d, &nn.rows, best)?)
     };
     Ok(KnnRun {
+        kernel: info.selected.to_string(),
+        kernels_supported: info.supported.iter().map(|k| k.to_string()).collect(),
+        cpu_model: cpu_model(),
+        cpu_flags: info.cpu_flags,
         data: data.to_string(),
         n,
         dim: d,
@@ -375,6 +447,7 @@ fn knn_one(a: &BenchKnnArgs, data: &str, x: &[f32], q: &[f32], d: usize) -> Resu
         verified_queries: picks.len(),
         verified_exact,
         faiss,
+        profile,
     })
 }
 

@@ -128,6 +128,9 @@ pub fn run(args: &KnnArgs) -> Result<()> {
     if args.k == 0 {
         bail!("--k must be at least 1");
     }
+    // A bad DISTAL_KNN_KERNEL is an error before any work.
+    let kernel = distal_core::knn::kernel_info()?;
+    tracing::info!("{kernel}");
     let query = npy::read_embeddings(&args.query, "the query embeddings")?;
     let (m, qd) = (query.shape[0], query.shape[1]);
     let query_groups = match &args.query_groups {
@@ -244,6 +247,7 @@ pub fn run(args: &KnnArgs) -> Result<()> {
         pruned = nn.stats.pruned_queries,
         full = nn.stats.full_queries,
         pca_explained = ?index.meta().pca_explained,
+        kernel = %kernel.selected,
         "kNN scores written to {}",
         args.out.display()
     );
