@@ -683,7 +683,7 @@ impl KnnIndex {
         let mb = ((1usize << 23) / n).clamp(8, 256).min(m);
         let done = AtomicUsize::new(0);
         let tracker = PruneTracker::default();
-        let blocks: Vec<(Vec<(f64, u32)>, SearchStats, Option<SearchProfile>)> = q
+        let blocks: Vec<BlockAnswer> = q
             .par_chunks(mb * d)
             .enumerate()
             .map_init(Vec::new, |buf, (b, block)| {
@@ -742,7 +742,7 @@ impl KnnIndex {
         buf: &mut Vec<f32>,
         tracker: &PruneTracker,
         profile: bool,
-    ) -> (Vec<(f64, u32)>, SearchStats, Option<SearchProfile>) {
+    ) -> BlockAnswer {
         let mut prof = SearchProfile::default();
         let mut laps = Laps::new(profile);
         let (n, d) = (self.meta.count, self.meta.dim);
@@ -896,6 +896,10 @@ impl KnnIndex {
         store::load(path, false)
     }
 }
+
+/// One block's answer: (distance, row) items, k per query in order, its
+/// counters, and its phase times when profiling.
+type BlockAnswer = (Vec<(f64, u32)>, SearchStats, Option<SearchProfile>);
 
 /// Where [`KnnIndex::assemble`] gets its pruning basis.
 enum BasisSource {

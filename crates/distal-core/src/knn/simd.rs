@@ -2,8 +2,8 @@
 //!
 //! The candidate GEMMs are faer's (which dispatches on the CPU by itself);
 //! the loops around them are distal's: turning dot products into lower
-//! bounds, the filter scans of [`refine`](super::kernel::refine), and the
-//! exact f64 rescoring. Compiled for baseline x86-64 they run in SSE2. This
+//! bounds, the filter scans of the two-round refine (`knn/kernel.rs`), and
+//! the exact f64 rescoring. Compiled for baseline x86-64 they run in SSE2. This
 //! module compiles them again for two x86-64 microarchitecture levels with
 //! [`pulp`], and picks one at run time:
 //!
