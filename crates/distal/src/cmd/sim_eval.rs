@@ -21,7 +21,7 @@ use distal_sim::{EnvConfig, Variant};
 #[derive(Args, Debug)]
 #[command(after_help = "Examples:\n  \
     distal serve --policy runs/experiment/base &\n  \
-    distal sim eval --server ws://127.0.0.1:8000 --task pick_place --episodes 10 --privileged-layout\n  \
+    distal sim eval --server ws://127.0.0.1:8000 --task pick_place --episodes 10\n  \
     distal sim eval --server ws://127.0.0.1:8000 --task all --episodes 5 --label positive --cfg-weight 1.5")]
 pub struct EvalArgs {
     /// The server, ws://host:port.
@@ -52,8 +52,8 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 2)]
     pub wrist_cameras: usize,
     /// Append the ground-truth scene layout to the state (for policies
-    /// trained with the benchmark's privileged layout, the experiment's
-    /// default).
+    /// trained with the experiment's privileged diagnostic,
+    /// `privileged_layout = true`; off in every preset).
     #[arg(long)]
     pub privileged_layout: bool,
     /// Per-request CFG weight (default: the server's).

@@ -182,12 +182,13 @@ pub struct ExperimentConfig {
     pub perturbation_level: u8,
     /// Camera image side, pixels (the policy's input size follows it).
     pub image_size: u32,
-    /// The privileged observation mode: the policy's state carries the
+    /// A diagnostic, off in every preset: the policy's state carries the
     /// ground-truth scene layout (object and goal positions, object angles)
-    /// after the proprioception, besides the images and the prompt. A
-    /// stand-in for a competent pretrained VLA, which a from-scratch pixel
-    /// policy on two CPU cores is not (docs/EXPERIMENT.md has the measured
-    /// pixel-only numbers). The detectors still read the images.
+    /// after the proprioception, besides the images and the prompt. It
+    /// cuts the causal path the paper relies on (visual OOD states lead to
+    /// failures): the policy, the value nets' state input and the post-LM
+    /// features then see the true layout whatever the images show. Use it
+    /// only to separate perception from control (docs/EXPERIMENT.md).
     pub privileged_layout: bool,
     /// Stage 1.
     pub demos: DemoConfig,
@@ -304,16 +305,21 @@ impl ExperimentConfig {
             perturbations: all_perturbations(),
             perturbation_level: 2,
             image_size: 64,
-            privileged_layout: true,
+            // Pixel-only, as the paper's VLA: no simulator state but the
+            // proprioception reaches the policy (issue 18).
+            privileged_layout: false,
             demos: DemoConfig { per_task: 100 },
             policy,
             perception: PerceptionConfig::default(),
             bc: PolicyTrainConfig {
+                // About 15 epochs of the 100 × 6 demonstrations: the base is
+                // pretrained once and shipped (crates/distal/assets/base),
+                // so a run does not pay for it.
                 train: TrainConfig {
-                    steps: 3000,
+                    steps: 12_000,
                     batch_size: 32,
                     lr: 3e-3,
-                    warmup_steps: 150,
+                    warmup_steps: 600,
                     ..TrainConfig::default()
                 },
                 expert_only: false,
@@ -368,10 +374,10 @@ impl ExperimentConfig {
         c.preset = "quick".into();
         c.tasks = vec!["push_block".into(), "pick_place".into()];
         c.perturbations = vec!["camera".into(), "light".into(), "language".into()];
-        c.policy.cameras = 1;
         c.demos.per_task = 40;
-        c.bc.train.steps = 1500;
-        c.bc.train.warmup_steps = 75;
+        // About 80 epochs; shipped pretrained like the paper preset's.
+        c.bc.train.steps = 6000;
+        c.bc.train.warmup_steps = 300;
         c.deploy.episodes_per_variant = 12;
         c.deploy.episodes_per_task = 0;
         c.eval.episodes_per_task = 0;
@@ -998,6 +1004,31 @@ mod tests {
                 ExperimentConfig::with_overrides(&c, &c.to_toml(), Path::new("x.toml")).unwrap();
             assert_eq!(back, c, "{name}");
         }
+    }
+
+    #[test]
+    fn no_preset_gives_the_policy_the_ground_truth_layout() {
+        // Issue 18: pixel-only in every preset; the layout is a diagnostic.
+        for name in ExperimentConfig::PRESETS {
+            let c = ExperimentConfig::preset(name).unwrap();
+            assert!(!c.privileged_layout, "{name}: privileged_layout is on");
+            assert!(!c.deploy.rollout.privileged_layout, "{name}: deploy");
+            assert!(!c.eval.rollout.privileged_layout, "{name}: eval");
+            let p = c.policy_config(10, 16);
+            assert_eq!(p.state_dim, distal_sim::STATE_DIM, "{name}: policy state");
+            assert_eq!(
+                c.value.net.state_dim,
+                distal_sim::STATE_DIM,
+                "{name}: value-net state"
+            );
+        }
+        // The diagnostic still widens the state when asked for.
+        let mut c = ExperimentConfig::tiny();
+        c.privileged_layout = true;
+        assert_eq!(
+            c.policy_config(10, 16).state_dim,
+            distal_sim::STATE_DIM + distal_sim::LAYOUT_DIM
+        );
     }
 
     #[test]
