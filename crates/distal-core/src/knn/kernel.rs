@@ -36,6 +36,21 @@ use pulp::as_arrays;
 
 use super::simd::{Arch, BoundCols, Lanes, RowScalars, f32_at_most};
 
+/// Runs `$scalar` for the scalar kernel, and otherwise the pulp operation
+/// `$op` (built from `$s`, the kernel's token) compiled for that kernel's
+/// instruction set: one source for every x86 kernel.
+macro_rules! dispatch {
+    ($arch:expr, $scalar:expr, |$s:ident| $op:expr) => {
+        match $arch {
+            Arch::Scalar => $scalar,
+            #[cfg(target_arch = "x86_64")]
+            Arch::V3($s) => $s.vectorize($op),
+            #[cfg(target_arch = "x86_64")]
+            Arch::V4($s) => $s.vectorize($op),
+        }
+    };
+}
+
 /// Unit roundoff of f32 (2⁻²⁴).
 pub(crate) const U32: f64 = 5.960_464_477_539_063e-8;
 
@@ -190,10 +205,10 @@ pub(crate) fn refine(
     limit: Option<usize>,
     rescore_time: Option<&mut Duration>,
 ) -> Refined {
-    match arch {
-        Arch::Scalar => refine_scalar(lb, q, rows, d, k, exclusion, limit, rescore_time),
-        #[cfg(target_arch = "x86_64")]
-        Arch::V3(s) => s.vectorize(RefineOp {
+    dispatch!(
+        arch,
+        refine_scalar(lb, q, rows, d, k, exclusion, limit, rescore_time),
+        |s| RefineOp {
             lanes: s,
             lb,
             q,
@@ -203,20 +218,8 @@ pub(crate) fn refine(
             exclusion,
             limit,
             timer: rescore_time,
-        }),
-        #[cfg(target_arch = "x86_64")]
-        Arch::V4(s) => s.vectorize(RefineOp {
-            lanes: s,
-            lb,
-            q,
-            rows,
-            d,
-            k,
-            exclusion,
-            limit,
-            timer: rescore_time,
-        }),
-    }
+        }
+    )
 }
 
 /// [`refine_lanes`] as the operation pulp's `vectorize` compiles for a
@@ -559,12 +562,12 @@ pub(crate) fn dots_to_lower_bounds(
     };
     #[cfg(not(target_arch = "x86_64"))]
     let _ = (q_rho, x);
-    match arch {
-        Arch::Scalar => dots_to_lower_bounds_scalar(
+    dispatch!(
+        arch,
+        dots_to_lower_bounds_scalar(
             block, n, q_norm2, x_norm2, q_scale, x_scale, coeff, residual,
         ),
-        #[cfg(target_arch = "x86_64")]
-        Arch::V3(s) => s.vectorize(BoundsOp {
+        |s| BoundsOp {
             lanes: s,
             block,
             n,
@@ -573,19 +576,8 @@ pub(crate) fn dots_to_lower_bounds(
             q_rho,
             x,
             coeff,
-        }),
-        #[cfg(target_arch = "x86_64")]
-        Arch::V4(s) => s.vectorize(BoundsOp {
-            lanes: s,
-            block,
-            n,
-            q_norm2,
-            q_scale,
-            q_rho,
-            x,
-            coeff,
-        }),
-    }
+        }
+    )
 }
 
 /// [`bounds_lanes`] as a pulp operation (see [`RefineOp`]).
@@ -701,13 +693,7 @@ mod tests {
     }
 
     fn sq_dist_with(arch: Arch, a: &[f32], b: &[f32]) -> f64 {
-        match arch {
-            Arch::Scalar => sq_dist_f64(a, b),
-            #[cfg(target_arch = "x86_64")]
-            Arch::V3(s) => s.vectorize(|| s.sq_dist(a, b)),
-            #[cfg(target_arch = "x86_64")]
-            Arch::V4(s) => s.vectorize(|| s.sq_dist(a, b)),
-        }
+        dispatch!(arch, sq_dist_f64(a, b), |s| || s.sq_dist(a, b))
     }
 
     fn rand_vec(rng: &mut rand_chacha::ChaCha8Rng, len: usize, scale: f32) -> Vec<f32> {

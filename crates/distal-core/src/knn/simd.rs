@@ -385,6 +385,22 @@ mod x86 {
         }
     }
 
+    /// The bit mask of the 32 lanes of `v` that compare by `P` (an AVX
+    /// comparison predicate) against `t`, lane `i` in bit `i`.
+    #[inline(always)]
+    fn mask_cmp<const P: i32>(s: V3, v: &[f32; 32], t: f32) -> u32 {
+        let avx = s.avx;
+        let tv = avx._mm256_set1_ps(t);
+        let (c, _) = as_arrays::<8, f32>(v);
+        let mut m = 0u32;
+        for (i, c) in c.iter().enumerate() {
+            let c: __m256 = cast(*c);
+            let bits = avx._mm256_movemask_ps(avx._mm256_cmp_ps::<P>(c, tv));
+            m |= (bits as u32) << (8 * i);
+        }
+        m
+    }
+
     impl Lanes for V3 {
         #[inline(always)]
         fn sq_dist(self, a: &[f32], b: &[f32]) -> f64 {
@@ -413,30 +429,12 @@ mod x86 {
 
         #[inline(always)]
         fn mask_le(self, v: &[f32; 32], t: f32) -> u32 {
-            let avx = self.avx;
-            let tv = avx._mm256_set1_ps(t);
-            let (c, _) = as_arrays::<8, f32>(v);
-            let mut m = 0u32;
-            for (i, c) in c.iter().enumerate() {
-                let c: __m256 = cast(*c);
-                let bits = avx._mm256_movemask_ps(avx._mm256_cmp_ps::<_CMP_LE_OQ>(c, tv));
-                m |= (bits as u32) << (8 * i);
-            }
-            m
+            mask_cmp::<_CMP_LE_OQ>(self, v, t)
         }
 
         #[inline(always)]
         fn mask_lt(self, v: &[f32; 32], t: f32) -> u32 {
-            let avx = self.avx;
-            let tv = avx._mm256_set1_ps(t);
-            let (c, _) = as_arrays::<8, f32>(v);
-            let mut m = 0u32;
-            for (i, c) in c.iter().enumerate() {
-                let c: __m256 = cast(*c);
-                let bits = avx._mm256_movemask_ps(avx._mm256_cmp_ps::<_CMP_LT_OQ>(c, tv));
-                m |= (bits as u32) << (8 * i);
-            }
-            m
+            mask_cmp::<_CMP_LT_OQ>(self, v, t)
         }
 
         #[inline(always)]

@@ -1273,12 +1273,12 @@ mod tests {
         let base = ExperimentConfig::quick();
         let c = ExperimentConfig::with_overrides(
             &base,
-            "seed = 7\n[bc.train]\nsteps = 120\n",
+            "seed = 7\n[bc.train]\nsteps = 420\n",
             Path::new("o.toml"),
         )
         .unwrap();
         assert_eq!(c.seed, 7);
-        assert_eq!(c.bc.train.steps, 120);
+        assert_eq!(c.bc.train.steps, 420);
         assert_eq!(c.bc.train.lr, base.bc.train.lr);
         let err = ExperimentConfig::with_overrides(
             &base,
