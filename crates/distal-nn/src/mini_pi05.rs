@@ -230,11 +230,7 @@ impl PrefixCache {
     /// holds the table and one chunk, not every chunk and their
     /// concatenation.
     pub fn alloc_rows(&self, rows: usize) -> Result<Self> {
-        let z = |t: &Tensor| {
-            let mut dims = t.dims().to_vec();
-            dims[0] = rows;
-            Tensor::zeros(dims, t.dtype(), t.device())
-        };
+        let z = |t: &Tensor| crate::nn::zeros_with_batch(t, rows);
         let mut hidden = self.hidden.dims().to_vec();
         hidden[0] = rows;
         hidden[1] = 0;

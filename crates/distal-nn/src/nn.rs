@@ -351,6 +351,13 @@ pub fn repeat_blocks(t: &Tensor, parts: usize, times: usize) -> Result<Tensor> {
 #[derive(Debug, Clone)]
 pub struct LayerKv(Vec<(Tensor, Tensor)>);
 
+/// Zeros shaped like `t` but for its first (batch) dimension, `rows`.
+pub fn zeros_with_batch(t: &Tensor, rows: usize) -> Result<Tensor> {
+    let mut dims = t.dims().to_vec();
+    dims[0] = rows;
+    Tensor::zeros(dims, t.dtype(), t.device())
+}
+
 impl LayerKv {
     /// The keys and values `(k, v)` of every layer, in order.
     pub fn new(kv: Vec<(Tensor, Tensor)>) -> Self {
@@ -385,11 +392,7 @@ impl LayerKv {
     /// shaped like these but for the batch (to fill with
     /// [`LayerKv::set_rows`]).
     pub fn alloc_rows(&self, rows: usize) -> Result<Self> {
-        let z = |t: &Tensor| {
-            let mut dims = t.dims().to_vec();
-            dims[0] = rows;
-            Tensor::zeros(dims, t.dtype(), t.device())
-        };
+        let z = |t: &Tensor| zeros_with_batch(t, rows);
         let kv = self.0.iter().map(|(k, v)| Ok((z(k)?, z(v)?)));
         Ok(Self(kv.collect::<Result<_>>()?))
     }

@@ -11,7 +11,7 @@
 //! state-based ceiling, then ROUNDS of DAgger (PER_ROUND policy rollouts
 //! labelled by the expert, aggregated, training continued).
 //!
-//! One candle thread (RAYON_NUM_THREADS) unless set. `CEILING_TRACE=1`
+//! candle's threads follow RAYON_NUM_THREADS (the documented runs used 1). `CEILING_TRACE=1`
 //! prints where each failed episode ended (object 0 against goal 0);
 //! `CEILING_TRACE_SEED=S` prints episode S step by step, the policy's
 //! action beside the expert's on the same state.

@@ -51,7 +51,7 @@ use kernel::{Exclusion, Refined};
 use pca::Pca;
 use simd::Arch;
 
-pub use simd::{KERNEL_ENV, Kernel, KernelInfo, cpu_flags, kernel_info};
+pub use simd::{KERNEL_ENV, Kernel, KernelInfo, cpu_flags, cpu_model, kernel_info};
 pub use store::INDEX_FORMAT;
 
 /// Distance between embeddings.
@@ -625,11 +625,7 @@ impl KnnIndex {
             invalid(format!(
                 "the {kernel} kNN kernel cannot run on this CPU (it needs {}); this CPU supports: {}",
                 kernel.requires(),
-                Kernel::supported()
-                    .iter()
-                    .map(|k| k.name())
-                    .collect::<Vec<_>>()
-                    .join(", ")
+                simd::supported_list()
             ))
         })?;
         let (n, d) = (self.meta.count, self.meta.dim);

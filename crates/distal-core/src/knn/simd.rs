@@ -140,7 +140,8 @@ impl std::fmt::Display for Kernel {
     }
 }
 
-fn supported_list() -> String {
+/// The kernels this CPU can run, as `scalar, v3, …` (for error messages).
+pub(crate) fn supported_list() -> String {
     Kernel::supported()
         .iter()
         .map(|k| k.name())
@@ -194,6 +195,16 @@ pub fn kernel_info() -> Result<KernelInfo> {
         supported: Kernel::supported(),
         cpu_flags: cpu_flags(),
     })
+}
+
+/// The CPU's model name (Linux: the first `model name` of /proc/cpuinfo),
+/// if it can be read.
+pub fn cpu_model() -> Option<String> {
+    let s = std::fs::read_to_string("/proc/cpuinfo").ok()?;
+    s.lines()
+        .find(|l| l.starts_with("model name"))
+        .and_then(|l| l.split_once(':'))
+        .map(|(_, v)| v.trim().to_string())
 }
 
 /// The SIMD-relevant CPU features detected at run time.
@@ -401,6 +412,19 @@ mod x86 {
         m
     }
 
+    /// [`mask_cmp`] with AVX-512's mask registers (two 16-lane halves).
+    #[inline(always)]
+    fn mask_cmp_512<const P: i32>(s: V4, v: &[f32; 32], t: f32) -> u32 {
+        let f = s.avx512f;
+        let tv = f._mm512_set1_ps(t);
+        let (c, _) = as_arrays::<16, f32>(v);
+        let lo: __m512 = cast(c[0]);
+        let hi: __m512 = cast(c[1]);
+        let ml = f._mm512_cmp_ps_mask::<P>(lo, tv);
+        let mh = f._mm512_cmp_ps_mask::<P>(hi, tv);
+        u32::from(ml) | (u32::from(mh) << 16)
+    }
+
     impl Lanes for V3 {
         #[inline(always)]
         fn sq_dist(self, a: &[f32], b: &[f32]) -> f64 {
@@ -461,26 +485,12 @@ mod x86 {
 
         #[inline(always)]
         fn mask_le(self, v: &[f32; 32], t: f32) -> u32 {
-            let f = self.avx512f;
-            let tv = f._mm512_set1_ps(t);
-            let (c, _) = as_arrays::<16, f32>(v);
-            let lo: __m512 = cast(c[0]);
-            let hi: __m512 = cast(c[1]);
-            let ml = f._mm512_cmp_ps_mask::<_CMP_LE_OQ>(lo, tv);
-            let mh = f._mm512_cmp_ps_mask::<_CMP_LE_OQ>(hi, tv);
-            u32::from(ml) | (u32::from(mh) << 16)
+            mask_cmp_512::<_CMP_LE_OQ>(self, v, t)
         }
 
         #[inline(always)]
         fn mask_lt(self, v: &[f32; 32], t: f32) -> u32 {
-            let f = self.avx512f;
-            let tv = f._mm512_set1_ps(t);
-            let (c, _) = as_arrays::<16, f32>(v);
-            let lo: __m512 = cast(c[0]);
-            let hi: __m512 = cast(c[1]);
-            let ml = f._mm512_cmp_ps_mask::<_CMP_LT_OQ>(lo, tv);
-            let mh = f._mm512_cmp_ps_mask::<_CMP_LT_OQ>(hi, tv);
-            u32::from(ml) | (u32::from(mh) << 16)
+            mask_cmp_512::<_CMP_LT_OQ>(self, v, t)
         }
 
         #[inline(always)]

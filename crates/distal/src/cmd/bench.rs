@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
-use distal_core::knn::{BuildOptions, KnnIndex, SearchOptions, SearchProfile, brute};
+use distal_core::knn::{BuildOptions, KnnIndex, SearchOptions, SearchProfile, brute, cpu_model};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
@@ -235,15 +235,6 @@ struct KnnRun {
     faiss: Option<FaissRun>,
     /// Phase times of one extra profiled search (`--profile`).
     profile: Option<SearchProfile>,
-}
-
-/// The CPU's model name (Linux: /proc/cpuinfo), if it can be read.
-fn cpu_model() -> Option<String> {
-    let s = std::fs::read_to_string("/proc/cpuinfo").ok()?;
-    s.lines()
-        .find(|l| l.starts_with("model name"))
-        .and_then(|l| l.split_once(':'))
-        .map(|(_, v)| v.trim().to_string())
 }
 
 #[derive(Serialize)]

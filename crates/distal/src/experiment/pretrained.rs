@@ -283,14 +283,6 @@ pub fn manifest_of(
 
 /// The CPU model and the thread count, for the manifest.
 fn machine() -> String {
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split(':').nth(1))
-                .map(|m| m.trim().to_string())
-        })
-        .unwrap_or_else(|| std::env::consts::ARCH.to_string());
+    let cpu = distal_core::knn::cpu_model().unwrap_or_else(|| std::env::consts::ARCH.to_string());
     format!("{cpu}, {} thread(s)", rayon::current_num_threads())
 }
