@@ -4,7 +4,7 @@
 #![cfg(feature = "ann")]
 
 use distal_core::knn::ann::{AnnBuilder, AnnIndex, AnnOptions};
-use distal_core::knn::approx::{ChunkedExact, compare};
+use distal_core::knn::approx::{ChunkedExact, SliceRows, compare};
 use distal_core::knn::{BuildOptions, Metric, Neighbors, Reduce, SearchStats, brute};
 
 /// Clustered data: 20 centres in d dims, rows scattered around them.
@@ -114,6 +114,129 @@ fn reduced_dimension_underestimates_distances() {
     let c = compare(&nn, &exact(&x, &q, d, k), Reduce::Mean).unwrap();
     // A projection only shrinks distances (up to f16 rounding).
     assert!(c.score_rel_bias < 0.0, "bias {}", c.score_rel_bias);
+}
+
+/// Re-ranking reads the true rows: every returned distance is the exact
+/// search's for that row (same f64 bits as the exact index), the PCA
+/// reduction's underestimate is gone, and the score can only err upwards.
+#[test]
+fn reranked_search_has_exact_distances_and_no_reduction_bias() {
+    let (n, m, d, k) = (2000, 30, 32, 10);
+    let x = data(n, d, 3);
+    let q = data(m, d, 4);
+    let opts = AnnOptions {
+        reduce_dim: Some(8),
+        ..AnnOptions::default()
+    };
+    let index = build(&x, n, d, 2000, &opts);
+    let src = SliceRows::new(&x, d).unwrap();
+    index.check_source(&src, 16).unwrap();
+    let want = exact(&x, &q, d, k);
+    let plain = compare(
+        &index.search(&q, m, k, &|_| {}).unwrap(),
+        &want,
+        Reduce::Mean,
+    )
+    .unwrap();
+    let nn = index.search_reranked(&q, m, k, 40, &src, &|_| {}).unwrap();
+    let c = compare(&nn, &want, Reduce::Mean).unwrap();
+    // The exact index's distance of each returned row.
+    let full = exact(&x, &q, d, n);
+    for i in 0..m {
+        for t in 0..k {
+            let r = nn.rows[i * k + t];
+            let at = full.rows[i * n..(i + 1) * n]
+                .iter()
+                .position(|&x| x == r)
+                .unwrap();
+            let e = full.sq_dists[i * n + at];
+            assert!(
+                (nn.sq_dists[i * k + t] - e).abs() <= 1e-12 * e,
+                "query {i} row {r}"
+            );
+        }
+        assert!(
+            nn.sq_dists[i * k..(i + 1) * k]
+                .windows(2)
+                .all(|w| w[0] <= w[1])
+        );
+    }
+    assert!(
+        plain.score_rel_bias < 0.0,
+        "plain bias {}",
+        plain.score_rel_bias
+    );
+    assert!(
+        c.score_rel_bias >= 0.0,
+        "reranked bias {}",
+        c.score_rel_bias
+    );
+    assert!(
+        c.score_rel_err_mean < plain.score_rel_err_mean,
+        "reranked {} plain {}",
+        c.score_rel_err_mean,
+        plain.score_rel_err_mean
+    );
+    assert!(c.recall >= plain.recall);
+    // Fewer candidates than k cannot work.
+    let e = index
+        .search_reranked(&q, m, k, k - 1, &src, &|_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("cannot give k = 10"), "{e}");
+}
+
+/// The re-ranking source must be the rows the index was built from.
+#[test]
+fn check_source_refuses_other_rows() {
+    let (n, d) = (500, 16);
+    let x = data(n, d, 5);
+    for reduce_dim in [None, Some(4)] {
+        let opts = AnnOptions {
+            reduce_dim,
+            ..AnnOptions::default()
+        };
+        let index = build(&x, n, d, 500, &opts);
+        index
+            .check_source(&SliceRows::new(&x, d).unwrap(), 16)
+            .unwrap();
+        // Other features of the same shape.
+        let other = data(n, d, 6);
+        let e = index
+            .check_source(&SliceRows::new(&other, d).unwrap(), 16)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("do not match the index: row 0"), "{e}");
+        // The same rows in another order (two shards swapped).
+        let mut swapped = x[250 * d..].to_vec();
+        swapped.extend_from_slice(&x[..250 * d]);
+        let e = index
+            .check_source(&SliceRows::new(&swapped, d).unwrap(), 16)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("do not match the index"), "{e}");
+        // Fewer rows.
+        let e = index
+            .check_source(&SliceRows::new(&x[..100 * d], d).unwrap(), 16)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("100 rows of dimension 16, the index holds 500"),
+            "{e}"
+        );
+        let e = index
+            .search_reranked(
+                &x[..d],
+                1,
+                10,
+                40,
+                &SliceRows::new(&x[..100 * d], d).unwrap(),
+                &|_| {},
+            )
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("holds 100 rows"), "{e}");
+    }
 }
 
 #[test]

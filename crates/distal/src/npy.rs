@@ -110,32 +110,11 @@ pub fn read_embeddings(path: &Path, what: &str) -> Result<Array<f32>> {
                 path.display()
             )
         })?;
-    let t = match tensors.get("features") {
-        Some(t) => t,
-        None => {
-            let two_d: Vec<&String> = tensors
-                .iter()
-                .filter(|(_, t)| t.rank() == 2)
-                .map(|(k, _)| k)
-                .collect();
-            match two_d.as_slice() {
-                [only] => &tensors[*only],
-                _ => {
-                    let mut names: Vec<&String> = tensors.keys().collect();
-                    names.sort();
-                    bail!(
-                        "{} ({what}): no tensor `features` (tensors: {})",
-                        path.display(),
-                        names
-                            .iter()
-                            .map(|s| s.as_str())
-                            .collect::<Vec<_>>()
-                            .join(", ")
-                    );
-                }
-            }
-        }
-    };
+    let ranks: Vec<(&str, usize)> = tensors
+        .iter()
+        .map(|(k, t)| (k.as_str(), t.rank()))
+        .collect();
+    let t = &tensors[features_tensor(path, what, &ranks)?];
     if t.dtype() != candle_core::DType::F32 {
         bail!(
             "{} ({what}): dtype is {:?}, expected F32",
@@ -158,6 +137,31 @@ pub fn read_embeddings(path: &Path, what: &str) -> Result<Array<f32>> {
         data,
         shape: vec![n, d],
     })
+}
+
+/// Which tensor of a safetensors file holds the embeddings: `features`, or
+/// the only 2-D tensor; otherwise an error listing the tensors.
+fn features_tensor<'a>(path: &Path, what: &str, ranks: &[(&'a str, usize)]) -> Result<&'a str> {
+    if let Some((name, _)) = ranks.iter().find(|(n, _)| *n == "features") {
+        return Ok(name);
+    }
+    let two_d: Vec<&str> = ranks
+        .iter()
+        .filter(|(_, r)| *r == 2)
+        .map(|(n, _)| *n)
+        .collect();
+    match two_d.as_slice() {
+        [only] => Ok(only),
+        _ => {
+            let mut names: Vec<&str> = ranks.iter().map(|(n, _)| *n).collect();
+            names.sort_unstable();
+            bail!(
+                "{} ({what}): no tensor `features` (tensors: {})",
+                path.display(),
+                names.join(", ")
+            );
+        }
+    }
 }
 
 fn check_finite_matrix(path: &Path, what: &str, data: &[f32], cols: usize) -> Result<()> {
@@ -448,5 +452,290 @@ impl F32Shard {
             }
         }
         Ok(())
+    }
+}
+
+/// Index embeddings, one or several float32 shards, memory-mapped and read
+/// by row number: what `distal knn --approx` re-ranks its candidates
+/// against. Shards are `.npy` (little-endian `<f4`, C order) or
+/// `.safetensors` (an F32 tensor as [`read_embeddings`] picks it); rows
+/// number on across shards in the order given. Only the rows read are
+/// paged in; nothing is written.
+#[cfg_attr(not(feature = "ann"), allow(dead_code))] // used by the `ann` feature's paths
+pub struct MappedRows {
+    shards: Vec<MappedShard>,
+    /// First global row of each shard.
+    starts: Vec<usize>,
+    rows: usize,
+    cols: usize,
+    what: String,
+}
+
+struct MappedShard {
+    path: std::path::PathBuf,
+    map: memmap2::Mmap,
+    /// Byte offset of the first value.
+    offset: usize,
+    rows: usize,
+}
+
+#[cfg_attr(not(feature = "ann"), allow(dead_code))] // used by the `ann` feature's paths
+impl MappedRows {
+    /// Maps every shard and checks its header: dtype, byte order, rank,
+    /// size, and one dimension across all. `what` names them in errors.
+    pub fn open(paths: &[std::path::PathBuf], what: &str) -> Result<Self> {
+        if paths.is_empty() {
+            bail!("{what}: no shard given");
+        }
+        let mut shards = Vec::with_capacity(paths.len());
+        let mut starts = Vec::with_capacity(paths.len());
+        let (mut rows, mut cols) = (0usize, None);
+        for p in paths {
+            let (shard, c) = map_shard(p, what)?;
+            if let Some(d) = cols.filter(|&d| d != c) {
+                bail!(
+                    "{} ({what}): dimension {c}, the shards before it have {d}",
+                    p.display()
+                );
+            }
+            cols = Some(c);
+            starts.push(rows);
+            rows += shard.rows;
+            shards.push(shard);
+        }
+        Ok(Self {
+            shards,
+            starts,
+            rows,
+            cols: cols.expect("at least one shard"),
+            what: what.to_string(),
+        })
+    }
+}
+
+fn map_shard(path: &Path, what: &str) -> Result<(MappedShard, usize)> {
+    let file =
+        std::fs::File::open(path).with_context(|| format!("{}: cannot open", path.display()))?;
+    // SAFETY: `Mmap::map` is unsafe because the mapped bytes could change
+    // (or vanish, if the file is truncated) while mapped, if another process
+    // modified the file. distal never writes its inputs; modifying embedding
+    // files while distal reads them is unsupported (docs/FORMATS.md), as for
+    // the index files. The mapping is only read, through bounds-checked
+    // slices.
+    let map = unsafe { memmap2::Mmap::map(&file) }
+        .with_context(|| format!("{}: cannot map", path.display()))?;
+    let (offset, rows, cols) = if path.extension().is_some_and(|e| e == "safetensors") {
+        let st = safetensors::SafeTensors::deserialize(&map).with_context(|| {
+            format!(
+                "{} ({what}): not a readable safetensors file",
+                path.display()
+            )
+        })?;
+        let ranks: Vec<(&str, usize)> = st.iter().map(|(n, v)| (n, v.shape().len())).collect();
+        let name = features_tensor(path, what, &ranks)?;
+        let v = st.tensor(name)?;
+        if v.dtype() != safetensors::Dtype::F32 {
+            bail!(
+                "{} ({what}): dtype is {:?}, expected F32",
+                path.display(),
+                v.dtype()
+            );
+        }
+        let [n, d] = v.shape() else {
+            bail!(
+                "{} ({what}): shape is {:?}, expected 2-D (rows, dim)",
+                path.display(),
+                v.shape()
+            );
+        };
+        let offset = v.data().as_ptr() as usize - map.as_ptr() as usize;
+        (offset, *n, *d)
+    } else {
+        let npy = open(path)?;
+        let shape = f32_matrix_shape(path, what, &npy)?;
+        let (_, _, descr) = type_of(path, &npy)?;
+        if !descr.starts_with('<') {
+            bail!(
+                "{} ({what}): dtype is {descr}, big-endian; re-ranking maps little-endian <f4 \
+                 (convert with a.astype('<f4'))",
+                path.display()
+            );
+        }
+        // `open` checked that the data is exactly the shape's bytes, to the end.
+        let bytes = shape[0] * shape[1] * 4;
+        (map.len() - bytes, shape[0], shape[1])
+    };
+    if rows == 0 || cols == 0 {
+        bail!(
+            "{} ({what}): empty (shape [{rows}, {cols}])",
+            path.display()
+        );
+    }
+    Ok((
+        MappedShard {
+            path: path.to_path_buf(),
+            map,
+            offset,
+            rows,
+        },
+        cols,
+    ))
+}
+
+impl distal_core::knn::approx::RowSource for MappedRows {
+    fn len(&self) -> usize {
+        self.rows
+    }
+
+    fn dim(&self) -> usize {
+        self.cols
+    }
+
+    fn read_row(&self, i: usize, out: &mut [f32]) -> distal_core::Result<()> {
+        let bad = |msg: String| distal_core::Error::Invalid(msg);
+        if i >= self.rows || out.len() != self.cols {
+            return Err(bad(format!(
+                "{}: row {i} of {} rows, dimension {} (asked for {})",
+                self.what,
+                self.rows,
+                self.cols,
+                out.len()
+            )));
+        }
+        let s = self.starts.partition_point(|&st| st <= i) - 1;
+        let (shard, local) = (&self.shards[s], i - self.starts[s]);
+        let at = shard.offset + local * self.cols * 4;
+        let bytes = shard.map.get(at..at + self.cols * 4).ok_or_else(|| {
+            bad(format!(
+                "{} ({}): row {local} is past the end of the file",
+                shard.path.display(),
+                self.what
+            ))
+        })?;
+        for (o, b) in out.iter_mut().zip(bytes.chunks_exact(4)) {
+            *o = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+        }
+        if let Some(c) = out.iter().position(|v| !v.is_finite()) {
+            return Err(bad(format!(
+                "{} ({}): non-finite value ({}) at row {local}, column {c}",
+                shard.path.display(),
+                self.what,
+                out[c]
+            )));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use distal_core::knn::approx::RowSource;
+
+    fn rows(n: usize, d: usize, seed: f32) -> Vec<f32> {
+        (0..n * d).map(|i| seed + i as f32 * 0.25).collect()
+    }
+
+    fn save(path: &Path, data: &[f32], shape: &[usize]) {
+        write_pending(path, data, shape).unwrap().commit().unwrap();
+    }
+
+    /// A `.npy` file written byte by byte, with any dtype descriptor.
+    fn raw_npy(path: &Path, descr: &str, shape: (usize, usize), data: &[u8]) {
+        let mut h = format!(
+            "{{'descr': '{descr}', 'fortran_order': False, 'shape': ({}, {}), }}",
+            shape.0, shape.1
+        );
+        while (10 + h.len() + 1) % 64 != 0 {
+            h.push(' ');
+        }
+        h.push('\n');
+        let mut b = b"\x93NUMPY\x01\x00".to_vec();
+        b.extend_from_slice(&(h.len() as u16).to_le_bytes());
+        b.extend_from_slice(h.as_bytes());
+        b.extend_from_slice(data);
+        std::fs::write(path, b).unwrap();
+    }
+
+    #[test]
+    fn mapped_rows_number_on_across_npy_and_safetensors_shards() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = 5;
+        let (a, b, c) = (rows(3, d, 0.0), rows(4, d, 100.0), rows(2, d, -50.0));
+        let (pa, pb, pc) = (
+            dir.path().join("a.npy"),
+            dir.path().join("b.safetensors"),
+            dir.path().join("c.npy"),
+        );
+        save(&pa, &a, &[3, d]);
+        let bytes: Vec<u8> = b.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let view =
+            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![4, d], &bytes)
+                .unwrap();
+        // Another tensor first, so the features do not start at the data's start.
+        let other = [1u8, 2, 3];
+        let extra =
+            safetensors::tensor::TensorView::new(safetensors::Dtype::U8, vec![3], &other).unwrap();
+        safetensors::serialize_to_file([("aaa", extra), ("features", view)], None, &pb).unwrap();
+        save(&pc, &c, &[2, d]);
+        let m = MappedRows::open(&[pa, pb, pc], "test rows").unwrap();
+        assert_eq!((m.len(), m.dim()), (9, d));
+        let all: Vec<f32> = [a, b, c].concat();
+        let mut out = vec![0f32; d];
+        for i in 0..9 {
+            m.read_row(i, &mut out).unwrap();
+            assert_eq!(out, all[i * d..(i + 1) * d], "row {i}");
+        }
+        let e = m.read_row(9, &mut out).unwrap_err().to_string();
+        assert!(e.contains("row 9 of 9 rows"), "{e}");
+    }
+
+    #[test]
+    fn mapped_rows_refuse_what_they_cannot_map_naming_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = 3;
+        let good = dir.path().join("good.npy");
+        save(&good, &rows(2, d, 0.0), &[2, d]);
+        let wide = dir.path().join("wide.npy");
+        save(&wide, &rows(2, d + 1, 0.0), &[2, d + 1]);
+        let e = MappedRows::open(&[good.clone(), wide], "t")
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("wide.npy") && e.contains("dimension 4"), "{e}");
+
+        let be = dir.path().join("be.npy");
+        let data: Vec<u8> = rows(2, d, 0.0)
+            .iter()
+            .flat_map(|v| v.to_be_bytes())
+            .collect();
+        raw_npy(&be, ">f4", (2, d), &data);
+        let e = format!("{:#}", MappedRows::open(&[be], "t").err().unwrap());
+        assert!(e.contains("be.npy") && e.contains("big-endian"), "{e}");
+
+        let f64s = dir.path().join("f64.npy");
+        write_pending(&f64s, &[0f64; 6], &[2, d])
+            .unwrap()
+            .commit()
+            .unwrap();
+        let e = format!("{:#}", MappedRows::open(&[f64s], "t").err().unwrap());
+        assert!(
+            e.contains("f64.npy") && e.contains("expected float32"),
+            "{e}"
+        );
+
+        let mut v = rows(2, d, 0.0);
+        v[d + 2] = f32::INFINITY;
+        let nan = dir.path().join("inf.npy");
+        save(&nan, &v, &[2, d]);
+        let m = MappedRows::open(&[good, nan], "t").unwrap();
+        let mut out = vec![0f32; d];
+        m.read_row(2, &mut out).unwrap();
+        let e = m.read_row(3, &mut out).unwrap_err().to_string();
+        assert!(
+            e.contains("inf.npy") && e.contains("row 1, column 2"),
+            "{e}"
+        );
+        assert!(MappedRows::open(&[], "t").is_err());
     }
 }

@@ -125,25 +125,58 @@ fn approx_reports_recall_and_score_error_as_brute_force_gives_them() {
         .unwrap()
         .into_vec()
         .unwrap();
+    assert_eq!(report["rerank"], 4 * k, "re-ranking is on by default");
     let mut hits = 0;
     let mut rel = 0.0;
+    let mut whole = 0;
     for i in 0..m {
         let e = &rows[i * k..(i + 1) * k];
-        hits += got_rows[i * k..(i + 1) * k]
+        let h = got_rows[i * k..(i + 1) * k]
             .iter()
             .filter(|r| e.contains(r))
             .count();
+        hits += h;
         let se: f64 = sq[i * k..(i + 1) * k].iter().map(|s| s.sqrt()).sum::<f64>() / k as f64;
         rel += (f64::from(got_d[i]) - se).abs() / se;
+        // Re-ranked distances are exact: a query whose k neighbours were all
+        // found has the exact score, and a miss can only raise it.
+        if h == k {
+            whole += 1;
+            assert!((f64::from(got_d[i]) - se).abs() <= 1e-6 * se, "query {i}");
+        } else {
+            assert!(f64::from(got_d[i]) >= se * (1.0 - 1e-6), "query {i}");
+        }
     }
+    assert!(whole > 0);
+    assert!(check["score_rel_bias"].as_f64().unwrap() >= 0.0);
     let recall = hits as f64 / (m * k) as f64;
     assert!((check["recall"].as_f64().unwrap() - recall).abs() < 1e-12);
     // The reported error is of the f64 scores; the file holds them as f32.
     assert!((check["score_rel_err_mean"].as_f64().unwrap() - rel / m as f64).abs() < 1e-6);
     assert!(recall > 0.5, "recall {recall}");
 
-    // The saved index gives the same scores.
+    // The saved index, re-ranked against the same shards, gives the same
+    // scores.
     let out2 = dir.path().join("d2.npy");
+    let o = distal(&[
+        "knn",
+        "--approx",
+        "--index",
+        p(&nn),
+        "--rerank-from",
+        p(&t0),
+        "--rerank-from",
+        p(&t1),
+        "--query",
+        p(&qf),
+        "--out",
+        p(&out2),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(std::fs::read(&out).unwrap(), std::fs::read(&out2).unwrap());
+
+    // Without the shards it searches the stored vectors only.
+    let out3 = dir.path().join("d3.npy");
     let o = distal(&[
         "knn",
         "--approx",
@@ -152,10 +185,34 @@ fn approx_reports_recall_and_score_error_as_brute_force_gives_them() {
         "--query",
         p(&qf),
         "--out",
-        p(&out2),
+        p(&out3),
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    assert_eq!(std::fs::read(&out).unwrap(), std::fs::read(&out2).unwrap());
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(report["rerank"].is_null());
+
+    // Shards in the wrong order are refused, naming them, and nothing is
+    // written.
+    let out4 = dir.path().join("d4.npy");
+    let o = distal(&[
+        "knn",
+        "--approx",
+        "--index",
+        p(&nn),
+        "--rerank-from",
+        p(&t1),
+        "--rerank-from",
+        p(&t0),
+        "--query",
+        p(&qf),
+        "--out",
+        p(&out4),
+    ]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("do not match the index"), "{err}");
+    assert!(err.contains("t1.npy"), "{err}");
+    assert!(!out4.exists());
     let _ = idx;
 }
 

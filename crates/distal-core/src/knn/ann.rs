@@ -9,6 +9,10 @@
 //! added chunk by chunk ([`AnnBuilder::add_chunk`]), so the source never has
 //! to be in memory at f32; the index holds them at f16. Neighbours and
 //! distances are approximate: check them with [`super::approx::compare`].
+//! [`AnnIndex::search_reranked`] re-ranks each query's candidates by their
+//! exact distance, read from the source rows ([`super::approx::RowSource`]),
+//! so that only recall is approximate: the reduction's and f16's shrinkage
+//! of the distances is gone.
 //!
 //! # File
 //!
@@ -336,6 +340,125 @@ impl AnnIndex {
         k: usize,
         progress: &(dyn Fn(usize) + Sync),
     ) -> Result<Neighbors> {
+        self.search_blocks(queries, m, k, k, progress, &|_, keys, dists| {
+            Ok(dists
+                .iter()
+                .zip(keys)
+                .take(k)
+                .map(|(&s, &r)| (f64::from(s.max(0.0)), r))
+                .collect())
+        })
+    }
+
+    /// The approximate k nearest rows of each query, re-ranked exactly:
+    /// the HNSW search returns `candidates` (≥ k) rows per query, each is
+    /// read from `source` (the rows the index was built from, in the same
+    /// order) and its exact squared distance computed in f64 as the exact
+    /// index does, and the k nearest are kept.
+    ///
+    /// Distances are then exact, whatever the index's reduced dimension or
+    /// f16 storage: the score errs only where a true neighbour is not among
+    /// the candidates, and then only upwards. Check `source` against the
+    /// index first with [`check_source`](Self::check_source).
+    pub fn search_reranked(
+        &self,
+        queries: &[f32],
+        m: usize,
+        k: usize,
+        candidates: usize,
+        source: &dyn super::approx::RowSource,
+        progress: &(dyn Fn(usize) + Sync),
+    ) -> Result<Neighbors> {
+        if candidates < k {
+            return Err(invalid(format!(
+                "re-ranking {candidates} candidates per query cannot give k = {k} neighbours"
+            )));
+        }
+        if source.len() != self.meta.count || source.dim() != self.meta.dim {
+            return Err(invalid(format!(
+                "the re-ranking source holds {} rows of dimension {}, the index {} of {}",
+                source.len(),
+                source.dim(),
+                self.meta.count,
+                self.meta.dim
+            )));
+        }
+        let c = candidates.min(self.meta.count);
+        self.search_blocks(queries, m, k, c, progress, &|q, found, _| {
+            let mut buf = Vec::new();
+            super::approx::rerank_query(q, found, k, self.meta.normalized, source, &mut buf)
+        })
+    }
+
+    /// Checks that `source` holds the rows this index was built from: the
+    /// same count and dimension, and at `probes` rows spread over the index
+    /// the source row, transformed as the index transforms rows, equals the
+    /// stored f16 vector to f16 precision. Catches the wrong shards, shards
+    /// in another order, or other features, before they silently re-rank.
+    pub fn check_source(&self, source: &dyn super::approx::RowSource, probes: usize) -> Result<()> {
+        let meta = &self.meta;
+        if source.len() != meta.count || source.dim() != meta.dim {
+            return Err(invalid(format!(
+                "the source rows do not match the index: {} rows of dimension {}, the index holds {} of {}",
+                source.len(),
+                source.dim(),
+                meta.count,
+                meta.dim
+            )));
+        }
+        let (d, r, n) = (meta.dim, meta.index_dim, meta.count);
+        let probes = probes.clamp(1, n);
+        let mut row = vec![0f32; d];
+        let mut stored = vec![0f32; r];
+        for p in 0..probes {
+            // Spread from the first row to the last.
+            let i = if probes == 1 {
+                0
+            } else {
+                p * (n - 1) / (probes - 1)
+            };
+            source.read_row(i, &mut row)?;
+            if meta.normalized {
+                normalize_rows(&mut row, d, "index features", Some(&[i]))?;
+            }
+            let want = transform(meta, &row, 1);
+            let got = self
+                .index
+                .get(i as u64, &mut stored)
+                .map_err(|e| usearch_err("reading a stored vector", e))?;
+            if got != 1 {
+                return Err(invalid(format!("the index holds no vector for row {i}")));
+            }
+            // f16 keeps 11 significant bits: a stored value is within
+            // 2⁻¹¹ of the source value relative to it (plus the subnormal
+            // step); allow twice that.
+            let bad = want.iter().zip(&stored).position(|(&w, &s)| {
+                (w - s).abs() > 2f32.powi(-10) * w.abs().max(s.abs()) + 1.2e-7
+            });
+            if let Some(j) = bad {
+                return Err(invalid(format!(
+                    "the source rows do not match the index: row {i}, indexed dimension {j}, \
+                     is {} in the source and {} in the index (other features, or shards in another order)",
+                    want[j], stored[j]
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    /// Searches blocks of queries in parallel: each query (normalised when
+    /// the index is) gets its `c` HNSW candidates, and `answer(query,
+    /// candidate rows, their stored squared distances)` makes its k
+    /// (distance, row) items, nearest first.
+    fn search_blocks(
+        &self,
+        queries: &[f32],
+        m: usize,
+        k: usize,
+        c: usize,
+        progress: &(dyn Fn(usize) + Sync),
+        answer: &(dyn Fn(&[f32], &[i64], &[f32]) -> Result<Vec<(f64, i64)>> + Sync),
+    ) -> Result<Neighbors> {
         let d = self.meta.dim;
         if m == 0 || m.checked_mul(d) != Some(queries.len()) {
             return Err(invalid(format!(
@@ -365,19 +488,24 @@ impl AnnIndex {
                 let mut rows = Vec::with_capacity(nb * k);
                 let mut sq = Vec::with_capacity(nb * k);
                 for (i, qv) in v.chunks_exact(r).enumerate() {
+                    let at = b * 256 + i;
                     let found = self
                         .index
-                        .search(qv, k)
+                        .search(qv, c)
                         .map_err(|e| usearch_err("searching the HNSW index", e))?;
                     if found.keys.len() < k {
                         return Err(invalid(format!(
-                            "query {}: the HNSW search found {} of k = {k} neighbours; raise the search expansion",
-                            b * 256 + i,
+                            "query {at}: the HNSW search found {} of k = {k} neighbours; raise the search expansion",
                             found.keys.len()
                         )));
                     }
-                    rows.extend(found.keys.iter().map(|&key| key as i64));
-                    sq.extend(found.distances.iter().map(|&s| f64::from(s.max(0.0))));
+                    let keys: Vec<i64> = found.keys.iter().map(|&key| key as i64).collect();
+                    let items = answer(&block[i * d..(i + 1) * d], &keys, &found.distances)
+                        .map_err(|e| invalid(format!("query {at}: {e}")))?;
+                    for (s, row) in items {
+                        rows.push(row);
+                        sq.push(s);
+                    }
                 }
                 progress(done.fetch_add(nb, std::sync::atomic::Ordering::Relaxed) + nb);
                 Ok((rows, sq))

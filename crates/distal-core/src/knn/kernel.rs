@@ -528,14 +528,37 @@ impl Ord for OrdF32 {
     }
 }
 
+/// Columns of `dst` (rows of `rhs`) per product in [`gemm_abt`].
+///
+/// One product over all N rows streams the whole matrix past a block of
+/// queries that does not stay in cache; slices of 1024 rows (4.5 MiB at
+/// d = 1152) do. Measured with faer 0.24 on AMD EPYC Zen 3 (AVX2), one
+/// thread, d = 1152, N = 100k: 62 GFLOP/s for 83 queries over all rows,
+/// 69–71 over 1024–2048-row slices, and 78 for 167 queries over 1024 rows
+/// (docs/PERFORMANCE.md, "The GEMM's shape").
+pub(crate) const GEMM_COLS: usize = 1024;
+
 /// `dst ← lhs · rhsᵀ` for row-major `lhs` (m, d) and `rhs` (n, d), into the
-/// row-major (m, n) `dst`, on the calling thread (parallelism is outside).
+/// row-major (m, n) `dst`, on the calling thread (parallelism is outside),
+/// as products over [`GEMM_COLS`] columns at a time. Each entry is one
+/// length-`d` dot product in any case, so the error bounds of
+/// [`full_bound_coeff`] and [`pca_bound_coeff`] hold however it is sliced.
 pub(crate) fn gemm_abt(dst: &mut [f32], lhs: &[f32], rhs: &[f32], m: usize, n: usize, d: usize) {
     use faer::{Accum, MatMut, MatRef, Par, linalg::matmul::matmul};
     let a = MatRef::from_row_major_slice(lhs, m, d);
-    let b = MatRef::from_column_major_slice(rhs, d, n);
-    let c = MatMut::from_row_major_slice_mut(dst, m, n);
-    matmul(c, Accum::Replace, a, b, 1.0f32, Par::Seq);
+    let mut c = MatMut::from_row_major_slice_mut(dst, m, n);
+    for start in (0..n).step_by(GEMM_COLS) {
+        let cols = GEMM_COLS.min(n - start);
+        let b = MatRef::from_column_major_slice(&rhs[start * d..(start + cols) * d], d, cols);
+        matmul(
+            c.as_mut().subcols_mut(start, cols),
+            Accum::Replace,
+            a,
+            b,
+            1.0f32,
+            Par::Seq,
+        );
+    }
 }
 
 /// Turns a block of dot products `g = q·x` into guaranteed lower bounds of

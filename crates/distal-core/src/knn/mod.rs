@@ -675,23 +675,35 @@ impl KnnIndex {
             normalize_rows(&mut q, d, "queries", None)?;
         }
 
-        // Queries per block: the lower-bound block (mb × N f32) stays ≲ 32 MiB.
-        let mb = ((1usize << 23) / n).clamp(8, 256).min(m);
+        let mb = block_queries(n, m, rayon::current_num_threads(), self.pca.is_some());
         let done = AtomicUsize::new(0);
         let tracker = PruneTracker::default();
+        let buffers = BufferPool::default();
         let blocks: Vec<BlockAnswer> = q
             .par_chunks(mb * d)
             .enumerate()
-            .map_init(Vec::new, |buf, (b, block)| {
-                let first = b * mb;
-                let rows_in = block.len() / d;
-                let groups = exclusion_groups.map(|(qg, g)| (&qg[first..first + rows_in], g));
-                let out =
-                    self.search_block(arch, block, rows_in, k, groups, buf, &tracker, opts.profile);
-                progress(done.fetch_add(rows_in, Ordering::Relaxed) + rows_in);
-                out
-            })
+            .map_init(
+                || buffers.take(),
+                |buf, (b, block)| {
+                    let first = b * mb;
+                    let rows_in = block.len() / d;
+                    let groups = exclusion_groups.map(|(qg, g)| (&qg[first..first + rows_in], g));
+                    let out = self.search_block(
+                        arch,
+                        block,
+                        rows_in,
+                        k,
+                        groups,
+                        &mut buf.buf,
+                        &tracker,
+                        opts.profile,
+                    );
+                    progress(done.fetch_add(rows_in, Ordering::Relaxed) + rows_in);
+                    out
+                },
+            )
             .collect();
+        drop(buffers);
 
         let mut rows = Vec::with_capacity(m * k);
         let mut sq_dists = Vec::with_capacity(m * k);
@@ -893,6 +905,77 @@ impl KnnIndex {
     }
 }
 
+/// Queries per search block, the blocks as equal as they can be and in a
+/// multiple of the pool's threads (so that no thread runs a round alone),
+/// at most 256, with the block's lower bounds (mb × N f32) within a budget
+/// that depends on the path:
+///
+/// - with a PCA bound (`pruned`), [`PRUNED_BLOCK_FLOATS`] (32 MiB): the
+///   block is passed over three times (the r-dimensional GEMM's output, the
+///   bounds, the scans), which is faster while it stays near the cache
+///   (measured: 158-query blocks were 8–10% slower than 83-query ones on the
+///   embedding-like anchor);
+/// - without, [`FULL_BLOCK_FLOATS`] per thread (128 MiB, and 1 GiB over all
+///   threads): the search is then the full-dimensional GEMM, which is faster
+///   on taller blocks (one thread of AMD EPYC Zen 3, d = 1152, N = 100k, in
+///   1024-row slices: 69 GFLOP/s for 83 queries, 75 for 158, 81 for 256;
+///   docs/PERFORMANCE.md "The GEMM's shape").
+fn block_queries(n: usize, m: usize, threads: usize, pruned: bool) -> usize {
+    let threads = threads.max(1);
+    let budget = if pruned {
+        PRUNED_BLOCK_FLOATS
+    } else {
+        FULL_BLOCK_FLOATS.min(ALL_BLOCKS_FLOATS / threads)
+    };
+    let cap = (budget / n.max(1)).clamp(8, 256);
+    let blocks = m.div_ceil(cap).next_multiple_of(threads).max(1);
+    m.div_ceil(blocks).max(1)
+}
+
+/// The search's lower-bound buffers, handed from one rayon job to the next
+/// (`map_init` may start more jobs than there are threads), so that each
+/// is allocated and zero-filled once per search rather than once per job:
+/// at 256 queries × N = 100k, a fill is 102 MB.
+#[derive(Default)]
+struct BufferPool(std::sync::Mutex<Vec<Vec<f32>>>);
+
+impl BufferPool {
+    fn take(&self) -> PooledBuffer<'_> {
+        let buf = self
+            .0
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .pop()
+            .unwrap_or_default();
+        PooledBuffer { buf, pool: self }
+    }
+}
+
+/// A buffer of a [`BufferPool`], given back when dropped.
+struct PooledBuffer<'a> {
+    buf: Vec<f32>,
+    pool: &'a BufferPool,
+}
+
+impl Drop for PooledBuffer<'_> {
+    fn drop(&mut self) {
+        let buf = std::mem::take(&mut self.buf);
+        self.pool
+            .0
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .push(buf);
+    }
+}
+
+/// Lower-bound floats per search block with a PCA bound (32 MiB).
+const PRUNED_BLOCK_FLOATS: usize = 1 << 23;
+/// Lower-bound floats per search block of the full-dimensional path
+/// (128 MiB), per thread.
+const FULL_BLOCK_FLOATS: usize = 1 << 25;
+/// The full path's blocks over all threads together (1 GiB).
+const ALL_BLOCKS_FLOATS: usize = 1 << 28;
+
 /// One block's answer: (distance, row) items, k per query in order, its
 /// counters, and its phase times when profiling.
 type BlockAnswer = (Vec<(f64, u32)>, SearchStats, Option<SearchProfile>);
@@ -1044,5 +1127,50 @@ pub(crate) fn io_err(path: &std::path::Path, source: std::io::Error) -> crate::e
     crate::error::Error::Io {
         path: path.to_path_buf(),
         source,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn search_blocks_cover_the_queries_evenly_within_the_budget() {
+        for (n, m, threads) in [
+            (100_000, 4096, 2),
+            (50_000, 4096, 16),
+            (1000, 10, 2),
+            (1000, 1, 4),
+            (3_000_000, 700, 3),
+            (100_000, 1, 1),
+            (10, 100_000, 8),
+            (100_000, 4096, 64),
+        ] {
+            for pruned in [false, true] {
+                let mb = block_queries(n, m, threads, pruned);
+                let blocks = m.div_ceil(mb);
+                let budget = if pruned {
+                    PRUNED_BLOCK_FLOATS
+                } else {
+                    FULL_BLOCK_FLOATS.min(ALL_BLOCKS_FLOATS / threads)
+                };
+                let cap = (budget / n).clamp(8, 256);
+                assert!(mb >= 1 && mb <= cap, "{n} {m} {threads} {pruned}: {mb}");
+                assert!(mb * blocks >= m);
+                // No block is much shorter than the others.
+                assert!(
+                    m - (blocks - 1) * mb + blocks > mb,
+                    "{n} {m} {threads}: {mb}"
+                );
+            }
+        }
+        // The benchmark's anchor on two threads: 16 blocks of 256 on the
+        // full path, 50 of 82 (not 49 and a lone one) with the PCA bound.
+        assert_eq!(block_queries(100_000, 4096, 2, false), 256);
+        assert_eq!(block_queries(100_000, 4096, 2, true), 82);
+        assert_eq!(4096usize.div_ceil(82), 50);
+        // Many threads share the full path's 1 GiB: at most 41 queries a
+        // block, here 128 blocks of 32 (two full rounds).
+        assert_eq!(block_queries(100_000, 4096, 64, false), 32);
     }
 }

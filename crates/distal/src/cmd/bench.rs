@@ -72,6 +72,12 @@ pub struct BenchKnnApproxArgs {
     /// Threads.
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
+    /// Candidates per checked query re-ranked by their exact distance, as
+    /// `distal knn --approx --rerank` does (here during the exact check's
+    /// pass over the regenerated frames); both the plain and the re-ranked
+    /// errors are reported. 0 skips it.
+    #[arg(long, default_value_t = 40)]
+    pub rerank: usize,
     /// Build only the first this many frames of --n and report the build
     /// rate (for an extrapolated estimate); skips search and check.
     #[arg(long, value_name = "ROWS")]
@@ -645,7 +651,7 @@ mod knn_approx {
 
     use anyhow::{Context, Result, bail};
     use distal_core::knn::ann::{AnnBuilder, AnnOptions};
-    use distal_core::knn::approx::{ChunkedExact, compare, sample_queries};
+    use distal_core::knn::approx::{ChunkedExact, StreamedRerank, compare, sample_queries};
     use distal_core::knn::{BuildOptions, Reduce};
     use serde_json::json;
 
@@ -733,8 +739,15 @@ mod knn_approx {
         for &i in &pick {
             qc.extend_from_slice(&q[i * d..(i + 1) * d]);
         }
+        if a.rerank > 0 && a.rerank < k {
+            bail!(
+                "--rerank {} is below --k {k} (0 skips re-ranking)",
+                a.rerank
+            );
+        }
         let mut runs = Vec::new();
         let mut approx_checked = Vec::new();
+        let mut reranks = Vec::new();
         for &ef in &a.ef {
             index.set_expansion_search(ef);
             let t = Instant::now();
@@ -742,9 +755,19 @@ mod knn_approx {
             let s = t.elapsed().as_secs_f64();
             let sub = index.search(&qc, pick.len(), k, &|_| {})?;
             approx_checked.push(sub);
+            if a.rerank > 0 {
+                let c = a.rerank.min(n);
+                let t = Instant::now();
+                let cand = index.search(&qc, pick.len(), c, &|_| {})?;
+                let cand_s = t.elapsed().as_secs_f64();
+                let lists = cand.rows.chunks(c).map(<[i64]>::to_vec).collect();
+                let sr = StreamedRerank::new(&qc, d, cand.metric, false, lists)?;
+                reranks.push((sr, cand_s));
+            }
             runs.push(json!({"ef": ef, "search_s": s, "queries_per_s": m as f64 / s, "n_queries": nn.n_queries()}));
         }
-        // The exact reference over regenerated chunks.
+        // The exact reference over regenerated chunks; the re-ranking reads
+        // its candidates' rows in the same pass.
         let t = Instant::now();
         let mut exact = ChunkedExact::new(&qc, pick.len(), d, k, &BuildOptions::default())?;
         let pb = progress::bar(n as u64, "exact check");
@@ -753,6 +776,9 @@ mod knn_approx {
             let c = (2 * GEN_CHUNK).min(n - start);
             let rows = frames.rows(start, c);
             exact.add_chunk(&rows, c)?;
+            for (sr, _) in &mut reranks {
+                sr.add_chunk(&rows, c)?;
+            }
             start += c;
             pb.set_position(start as u64);
         }
@@ -761,6 +787,12 @@ mod knn_approx {
         out["exact_check_s"] = json!(t.elapsed().as_secs_f64());
         for (r, sub) in runs.iter_mut().zip(&approx_checked) {
             r["check"] = serde_json::to_value(compare(sub, &exact, Reduce::Mean)?)?;
+        }
+        for (r, (sr, cand_s)) in runs.iter_mut().zip(reranks) {
+            let re = sr.finish(k)?;
+            r["rerank"] = json!(a.rerank.min(n));
+            r["rerank_candidates_s"] = json!(cand_s);
+            r["check_rerank"] = serde_json::to_value(compare(&re, &exact, Reduce::Mean)?)?;
         }
         out["runs"] = json!(runs);
         out["peak_rss_bytes_end"] = json!(peak_rss());

@@ -25,7 +25,8 @@ use crate::{npy, progress};
 Approximate mode (10^6+ training frames; needs a build with `--features ann`):\n  \
     distal knn --approx --index-features shard0.npy --index-features shard1.npy --save-index train.ann --query deploy.npy --out dist.npy\n  \
     distal knn --approx --reduce-dim 128 --index-features train.npy --query deploy.npy --out dist.npy --check 1000\n  \
-    distal knn --approx --index train.ann --query deploy.npy --out dist.npy --ef 128")]
+    distal knn --approx --index train.ann --query deploy.npy --out dist.npy --ef 128\n  \
+    distal knn --approx --index train.ann --rerank-from shard0.npy --rerank-from shard1.npy --query deploy.npy --out dist.npy")]
 pub struct KnnArgs {
     /// (N, d) float32 .npy, or the .safetensors of `distal embed`, of the
     /// indexed (training) embeddings. With --approx, repeat it for shards
@@ -89,15 +90,18 @@ pub struct KnnArgs {
     /// Approximate search (HNSW over f16 vectors, through USearch) for
     /// 10^6+ training frames: --index-features shards are streamed into the
     /// index, and --index opens a saved approximate index memory-mapped.
-    /// Neighbours and scores are approximate: after building, the command
-    /// checks --check sampled queries against the exact search and reports
-    /// recall@k and the score's relative error (JSON on stdout). Needs distal
-    /// built with `cargo build --release --features ann`.
+    /// Neighbours are approximate (distances exact when re-ranked, see
+    /// --rerank): after building, the command checks --check sampled
+    /// queries against the exact search and reports recall@k and the
+    /// score's relative error (JSON on stdout). Needs distal built with
+    /// `cargo build --release --features ann`.
     #[arg(long)]
     pub approx: bool,
     /// With --approx: index the top-R principal components (fitted on the
     /// first 65536 rows) instead of all d dimensions: less memory and time,
-    /// some score error (reported by the check).
+    /// lower recall (reported by the check). Re-ranking (--rerank, on by
+    /// default) keeps the distances exact; without it they shrink by the
+    /// dropped residual.
     #[arg(long, value_name = "R", requires = "approx")]
     pub reduce_dim: Option<usize>,
     /// With --approx: HNSW search candidate list (ef; larger = closer to exact, slower).
@@ -114,11 +118,29 @@ pub struct KnnArgs {
     /// index features once).
     #[arg(long, default_value_t = 1000, requires = "approx")]
     pub check: usize,
+    /// With --approx: candidates per query that are re-ranked by their exact
+    /// distance, computed from the index features (memory-mapped, only the
+    /// candidates' rows are read); the k nearest are kept. Distances are
+    /// then exact, and the score errs only where a true neighbour is not a
+    /// candidate (and then upwards). Default 4·k. 0 turns it off: distances
+    /// are then those of the stored f16 (and --reduce-dim projected)
+    /// vectors, which underestimate the score by the dropped residual. A
+    /// saved --index re-ranks only with --rerank-from.
+    #[arg(long, value_name = "C", requires = "approx")]
+    pub rerank: Option<usize>,
+    /// With --approx --index: the shards the index was built from, in the
+    /// same order (repeat it), to re-rank against. They are checked against
+    /// the index's stored vectors first.
+    #[arg(long, value_name = "T.npy", requires = "index")]
+    pub rerank_from: Vec<PathBuf>,
 }
 
 pub fn run(args: &KnnArgs) -> Result<()> {
     if args.approx {
         return approx::run(args);
+    }
+    if !args.rerank_from.is_empty() {
+        bail!("--rerank-from applies to --approx only (the exact index needs no re-ranking)");
     }
     if args.index_features.len() > 1 {
         bail!("several --index-features shards need --approx (the exact index reads one file)");
@@ -306,7 +328,12 @@ mod approx {
     use distal_core::knn::{BuildOptions, Metric, Reduce};
 
     use super::KnnArgs;
+    use crate::npy::MappedRows;
     use crate::{npy, progress};
+
+    /// Rows of the re-ranking source compared with the index's stored
+    /// vectors before re-ranking.
+    const SOURCE_PROBES: usize = 16;
 
     /// Rows per chunk added to the HNSW index (and the PCA fit sample).
     const BUILD_CHUNK: usize = 65_536;
@@ -369,12 +396,48 @@ mod approx {
         if args.k > index.len() {
             bail!("--k {} exceeds the {} indexed rows", args.k, index.len());
         }
+        let candidates = args.rerank.unwrap_or(4 * args.k);
+        if candidates > 0 && candidates < args.k {
+            bail!(
+                "--rerank {candidates} is below --k {}: re-ranking needs at least k candidates (0 turns it off)",
+                args.k
+            );
+        }
+        let source_paths: &[PathBuf] = if args.index.is_some() {
+            &args.rerank_from
+        } else {
+            &args.index_features
+        };
+        let source = if candidates == 0 || source_paths.is_empty() {
+            if candidates > 0 {
+                tracing::info!(
+                    "no --rerank-from: distances are those of the index's stored vectors, not re-ranked"
+                );
+            }
+            None
+        } else {
+            let src = MappedRows::open(source_paths, "the re-ranking features")?;
+            let names = || {
+                source_paths
+                    .iter()
+                    .map(|p| p.display().to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            };
+            index
+                .check_source(&src, SOURCE_PROBES)
+                .with_context(|| format!("re-ranking against {}", names()))?;
+            Some(src)
+        };
 
         let pb = progress::bar(m as u64, "ANN queries");
         let t = std::time::Instant::now();
-        let nn = index
-            .search(&query.data, m, args.k, &|done| pb.set_position(done as u64))
-            .with_context(|| format!("scoring {}", args.query.display()))?;
+        let at = |done: usize| pb.set_position(done as u64);
+        let nn = match &source {
+            Some(src) => index.search_reranked(&query.data, m, args.k, candidates, src, &at),
+            None => index.search(&query.data, m, args.k, &at),
+        }
+        .with_context(|| format!("scoring {}", args.query.display()))?;
         let search_s = t.elapsed().as_secs_f64();
         pb.finish_and_clear();
 
@@ -392,6 +455,7 @@ mod approx {
             "index_dim": index.meta().index_dim,
             "pca_explained": index.meta().pca_explained,
             "ef": index.meta().expansion_search,
+            "rerank": source.as_ref().map(|_| candidates),
             "queries": m,
             "search_s": search_s,
             "queries_per_s": m as f64 / search_s.max(1e-9),
