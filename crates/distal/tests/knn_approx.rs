@@ -191,6 +191,14 @@ fn approx_reports_recall_and_score_error_as_brute_force_gives_them() {
     let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert!(report["rerank"].is_null());
 
+    // Asking to re-rank a saved index without its shards is an error.
+    let o = distal(&[
+        "knn", "--approx", "--index", p(&nn), "--rerank", "40", "--query", p(&qf), "--out", p(&out3),
+    ]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("add --rerank-from"), "{err}");
+
     // Shards in the wrong order are refused, naming them, and nothing is
     // written.
     let out4 = dir.path().join("d4.npy");

@@ -408,6 +408,11 @@ mod approx {
         } else {
             &args.index_features
         };
+        if args.rerank.is_some_and(|c| c > 0) && source_paths.is_empty() {
+            bail!(
+                "--rerank with a saved --index needs the shards it was built from: add --rerank-from (once per shard, in order)"
+            );
+        }
         let source = if candidates == 0 || source_paths.is_empty() {
             if candidates > 0 {
                 tracing::info!(
