@@ -98,27 +98,10 @@ fn approximate_neighbours_are_close_to_brute_force_and_the_check_is_right() {
     assert_eq!(ce.sq_dists, want.sq_dists);
 }
 
-#[test]
-fn reduced_dimension_underestimates_distances() {
-    let (n, m, d, k) = (2000, 30, 32, 10);
-    let x = data(n, d, 3);
-    let q = data(m, d, 4);
-    let opts = AnnOptions {
-        reduce_dim: Some(8),
-        ..AnnOptions::default()
-    };
-    let index = build(&x, n, d, 2000, &opts);
-    assert_eq!(index.meta().index_dim, 8);
-    assert!(index.meta().pca_explained.unwrap() > 0.0);
-    let nn = index.search(&q, m, k, &|_| {}).unwrap();
-    let c = compare(&nn, &exact(&x, &q, d, k), Reduce::Mean).unwrap();
-    // A projection only shrinks distances (up to f16 rounding).
-    assert!(c.score_rel_bias < 0.0, "bias {}", c.score_rel_bias);
-}
-
-/// Re-ranking reads the true rows: every returned distance is the exact
-/// search's for that row (same f64 bits as the exact index), the PCA
-/// reduction's underestimate is gone, and the score can only err upwards.
+/// A PCA-reduced index underestimates distances (a projection only shrinks
+/// them, up to f16 rounding). Re-ranking reads the true rows: every
+/// returned distance is the exact search's for that row, the reduction's
+/// underestimate is gone, and the score can only err upwards.
 #[test]
 fn reranked_search_has_exact_distances_and_no_reduction_bias() {
     let (n, m, d, k) = (2000, 30, 32, 10);
@@ -129,6 +112,8 @@ fn reranked_search_has_exact_distances_and_no_reduction_bias() {
         ..AnnOptions::default()
     };
     let index = build(&x, n, d, 2000, &opts);
+    assert_eq!(index.meta().index_dim, 8);
+    assert!(index.meta().pca_explained.unwrap() > 0.0);
     let src = SliceRows::new(&x, d).unwrap();
     index.check_source(&src, 16).unwrap();
     let want = exact(&x, &q, d, k);

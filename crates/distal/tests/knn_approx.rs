@@ -157,44 +157,27 @@ fn approx_reports_recall_and_score_error_as_brute_force_gives_them() {
 
     // The saved index, re-ranked against the same shards, gives the same
     // scores.
+    // Searches of the saved index, with `extra` arguments, into `out`.
+    let saved = |extra: &[&str], out: &Path| {
+        let mut a = vec!["knn", "--approx", "--index", p(&nn), "--query", p(&qf)];
+        a.extend_from_slice(extra);
+        a.extend_from_slice(&["--out", p(out)]);
+        distal(&a)
+    };
     let out2 = dir.path().join("d2.npy");
-    let o = distal(&[
-        "knn",
-        "--approx",
-        "--index",
-        p(&nn),
-        "--rerank-from",
-        p(&t0),
-        "--rerank-from",
-        p(&t1),
-        "--query",
-        p(&qf),
-        "--out",
-        p(&out2),
-    ]);
+    let o = saved(&["--rerank-from", p(&t0), "--rerank-from", p(&t1)], &out2);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(std::fs::read(&out).unwrap(), std::fs::read(&out2).unwrap());
 
     // Without the shards it searches the stored vectors only.
     let out3 = dir.path().join("d3.npy");
-    let o = distal(&[
-        "knn",
-        "--approx",
-        "--index",
-        p(&nn),
-        "--query",
-        p(&qf),
-        "--out",
-        p(&out3),
-    ]);
+    let o = saved(&[], &out3);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert!(report["rerank"].is_null());
 
     // Asking to re-rank a saved index without its shards is an error.
-    let o = distal(&[
-        "knn", "--approx", "--index", p(&nn), "--rerank", "40", "--query", p(&qf), "--out", p(&out3),
-    ]);
+    let o = saved(&["--rerank", "40"], &out3);
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("add --rerank-from"), "{err}");
@@ -202,20 +185,7 @@ fn approx_reports_recall_and_score_error_as_brute_force_gives_them() {
     // Shards in the wrong order are refused, naming them, and nothing is
     // written.
     let out4 = dir.path().join("d4.npy");
-    let o = distal(&[
-        "knn",
-        "--approx",
-        "--index",
-        p(&nn),
-        "--rerank-from",
-        p(&t1),
-        "--rerank-from",
-        p(&t0),
-        "--query",
-        p(&qf),
-        "--out",
-        p(&out4),
-    ]);
+    let o = saved(&["--rerank-from", p(&t1), "--rerank-from", p(&t0)], &out4);
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("do not match the index"), "{err}");

@@ -292,6 +292,11 @@ impl AnnBuilder {
     }
 }
 
+/// How [`AnnIndex::search_blocks`] turns one query's HNSW candidates into
+/// its k (squared distance, row) items: called with the (normalised) query,
+/// the candidate rows and their stored squared distances.
+type Answer<'a> = dyn Fn(&[f32], &[i64], &[f32]) -> Result<Vec<(f64, i64)>> + Sync + 'a;
+
 /// An approximate kNN index (HNSW over f16 vectors).
 pub struct AnnIndex {
     // Declared before `_map`, so dropped first: a viewed index reads the
@@ -457,7 +462,7 @@ impl AnnIndex {
         k: usize,
         c: usize,
         progress: &(dyn Fn(usize) + Sync),
-        answer: &(dyn Fn(&[f32], &[i64], &[f32]) -> Result<Vec<(f64, i64)>> + Sync),
+        answer: &Answer<'_>,
     ) -> Result<Neighbors> {
         let d = self.meta.dim;
         if m == 0 || m.checked_mul(d) != Some(queries.len()) {

@@ -242,7 +242,7 @@ pub struct SliceRows<'a> {
 impl<'a> SliceRows<'a> {
     /// The rows of `data`, `d` values each.
     pub fn new(data: &'a [f32], d: usize) -> Result<Self> {
-        if d == 0 || data.len() % d != 0 {
+        if d == 0 || !data.len().is_multiple_of(d) {
             return Err(invalid(format!(
                 "{} values are not whole rows of dimension {d}",
                 data.len()
@@ -495,8 +495,7 @@ mod tests {
             .collect()
     }
 
-    fn brute_neighbors(x: &[f32], q: &[f32], d: usize, k: usize) -> Neighbors {
-        let (rows, sq_dists) = brute::knn_f64(x, q, d, k, None);
+    fn l2_neighbors(k: usize, rows: Vec<i64>, sq_dists: Vec<f64>) -> Neighbors {
         Neighbors {
             k,
             metric: Metric::L2,
@@ -504,6 +503,11 @@ mod tests {
             sq_dists,
             stats: SearchStats::default(),
         }
+    }
+
+    fn brute_neighbors(x: &[f32], q: &[f32], d: usize, k: usize) -> Neighbors {
+        let (rows, sq_dists) = brute::knn_f64(x, q, d, k, None);
+        l2_neighbors(k, rows, sq_dists)
     }
 
     #[test]
@@ -636,13 +640,7 @@ mod tests {
                 sq_dists.push(s);
             }
         }
-        Neighbors {
-            k,
-            metric: Metric::L2,
-            rows,
-            sq_dists,
-            stats: SearchStats::default(),
-        }
+        l2_neighbors(k, rows, sq_dists)
     }
 
     /// Candidates holding the true top-k (shuffled among others) re-rank
