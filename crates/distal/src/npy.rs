@@ -672,12 +672,21 @@ mod tests {
         let view =
             safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![4, d], &bytes)
                 .unwrap();
-        // Another tensor first, so the features do not start at the data's start.
-        let other = [1u8, 2, 3];
+        // Another F32 tensor that sorts before `features` (safetensors lays
+        // tensors out by dtype, then name), so the features do not start at
+        // the data's start.
+        let other: Vec<u8> = [7f32, 8., 9.]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
         let extra =
-            safetensors::tensor::TensorView::new(safetensors::Dtype::U8, vec![3], &other).unwrap();
+            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![3], &other).unwrap();
         safetensors::serialize_to_file([("aaa", extra), ("features", view)], None, &pb).unwrap();
         save(&pc, &c, &[2, d]);
+        let st_bytes = std::fs::read(&pb).unwrap();
+        let header = u64::from_le_bytes(st_bytes[..8].try_into().unwrap()) as usize;
+        let (shard, _) = map_shard(&pb, "test rows").unwrap();
+        assert_eq!(shard.offset, 8 + header + 12, "features follow `aaa`");
         let m = MappedRows::open(&[pa, pb, pc], "test rows").unwrap();
         assert_eq!((m.len(), m.dim()), (9, d));
         let all: Vec<f32> = [a, b, c].concat();
