@@ -910,11 +910,10 @@ impl KnnIndex {
 /// at most 256, with the block's lower bounds (mb × N f32) within a budget
 /// that depends on the path:
 ///
-/// - with a PCA bound (`pruned`), [`PRUNED_BLOCK_FLOATS`] (32 MiB): the
-///   block is passed over three times (the r-dimensional GEMM's output, the
-///   bounds, the scans), which is faster while it stays near the cache
-///   (measured: 158-query blocks were 8–10% slower than 83-query ones on the
-///   embedding-like anchor);
+/// - with a PCA bound (`pruned`), [`PRUNED_BLOCK_FLOATS`] (32 MiB), as
+///   before: that path passes over the block three times (the
+///   r-dimensional GEMM's output, the bounds, the scans), and taller blocks
+///   were not shown to help it (docs/PERFORMANCE.md "The GEMM's shape");
 /// - without, [`FULL_BLOCK_FLOATS`] per thread (128 MiB, and 1 GiB over all
 ///   threads): the search is then the full-dimensional GEMM, which is faster
 ///   on taller blocks (one thread of AMD EPYC Zen 3, d = 1152, N = 100k, in
@@ -922,14 +921,18 @@ impl KnnIndex {
 ///   docs/PERFORMANCE.md "The GEMM's shape").
 fn block_queries(n: usize, m: usize, threads: usize, pruned: bool) -> usize {
     let threads = threads.max(1);
-    let budget = if pruned {
-        PRUNED_BLOCK_FLOATS
-    } else {
-        FULL_BLOCK_FLOATS.min(ALL_BLOCKS_FLOATS / threads)
-    };
-    let cap = (budget / n.max(1)).clamp(8, 256);
+    let cap = (block_budget(threads, pruned) / n.max(1)).clamp(8, 256);
     let blocks = m.div_ceil(cap).next_multiple_of(threads).max(1);
     m.div_ceil(blocks).max(1)
+}
+
+/// Lower-bound floats one block may hold, per [`block_queries`].
+fn block_budget(threads: usize, pruned: bool) -> usize {
+    if pruned {
+        PRUNED_BLOCK_FLOATS
+    } else {
+        FULL_BLOCK_FLOATS.min(ALL_BLOCKS_FLOATS / threads.max(1))
+    }
 }
 
 /// The search's lower-bound buffers, handed from one rayon job to the next
@@ -1149,12 +1152,7 @@ mod tests {
             for pruned in [false, true] {
                 let mb = block_queries(n, m, threads, pruned);
                 let blocks = m.div_ceil(mb);
-                let budget = if pruned {
-                    PRUNED_BLOCK_FLOATS
-                } else {
-                    FULL_BLOCK_FLOATS.min(ALL_BLOCKS_FLOATS / threads)
-                };
-                let cap = (budget / n).clamp(8, 256);
+                let cap = (block_budget(threads, pruned) / n).clamp(8, 256);
                 assert!(mb >= 1 && mb <= cap, "{n} {m} {threads} {pruned}: {mb}");
                 assert!(mb * blocks >= m);
                 // No block is much shorter than the others.
